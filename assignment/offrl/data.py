@@ -1,0 +1,220 @@
+"""Offline data: the `Transitions` batch of the graded contract, Minari loading, normalization, sampling.
+
+A dataset is a flat batch of N transitions with episodes stored contiguously. An episode ends at index t
+where `terminals[t] | timeouts[t]`: a terminal is a true end of the world (no bootstrap from s'), a
+timeout is a truncation by the time limit (the world goes on; bootstrap from s').
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+DEFAULT_DATASET = "pointmaze-medium-stitch-v0"
+
+
+class DatasetError(ValueError):
+    """A dataset that is missing or malformed; the message says what is wrong and where."""
+
+
+@dataclass(frozen=True)
+class Transitions:
+    observations: np.ndarray       # [N, S] float32
+    actions: np.ndarray            # [N, A] float32
+    rewards: np.ndarray            # [N]    float32
+    next_observations: np.ndarray  # [N, S] float32
+    terminals: np.ndarray          # [N]    bool, true end: no bootstrap
+    timeouts: np.ndarray           # [N]    bool, truncation
+
+    def __post_init__(self):
+        n = len(self.observations)
+        for f in fields(self):
+            array = getattr(self, f.name)
+            if not isinstance(array, np.ndarray):
+                raise DatasetError(f"Transitions.{f.name} must be a numpy array, got {type(array).__name__}")
+            if len(array) != n:
+                raise DatasetError(f"Transitions.{f.name} has {len(array)} rows, observations has {n}")
+        for name in ("observations", "actions", "next_observations"):
+            if getattr(self, name).ndim != 2:
+                raise DatasetError(f"Transitions.{name} must be 2-D [N, dim], got shape {getattr(self, name).shape}")
+        if self.observations.shape != self.next_observations.shape:
+            raise DatasetError("observations and next_observations differ in shape")
+        for name in ("rewards", "terminals", "timeouts"):
+            if getattr(self, name).ndim != 1:
+                raise DatasetError(f"Transitions.{name} must be 1-D [N], got shape {getattr(self, name).shape}")
+        if n and not (self.terminals[-1] or self.timeouts[-1]):
+            raise DatasetError("the last transition ends no episode: terminals[-1] | timeouts[-1] must be true")
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        """Bool [N]: True at the last transition of each episode."""
+        return self.terminals | self.timeouts
+
+    def select(self, mask: np.ndarray) -> "Transitions":
+        return Transitions(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+
+
+def episode_slices(episode_ends: np.ndarray) -> list[slice]:
+    """The index range of each episode, in dataset order."""
+    ends = np.flatnonzero(episode_ends)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    return [slice(int(s), int(e) + 1) for s, e in zip(starts, ends)]
+
+
+def episode_ids(episode_ends: np.ndarray) -> np.ndarray:
+    """Int [N]: the index of the episode each transition belongs to."""
+    ends = np.asarray(episode_ends, dtype=bool)
+    return np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)
+
+
+# ----------------------------------------------------------------------------------------- loading
+
+
+def kit_root() -> Path:
+    """The folder that holds `datasets/`: the repository or the unzipped student release."""
+    here = Path(__file__).resolve()
+    for parent in here.parents:
+        if (parent / "datasets").is_dir():
+            return parent
+    return here.parents[1]
+
+
+def datasets_root() -> Path:
+    """Where datasets are looked up: $OFFRL_DATASETS, else the kit's own datasets/ folder."""
+    return Path(os.environ.get("OFFRL_DATASETS", kit_root() / "datasets"))
+
+
+def dataset_path(dataset: str | os.PathLike) -> Path:
+    """A dataset id (under datasets_root()) or a path to a Minari dataset folder."""
+    path = Path(dataset)
+    if path.is_dir():
+        return path
+    candidate = datasets_root() / str(dataset)
+    if candidate.is_dir():
+        return candidate
+    known = sorted(p.name for p in datasets_root().glob("*") if (p / "data").is_dir())
+    raise DatasetError(f"no dataset {str(dataset)!r} in {datasets_root()} (known: {', '.join(known) or 'none'}); "
+                       f"`make datasets` regenerates the kit's datasets")
+
+
+def load_metadata(dataset: str | os.PathLike) -> dict:
+    path = dataset_path(dataset) / "data" / "metadata.json"
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{path} is missing: not a Minari dataset folder") from None
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{path} is not valid JSON: {err}") from None
+
+
+def load_transitions(dataset: str | os.PathLike) -> Transitions:
+    """Read a Minari dataset into flat `Transitions` (observations as float32, flags as bool)."""
+    import minari
+
+    path = dataset_path(dataset)
+    load_metadata(path)
+    try:
+        episodes = list(minari.MinariDataset(path / "data").iterate_episodes())
+    except Exception as err:  # h5py / minari raise many types for a damaged file
+        raise DatasetError(f"cannot read the Minari dataset at {path}: {type(err).__name__}: {err}") from None
+    if not episodes:
+        raise DatasetError(f"the dataset at {path} holds no episodes")
+    parts = {f.name: [] for f in fields(Transitions)}
+    for ep in episodes:
+        obs = ep.observations
+        if isinstance(obs, dict):
+            obs = obs["observation"]
+        obs = np.asarray(obs, dtype=np.float32)
+        steps = len(ep.actions)
+        if len(obs) != steps + 1:
+            raise DatasetError(f"episode {ep.id} of {path}: {len(obs)} observations for {steps} actions "
+                               f"(Minari stores one more observation than actions)")
+        if steps == 0:
+            continue
+        terminals = np.asarray(ep.terminations, dtype=bool)
+        timeouts = np.asarray(ep.truncations, dtype=bool) & ~terminals
+        if not (terminals[-1] or timeouts[-1]):
+            timeouts[-1] = True  # an episode cut short by the recorder is a truncation
+        parts["observations"].append(obs[:-1])
+        parts["next_observations"].append(obs[1:])
+        parts["actions"].append(np.asarray(ep.actions, dtype=np.float32).reshape(steps, -1))
+        parts["rewards"].append(np.asarray(ep.rewards, dtype=np.float32))
+        parts["terminals"].append(terminals)
+        parts["timeouts"].append(timeouts)
+    return Transitions(**{k: np.concatenate(v) for k, v in parts.items()})
+
+
+# ----------------------------------------------------------------------------------- normalization
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Observation normalization by the dataset's statistics, the same at training and at evaluation."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, observations: np.ndarray, eps: float = 1e-3) -> "Normalizer":
+        return cls(observations.mean(0).astype(np.float32), (observations.std(0) + eps).astype(np.float32))
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return ((obs - self.mean) / self.std).astype(np.float32)
+
+    def inverse(self, obs: np.ndarray) -> np.ndarray:
+        return (obs * self.std + self.mean).astype(np.float32)
+
+    def apply(self, data: Transitions) -> Transitions:
+        return Transitions(observations=self(data.observations), actions=data.actions, rewards=data.rewards,
+                           next_observations=self(data.next_observations), terminals=data.terminals,
+                           timeouts=data.timeouts)
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+
+# ---------------------------------------------------------------------------------------- sampling
+
+
+@dataclass
+class Batch:
+    """A minibatch as torch tensors. `returns` is set only for algorithms that precompute them (AWR)."""
+
+    observations: torch.Tensor       # [B, S]
+    actions: torch.Tensor            # [B, A]
+    rewards: torch.Tensor            # [B]
+    next_observations: torch.Tensor  # [B, S]
+    terminals: torch.Tensor          # [B] float, 1.0 where s' is a true end
+    returns: torch.Tensor | None = None  # [B]
+
+
+class BatchSampler:
+    """Uniform minibatches with replacement, from tensors held once on the training device."""
+
+    def __init__(self, data: Transitions, batch_size: int, seed: int, device: torch.device | str = "cpu",
+                 returns: np.ndarray | None = None):
+        if len(data) == 0:
+            raise DatasetError("cannot sample from an empty dataset")
+        self.batch_size, self.device = batch_size, torch.device(device)
+        as_tensor = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)
+        self.tensors = {"observations": as_tensor(data.observations), "actions": as_tensor(data.actions),
+                        "rewards": as_tensor(data.rewards), "next_observations": as_tensor(data.next_observations),
+                        "terminals": as_tensor(data.terminals)}
+        if returns is not None:
+            if len(returns) != len(data):
+                raise DatasetError(f"returns has {len(returns)} rows for {len(data)} transitions")
+            self.tensors["returns"] = as_tensor(returns)
+        self.generator = torch.Generator(device="cpu").manual_seed(seed)
+        self.size = len(data)
+
+    def sample(self) -> Batch:
+        idx = torch.randint(self.size, (self.batch_size,), generator=self.generator).to(self.device)
+        return Batch(**{name: t[idx] for name, t in self.tensors.items()})

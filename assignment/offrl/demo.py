@@ -1,0 +1,183 @@
+"""The lecture's central result in one command: BC, filtered BC, AWR and IQL on the stitching maze.
+
+    python -m offrl.demo                       # what `make demo` runs: one seed, about 4 minutes on 2 cores
+    python -m offrl.demo --seeds 0 1 2         # the same claim checked on three seeds
+
+Runs go in parallel worker processes (one torch thread each: on a 2-core laptop two single-thread
+processes beat one process with two threads). Writes to --out: learning_curves.png, trajectories.png,
+summary.json, and runs/<algo>/seed<k>/ with each run's logs. Exits 1 if the claim fails on any seed:
+IQL must beat BC, filtered BC and the dataset's best trajectory from the task's start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from offrl.data import DEFAULT_DATASET, dataset_path, load_metadata
+
+ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # longest first, so the pool finishes together
+_progress_queue = None
+
+
+def _init_worker(queue) -> None:
+    import torch
+
+    global _progress_queue
+    _progress_queue = queue
+    torch.set_num_threads(1)
+
+
+def _run(job: dict) -> dict:
+    from offrl.train import train
+
+    return train(**job, progress=False, on_progress=_progress_queue.put)
+
+
+def read_curve(run_dir: Path) -> dict:
+    with open(run_dir / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    return {"step": [int(r["step"]) for r in rows], "normalized_score": [float(r["normalized_score"]) for r in rows],
+            "success_rate": [float(r["success_rate"]) for r in rows], "return": [float(r["return"]) for r in rows]}
+
+
+def dataset_summary(dataset: str) -> dict:
+    path = dataset_path(dataset) / "summary.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def run_all(algos, seeds, dataset, impl, steps, eval_every, eval_episodes, out: Path, jobs: int) -> list[dict]:
+    work = [{"algo": a, "seed": s, "dataset": dataset, "impl": impl, "steps": steps, "eval_every": eval_every,
+             "eval_episodes": eval_episodes, "out": str(out / "runs" / a / f"seed{s}")}
+            for s in seeds for a in algos]
+    ctx = mp.get_context("spawn")
+    queue = ctx.Manager().Queue()
+    finals = []
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                             initargs=(queue,)) as pool, \
+            tqdm(total=steps * len(work), desc=f"demo: {len(work)} runs on {jobs} workers", unit="step",
+                 dynamic_ncols=True, file=sys.stdout) as bar:
+        futures = {pool.submit(_run, job): job for job in work}
+        pending = set(futures)
+        while pending:
+            while not queue.empty():
+                bar.update(queue.get())
+            done = {f for f in pending if f.done()}
+            for f in done:
+                finals.append(f.result())  # a failed run raises here, with its own traceback
+                bar.set_postfix_str(f"last: {finals[-1]['algo']} seed {finals[-1]['seed']} "
+                                    f"score {finals[-1]['normalized_score']:.0f}")
+            pending -= done
+            time.sleep(0.2)
+        while not queue.empty():
+            bar.update(queue.get())
+    return finals
+
+
+def summarize(finals: list[dict], algos, seeds, data_summary: dict, wall: float) -> dict:
+    methods = {}
+    for algo in algos:
+        runs = sorted((f for f in finals if f["algo"] == algo), key=lambda f: f["seed"])
+        pick = lambda key: np.array([r[key] for r in runs], dtype=float)
+        methods[algo] = {
+            "normalized_score_mean": float(pick("normalized_score").mean()),
+            "normalized_score_std": float(pick("normalized_score").std()),
+            "return_mean": float(pick("return").mean()), "success_rate_mean": float(pick("success_rate").mean()),
+            "steps": runs[0]["steps"], "steps_per_second_mean": float(pick("steps_per_second").mean()),
+            "wall_seconds_mean": float(pick("wall_seconds").mean()),
+            "per_seed": [{k: r[k] for k in ("seed", "normalized_score", "return", "success_rate", "wall_seconds",
+                                            "steps_per_second")} for r in runs]}
+    best = data_summary.get("best_trajectory_normalized_score")
+    claim = None
+    if {"iql", "bc", "filtered_bc"} <= set(methods):
+        per_seed = []
+        for seed in seeds:
+            score = {f["algo"]: f["normalized_score"] for f in finals if f["seed"] == seed}
+            per_seed.append(score["iql"] > max(score["bc"], score["filtered_bc"], best if best is not None else -1e9))
+        claim = {"statement": "IQL beats BC, filtered BC and the dataset's best trajectory from the start",
+                 "holds_on_every_seed": all(per_seed), "per_seed": dict(zip(map(str, seeds), per_seed))}
+    return {"seeds": list(seeds), "wall_seconds": round(wall, 1), "methods": methods,
+            "dataset": {k: data_summary.get(k) for k in (
+                "dataset_id", "episodes", "transitions", "best_return", "mean_return", "best_return_from_start_cell",
+                "episodes_from_start_reaching_goal", "best_trajectory_task_return",
+                "best_trajectory_normalized_score", "ref_min_score", "ref_max_score")},
+            "claim": claim}
+
+
+def print_table(summary: dict) -> None:
+    print(f"\n{'method':<14}{'normalized score':>20}{'return':>10}{'success':>9}{'steps':>8}{'steps/s':>9}{'wall s':>8}")
+    for algo, m in summary["methods"].items():
+        print(f"{algo:<14}{m['normalized_score_mean']:>12.1f} +- {m['normalized_score_std']:<5.1f}"
+              f"{m['return_mean']:>10.1f}{100 * m['success_rate_mean']:>8.0f}%{m['steps']:>8}"
+              f"{m['steps_per_second_mean']:>9.0f}{m['wall_seconds_mean']:>8.0f}")
+    d = summary["dataset"]
+    if d.get("best_return") is not None:
+        print(f"dataset: best trajectory return {d['best_return']:.0f} (anywhere), mean {d['mean_return']:.1f}; "
+              f"from the start cell none reaches the goal "
+              f"(best on the task: {d['best_trajectory_task_return']:.0f}, "
+              f"normalized {d['best_trajectory_normalized_score']:.0f})")
+    if summary["claim"]:
+        verdict = "holds" if summary["claim"]["holds_on_every_seed"] else "FAILS"
+        print(f"claim: {summary['claim']['statement']}: {verdict} on seeds {summary['seeds']}")
+    print(f"demo wall time: {summary['wall_seconds']:.0f} s")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default=DEFAULT_DATASET)
+    parser.add_argument("--impl", default="solutions")
+    parser.add_argument("--algos", nargs="+", default=list(ALGO_ORDER), choices=ALGO_ORDER)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--steps", type=int, default=40_000)
+    parser.add_argument("--eval-every", type=int, default=5_000)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--jobs", type=int, default=2, help="parallel worker processes")
+    parser.add_argument("--out", type=Path, default=Path("results/demo"))
+    parser.add_argument("--no-plots", action="store_true")
+    args = parser.parse_args(argv)
+
+    t0 = time.time()
+    dataset_path(args.dataset)  # a clear error before any worker starts
+    args.out.mkdir(parents=True, exist_ok=True)
+    finals = run_all(args.algos, args.seeds, args.dataset, args.impl, args.steps, args.eval_every,
+                     args.eval_episodes, args.out, args.jobs)
+    summary = summarize(finals, args.algos, args.seeds, dataset_summary(args.dataset), time.time() - t0)
+    if not args.no_plots:
+        make_figures(args, summary)
+    summary["wall_seconds"] = round(time.time() - t0, 1)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print_table(summary)
+    print(f"wrote {args.out}/summary.json" + ("" if args.no_plots else ", learning_curves.png, trajectories.png"))
+    return 0 if summary["claim"] is None or summary["claim"]["holds_on_every_seed"] else 1
+
+
+def make_figures(args, summary: dict) -> None:
+    from offrl.maze import MAZES
+    from offrl.plots import plot_learning_curves, plot_rollouts
+
+    curves = {a: [read_curve(args.out / "runs" / a / f"seed{s}") for s in args.seeds] for a in args.algos}
+    plot_learning_curves(curves, args.out / "learning_curves.png",
+                         summary["dataset"].get("best_trajectory_normalized_score"),
+                         title="IQL stitches segments that BC and filtered BC can only copy")
+    task = json.loads(load_metadata(args.dataset)["eval_env_spec"])["kwargs"]
+    maze = MAZES[task.get("maze", "medium")]
+    paths, success = {}, {}
+    for a in args.algos:
+        rollouts = np.load(args.out / "runs" / a / f"seed{args.seeds[0]}" / "rollouts.npz")
+        paths[a] = [rollouts[k] for k in rollouts.files if k.startswith("arr_")]
+        success[a] = float(rollouts["successes"].mean())
+    plot_rollouts(paths, maze, task.get("start_cell", (6, 6)), task.get("goal_cell", (6, 1)),
+                  args.out / "trajectories.png", success)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

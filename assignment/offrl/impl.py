@@ -1,0 +1,64 @@
+"""Loading an implementation of the student files: the reference (`solutions`), the student's
+(`assignment`), or any folder that holds `filtered_bc.py`, `awr.py` and `iql.py`."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+
+STUDENT_FILES = ("filtered_bc", "awr", "iql")
+
+
+class ImplementationError(ImportError):
+    """A student file that is missing or does not import; the message names the file and the cause."""
+
+
+@dataclass(frozen=True)
+class Implementation:
+    source: Path
+    filtered_bc: ModuleType
+    awr: ModuleType
+    iql: ModuleType
+
+
+def resolve(impl: str | Path) -> Path:
+    """`solutions` and `assignment` name the kit's folders; anything else is a path."""
+    from offrl.data import kit_root
+
+    path = kit_root() / impl if str(impl) in ("solutions", "assignment") else Path(impl)
+    path = path.expanduser().resolve()
+    missing = [f"{name}.py" for name in STUDENT_FILES if not (path / f"{name}.py").is_file()]
+    if missing:
+        raise ImplementationError(f"{path} is missing {', '.join(missing)}")
+    return path
+
+
+def load(impl: str | Path) -> Implementation:
+    """Import the three student files from one folder, each as a fresh module.
+
+    The files import each other by plain name (`from awr import awr_weights`), so the folder goes first on
+    sys.path while they load and any previously loaded student modules are forgotten before and after.
+    """
+    path = resolve(impl)
+    modules = {}
+    for name in STUDENT_FILES:
+        sys.modules.pop(name, None)
+    sys.path.insert(0, str(path))
+    try:
+        for name in STUDENT_FILES:
+            try:
+                modules[name] = importlib.import_module(name)
+            except Exception as err:
+                where = ""
+                if isinstance(err, SyntaxError):
+                    where = f" (line {err.lineno})"
+                raise ImplementationError(
+                    f"{path / (name + '.py')} does not import{where}: {type(err).__name__}: {err}") from err
+    finally:
+        sys.path.remove(str(path))
+        for name in STUDENT_FILES:
+            sys.modules.pop(name, None)
+    return Implementation(source=path, **modules)

@@ -1,0 +1,95 @@
+"""Figures: learning curves (mean and spread over seeds) and policy rollouts drawn in the maze."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COLORS = {"bc": "tab:gray", "filtered_bc": "tab:orange", "awr": "tab:blue", "iql": "tab:green"}
+MARKERS = {"bc": "^", "filtered_bc": "D", "awr": "s", "iql": "o"}  # overlapping curves stay visible
+LABELS = {"bc": "BC", "filtered_bc": "filtered BC (top 10%)", "awr": "AWR (Monte Carlo)", "iql": "IQL"}
+
+
+def cell_xy(maze_map, row: int, col: int) -> tuple[float, float]:
+    """Centre of a cell in the env's coordinates (gymnasium-robotics' Maze.cell_rowcol_to_xy, scaling 1)."""
+    height, width = len(maze_map), len(maze_map[0])
+    return col + 0.5 - width / 2, height / 2 - (row + 0.5)
+
+
+def draw_maze(ax, maze_map, start_cell=None, goal_cell=None):
+    for r, row in enumerate(maze_map):
+        for c, value in enumerate(row):
+            if value == 1:
+                x, y = cell_xy(maze_map, r, c)
+                ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.25"))
+    if start_cell is not None:
+        ax.plot(*cell_xy(maze_map, *start_cell), "s", ms=11, mfc="none", mec="tab:blue", mew=2, label="start")
+    if goal_cell is not None:
+        ax.add_patch(plt.Circle(cell_xy(maze_map, *goal_cell), 0.45, color="tab:red", alpha=0.3, label="goal"))
+    height, width = len(maze_map), len(maze_map[0])
+    ax.set_xlim(-width / 2, width / 2)
+    ax.set_ylim(-height / 2, height / 2)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+
+
+def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_trajectory: float | None = None,
+                         title: str = "") -> None:
+    """curves: algo -> list over seeds of {"step": [...], "normalized_score": [...], "success_rate": [...]}.
+
+    Left: normalized score, mean over seeds with a band of one standard deviation; right: success rate.
+    """
+    fig, (ax, ax_success) = plt.subplots(1, 2, figsize=(12, 4.4), gridspec_kw={"width_ratios": [3, 2]})
+    for i, (algo, runs) in enumerate(curves.items()):
+        steps = np.asarray(runs[0]["step"])
+        label = f"{LABELS.get(algo, algo)} ({len(runs)} seed{'s' if len(runs) > 1 else ''})"
+        style = dict(color=COLORS.get(algo), marker=MARKERS.get(algo), ms=9 - 1.5 * i, lw=2)
+        for axis, key in ((ax, "normalized_score"), (ax_success, "success_rate")):
+            values = np.asarray([r[key] for r in runs], dtype=float) * (100 if key == "success_rate" else 1)
+            mean, std = values.mean(0), values.std(0)
+            axis.plot(steps, mean, label=label, **style)
+            axis.fill_between(steps, mean - std, mean + std, color=COLORS.get(algo), alpha=0.2)
+    ax.axhline(100, color="k", ls=":", lw=1, label="controller driving the whole route (= 100)")
+    if best_trajectory is not None:
+        ax.axhline(best_trajectory, color="tab:red", ls="--", lw=1.5,
+                   label="best dataset trajectory from the start (none reaches the goal)")
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("normalized score (0 = random, 100 = controller)")
+    ax.set_title(title or "Offline RL on the stitching maze: does the method beat the data?", fontsize=10)
+    ax.legend(fontsize=8, loc="center right")
+    ax_success.set_xlabel("gradient steps")
+    ax_success.set_ylabel("episodes reaching the goal (%)")
+    ax_success.set_ylim(-5, 105)
+    ax_success.set_title("Success rate from the task's start", fontsize=10)
+    for axis in (ax, ax_success):
+        axis.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_rollouts(paths_by_algo: dict[str, list[np.ndarray]], maze_map, start_cell, goal_cell, path: Path,
+                  success_by_algo: dict[str, float] | None = None) -> None:
+    """One panel per method: the final policy's evaluation episodes as lines through the maze."""
+    n = len(paths_by_algo)
+    fig, axes = plt.subplots(1, n, figsize=(3.3 * n, 3.6), squeeze=False)
+    for ax, (algo, paths) in zip(axes[0], paths_by_algo.items()):
+        draw_maze(ax, maze_map, start_cell, goal_cell)
+        for p in paths:
+            ax.plot(p[:, 0], p[:, 1], color=COLORS.get(algo, "k"), alpha=0.5, lw=1)
+            ax.plot(p[-1, 0], p[-1, 1], ".", color="k", ms=4)
+        rate = "" if success_by_algo is None else f": {100 * success_by_algo[algo]:.0f}% reach the goal"
+        ax.set_title(f"{LABELS.get(algo, algo)}{rate}", fontsize=9)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper right", fontsize=8)
+    fig.suptitle("Final policies from the start cell (deterministic actions, one line per evaluation episode)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

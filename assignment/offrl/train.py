@@ -1,0 +1,213 @@
+"""Train one algorithm on one offline dataset with one implementation of the student files.
+
+    python -m offrl.train --algo iql --dataset pointmaze-medium-stitch-v0 --impl solutions --steps 40000 --seed 0
+
+`--impl` is `solutions` (the reference), `assignment` (your files) or a folder holding `filtered_bc.py`,
+`awr.py` and `iql.py`. Every field of the algorithm's config dataclass is a flag (`--expectile 0.9`);
+`python -m offrl.train --algo iql --help` lists them. A run writes to `--out` (default
+results/runs/<dataset>/<algo>/seed<seed>): progress.csv (one row per evaluation), config.json,
+final.json, policy.pt and rollouts.npz (the final policy's evaluation paths).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from offrl import impl as impl_loader
+from offrl.data import DEFAULT_DATASET, Normalizer, dataset_path, load_metadata, load_transitions
+from offrl.evaluation import evaluate_policy, normalized_score
+
+# algo name -> (student file, algorithm class, config class, fixed config values)
+ALGOS = {
+    "bc": ("filtered_bc", "FilteredBC", "FilteredBCConfig", {"top_percent": 100.0}),
+    "filtered_bc": ("filtered_bc", "FilteredBC", "FilteredBCConfig", {}),
+    "awr": ("awr", "AWR", "AWRConfig", {}),
+    "iql": ("iql", "IQL", "IQLConfig", {}),
+}
+# The handout's maze settings (sparse -1/0 reward, long horizon): sharper expectile and temperature,
+# 2x128 networks so that a run fits a laptop CPU.
+MAZE_DEFAULTS = {
+    "bc": {"hidden": 128}, "filtered_bc": {"hidden": 128},
+    "awr": {"temperature": 0.1, "hidden": 128},
+    "iql": {"expectile": 0.9, "temperature": 0.1, "hidden": 128},
+}
+EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
+
+
+def dataset_defaults(algo: str, metadata: dict) -> dict:
+    env_id = json.loads(metadata.get("eval_env_spec") or metadata.get("env_spec") or "{}").get("id", "")
+    return dict(MAZE_DEFAULTS[algo]) if "Maze" in env_id else {}
+
+
+def make_config(algo: str, module, metadata: dict, overrides: dict | None = None):
+    file, _, config_name, fixed = ALGOS[algo]
+    config_cls = getattr(module, config_name)
+    values = {**dataset_defaults(algo, metadata), **(overrides or {}), **fixed}
+    unknown = set(values) - {f.name for f in dataclasses.fields(config_cls)}
+    if unknown:
+        raise ValueError(f"{config_name} has no field(s) {', '.join(sorted(unknown))}")
+    return config_cls(**values)
+
+
+def make_eval_env(metadata: dict):
+    import gymnasium as gym
+
+    import offrl.maze  # noqa: F401  (registers the task env)
+
+    spec = gym.envs.registration.EnvSpec.from_json(metadata["eval_env_spec"] or metadata["env_spec"])
+    return gym.make(spec, disable_env_checker=True)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", steps: int = 40_000, seed: int = 0,
+          eval_every: int = 5_000, eval_episodes: int = 20, out: str | Path | None = None,
+          overrides: dict | None = None, device: str = "auto", progress: bool = True,
+          on_progress: Callable[[int], None] | None = None) -> dict:
+    """Train and evaluate; returns the final evaluation (also written to `out`/final.json)."""
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}: choose from {', '.join(ALGOS)}")
+    t0 = time.time()
+    out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
+    out.mkdir(parents=True, exist_ok=True)
+    dev = pick_device(device)
+    implementation = impl_loader.load(impl)
+    module = getattr(implementation, ALGOS[algo][0])
+    metadata = load_metadata(dataset)
+    data = load_transitions(dataset)
+    normalizer = Normalizer.fit(data.observations)
+    config = make_config(algo, module, metadata, overrides)
+
+    seed_everything(seed)
+    agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config, dev)
+    sampler = agent.sampler(normalizer.apply(data), seed)
+    env = make_eval_env(metadata)
+    ref_min, ref_max = metadata["ref_min_score"], metadata["ref_max_score"]
+    (out / "config.json").write_text(json.dumps(
+        {"algo": algo, "dataset": str(dataset), "impl": str(implementation.source), "steps": steps, "seed": seed,
+         "eval_every": eval_every, "eval_episodes": eval_episodes, "device": str(dev),
+         "torch_threads": torch.get_num_threads(), "config": dataclasses.asdict(config),
+         "normalizer": normalizer.to_json()}, indent=2) + "\n")
+
+    rows, train_seconds = [], 0.0
+
+    def evaluate(step: int, metrics: dict):
+        result = evaluate_policy(agent.policy, env, normalizer, eval_episodes, EVAL_SEED, dev)
+        rows.append({"step": step, "normalized_score": normalized_score(result.mean_return, ref_min, ref_max),
+                     "return": result.mean_return, "success_rate": result.success_rate,
+                     "train_seconds": round(train_seconds, 2), "wall_seconds": round(time.time() - t0, 2),
+                     **{k: round(v, 6) for k, v in metrics.items()}})
+        write_progress(out / "progress.csv", rows)
+        return result
+
+    result = evaluate(0, {})
+    bar = tqdm(total=steps, desc=f"{algo} seed {seed}", disable=not progress, dynamic_ncols=True, file=sys.stdout)
+    for step in range(1, steps + 1):
+        tick = time.perf_counter()
+        metrics = agent.update(sampler.sample())
+        train_seconds += time.perf_counter() - tick
+        if step % eval_every == 0 or step == steps:
+            result = evaluate(step, metrics)
+            bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
+        bar.update(1)
+        if on_progress and step % 500 == 0:
+            on_progress(500)
+    bar.close()
+    torch.save(agent.policy.state_dict(), out / "policy.pt")
+    np.savez_compressed(out / "rollouts.npz", *result.paths, successes=result.successes)
+    final = {"algo": algo, "seed": seed, "steps": steps, "normalized_score": rows[-1]["normalized_score"],
+             "return": rows[-1]["return"], "success_rate": rows[-1]["success_rate"],
+             "steps_per_second": steps / max(train_seconds, 1e-9), "wall_seconds": round(time.time() - t0, 2),
+             "out": str(out)}
+    (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
+    return final
+
+
+def write_progress(path: Path, rows: list[dict]) -> None:
+    """Rewritten after every evaluation, so a long run can be watched (and plotted) while it trains."""
+    fieldnames = list(dict.fromkeys(k for row in rows for k in row))
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fieldnames)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def parse_value(text: str, default):
+    kind = type(default)
+    if kind is bool:
+        return text.lower() in ("1", "true", "yes")
+    return kind(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    base = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                   add_help=False)
+    base.add_argument("--algo", choices=list(ALGOS), default="iql")
+    base.add_argument("--dataset", default=DEFAULT_DATASET, help="a dataset id under datasets/ or a Minari folder")
+    base.add_argument("--impl", default="solutions", help="solutions | assignment | PATH to a folder")
+    known, _ = base.parse_known_args(argv)
+
+    parser = argparse.ArgumentParser(parents=[base], description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=40_000, help="gradient steps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-every", type=int, default=5_000)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--no-progress", action="store_true")
+    config_fields = []
+    try:
+        module = getattr(impl_loader.load(known.impl), ALGOS[known.algo][0])
+        defaults = make_config(known.algo, module, load_metadata(known.dataset))
+        group = parser.add_argument_group(f"{ALGOS[known.algo][2]} (defaults for this dataset)")
+        for field in dataclasses.fields(defaults):
+            if field.name in ALGOS[known.algo][3]:
+                continue
+            config_fields.append(field.name)
+            value = getattr(defaults, field.name)
+            group.add_argument(f"--{field.name.replace('_', '-')}", type=str, default=None,
+                               help=f"default {value}")
+    except Exception as err:  # the error is reported below, after --help had its chance
+        load_error = err
+    else:
+        load_error = None
+    args = parser.parse_args(argv)
+    if load_error is not None:
+        parser.exit(2, f"error: {load_error}\n")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = {name: parse_value(getattr(args, name), getattr(defaults, name))
+                 for name in config_fields if getattr(args, name) is not None}
+    dataset_path(args.dataset)
+    final = train(args.algo, args.dataset, args.impl, args.steps, args.seed, args.eval_every, args.eval_episodes,
+                  args.out, overrides, args.device, progress=not args.no_progress)
+    print(json.dumps(final, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""Implicit Q-learning (HOMEWORK.md section 3). Kostrikov, Nair & Levine, 2021.
+
+IQL never evaluates Q on an action outside the dataset. V(s) is fitted by expectile regression to the
+target Q of the data's actions, so for expectile tau > 0.5 it approaches the value of the best action the
+data shows in s; Q is fitted by TD to r + gamma V(s'); the policy is extracted by advantage weighting:
+
+    L_V  = E_D [ L_tau( min(Q1', Q2')(s, a) - V(s) ) ],   L_tau(u) = |tau - 1[u < 0]| u^2
+    y    = r + gamma (1 - terminal) V(s')                  (no gradient)
+    L_Q  = E_D [ (Q1(s, a) - y)^2 ] + E_D [ (Q2(s, a) - y)^2 ]
+    L_pi = - E_D [ min(exp((min(Q1', Q2')(s, a) - V(s)) / alpha), w_max) log pi(a | s) ]
+    theta' <- (1 - tau_target) theta' + tau_target theta     (target Q networks Q1', Q2')
+
+TD backups carry value across trajectories: this is what lets IQL stitch.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+
+from awr import awr_weights, weighted_bc_loss
+from offrl.data import Batch, BatchSampler, Transitions
+from offrl.networks import GaussianPolicy, TwinQ, ValueNet, adam
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """Asymmetric squared loss of expectile regression, elementwise.
+
+        L_tau(u) = |tau - 1[u < 0]| * u^2,   u = target - prediction
+
+    With tau > 0.5 an underestimate (u > 0) costs more than an overestimate, so the fitted V(s) moves
+    toward the upper expectile of Q(s, a) over the data's actions. tau = 0.5 gives half the squared error.
+
+    Args:
+        diff: u, any shape.
+        expectile: tau in (0, 1).
+    Returns:
+        The elementwise loss, same shape as diff (no reduction).
+    """
+    # BEGIN SOLUTION
+    weight = torch.abs(expectile - (diff < 0).to(diff.dtype))
+    return weight * diff.pow(2)
+    # END SOLUTION
+
+
+def iql_value_loss(v: torch.Tensor, target_q: torch.Tensor, expectile: float) -> torch.Tensor:
+    """mean( L_tau(target_q - v) ).
+
+    Args:
+        v: [B] V(s), with gradient; target_q: [B] min of the target Qs at the data's (s, a), no gradient.
+    Returns:
+        A scalar tensor.
+    """
+    # BEGIN SOLUTION
+    return expectile_loss(target_q - v, expectile).mean()
+    # END SOLUTION
+
+
+def iql_q_target(rewards: torch.Tensor, terminals: torch.Tensor, next_v: torch.Tensor,
+                 gamma: float) -> torch.Tensor:
+    """y = r + gamma * (1 - terminal) * V(s'), detached.
+
+    Args:
+        rewards, terminals, next_v: [B] (terminals as 0/1 floats or bools).
+    Returns:
+        [B] TD targets with no gradient. A timeout is not a terminal: it still bootstraps.
+    """
+    # BEGIN SOLUTION
+    not_done = 1.0 - terminals.to(next_v.dtype)
+    return (rewards + gamma * not_done * next_v).detach()
+    # END SOLUTION
+
+
+def iql_q_loss(q1: torch.Tensor, q2: torch.Tensor, q_target: torch.Tensor) -> torch.Tensor:
+    """mean((q1 - y)^2) + mean((q2 - y)^2).
+
+    Args:
+        q1, q2: [B] the two critics at the data's (s, a); q_target: [B] the TD target y.
+    Returns:
+        A scalar tensor.
+    """
+    # BEGIN SOLUTION
+    return (q1 - q_target).pow(2).mean() + (q2 - q_target).pow(2).mean()
+    # END SOLUTION
+
+
+@torch.no_grad()
+def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    """Polyak averaging in place: theta' <- (1 - tau) theta' + tau theta, for every parameter."""
+    # BEGIN SOLUTION
+    for target_param, param in zip(target.parameters(), source.parameters()):
+        target_param.mul_(1.0 - tau).add_(param, alpha=tau)
+    # END SOLUTION
+
+
+@dataclass
+class IQLConfig:
+    gamma: float = 0.99
+    expectile: float = 0.7      # tau of L_tau
+    temperature: float = 1 / 3  # alpha (IQL's beta = 1 / alpha)
+    max_weight: float = 100.0
+    tau: float = 0.005          # target network update rate
+    hidden: int = 256
+    layers: int = 2
+    lr: float = 3e-4
+    batch_size: int = 256
+
+
+class IQL:
+    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, device: str | torch.device = "cpu"):
+        self.config, self.device = config, torch.device(device)
+        self.policy = GaussianPolicy(obs_dim, act_dim, config.hidden, config.layers).to(self.device)
+        self.value = ValueNet(obs_dim, config.hidden, config.layers).to(self.device)
+        self.q = TwinQ(obs_dim, act_dim, config.hidden, config.layers).to(self.device)
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        self.policy_optimizer = adam(self.policy, config.lr)
+        self.value_optimizer = adam(self.value, config.lr)
+        self.q_optimizer = adam(self.q, config.lr)
+
+    def sampler(self, data: Transitions, seed: int) -> BatchSampler:
+        return BatchSampler(data, self.config.batch_size, seed, self.device)
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One IQL step, in the official order: V, then the policy with the new V, then Q, then targets."""
+        cfg = self.config
+        s, a, r, s_next, done = (batch.observations, batch.actions, batch.rewards,
+                                 batch.next_observations, batch.terminals)
+        # BEGIN SOLUTION
+        # (1) value step: expectile regression of V(s) on min(Q1', Q2')(s, a).
+        with torch.no_grad():
+            target_q = torch.min(*self.q_target(s, a))
+        value_loss = iql_value_loss(self.value(s), target_q, cfg.expectile)
+        self.value_optimizer.zero_grad()
+        value_loss.backward()
+        self.value_optimizer.step()
+
+        # (2) policy step: advantage-weighted regression with A = min(Q1', Q2')(s, a) - V_new(s).
+        with torch.no_grad():
+            advantages = target_q - self.value(s)
+        weights = awr_weights(advantages, cfg.temperature, cfg.max_weight)
+        policy_loss = weighted_bc_loss(self.policy, s, a, weights)
+        self.policy_optimizer.zero_grad()
+        policy_loss.backward()
+        self.policy_optimizer.step()
+
+        # (3) Q step: TD regression on y = r + gamma (1 - terminal) V_new(s').
+        with torch.no_grad():
+            y = iql_q_target(r, done, self.value(s_next), cfg.gamma)
+        q1, q2 = self.q(s, a)
+        q_loss = iql_q_loss(q1, q2, y)
+        self.q_optimizer.zero_grad()
+        q_loss.backward()
+        self.q_optimizer.step()
+
+        # (4) Polyak update of both target critics.
+        soft_update(self.q_target, self.q, cfg.tau)
+        # END SOLUTION
+        return {"value_loss": value_loss.item(), "policy_loss": policy_loss.item(), "q_loss": q_loss.item(),
+                "mean_weight": weights.mean().item(), "mean_target_q": target_q.mean().item()}

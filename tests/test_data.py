@@ -1,0 +1,111 @@
+"""Infrastructure: episode boundaries, Minari loading, normalization, batch sampling."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import DATASET, make_transitions
+from offrl.data import (BatchSampler, DatasetError, Normalizer, Transitions, episode_ids, episode_slices,
+                        load_transitions)
+
+
+def test_episode_slices_and_ids_follow_terminals_and_timeouts():
+    data = make_transitions([1, 2, 3, 4, 5, 6], ends=[1, 2, 5], terminal_ends=[2])
+    assert data.episode_ends.tolist() == [False, True, True, False, False, True]
+    assert episode_slices(data.episode_ends) == [slice(0, 2), slice(2, 3), slice(3, 6)]
+    assert episode_ids(data.episode_ends).tolist() == [0, 0, 1, 2, 2, 2]
+
+
+def test_transitions_reject_bad_shapes_and_open_last_episode():
+    good = make_transitions([0, 0, 0], ends=[2])
+    with pytest.raises(DatasetError, match="rows"):
+        Transitions(good.observations, good.actions[:2], good.rewards, good.next_observations,
+                    good.terminals, good.timeouts)
+    with pytest.raises(DatasetError, match="1-D"):
+        Transitions(good.observations, good.actions, good.rewards[:, None], good.next_observations,
+                    good.terminals, good.timeouts)
+    with pytest.raises(DatasetError, match="last transition"):
+        Transitions(good.observations, good.actions, good.rewards, good.next_observations,
+                    np.zeros(3, bool), np.zeros(3, bool))
+
+
+def test_select_keeps_rows_in_order():
+    data = make_transitions([1, 2, 3, 4], ends=[1, 3])
+    kept = data.select(np.array([False, False, True, True]))
+    assert kept.rewards.tolist() == [3, 4] and np.array_equal(kept.observations, data.observations[2:])
+
+
+def test_embedded_dataset_matches_its_summary(embedded):
+    summary = json.loads((__import__("offrl.data").data.dataset_path(DATASET) / "summary.json").read_text())
+    assert len(embedded) == summary["transitions"]
+    assert int(embedded.episode_ends.sum()) == summary["episodes"]
+    assert int(embedded.terminals.sum()) == summary["episodes_reaching_goal"]
+    assert embedded.observations.dtype == np.float32 and embedded.observations.shape[1] == 4
+    assert embedded.actions.shape[1] == 2 and np.abs(embedded.actions).max() <= 1.0
+    # next_observations continue observations inside an episode
+    inside = ~embedded.episode_ends[:-1]
+    assert np.array_equal(embedded.next_observations[:-1][inside], embedded.observations[1:][inside])
+    # a terminal (goal reached) pays 0, every other decision -1
+    assert set(np.unique(embedded.rewards[embedded.terminals])) == {0.0}
+    assert set(np.unique(embedded.rewards[~embedded.terminals])) == {-1.0}
+
+
+def test_missing_dataset_names_the_known_ones(tmp_path):
+    with pytest.raises(DatasetError, match="no dataset 'nope'.*pointmaze-medium-stitch-v0"):
+        load_transitions("nope")
+
+
+def test_malformed_datasets_give_clear_errors(tmp_path):
+    from offrl.data import dataset_path
+
+    broken = tmp_path / "broken"
+    shutil.copytree(dataset_path(DATASET), broken)
+    (broken / "data" / "main_data.hdf5").write_bytes(b"this is not hdf5")
+    with pytest.raises(DatasetError, match="cannot read the Minari dataset"):
+        load_transitions(broken)
+    (broken / "data" / "metadata.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        load_transitions(broken)
+    (broken / "data" / "metadata.json").unlink()
+    with pytest.raises(DatasetError, match="missing"):
+        load_transitions(broken)
+
+
+def test_normalizer_round_trip_and_statistics(embedded):
+    norm = Normalizer.fit(embedded.observations)
+    z = norm(embedded.observations)
+    assert np.allclose(z.mean(0), 0, atol=1e-4) and np.allclose(z.std(0), 1, atol=1e-2)
+    assert np.allclose(norm.inverse(z), embedded.observations, atol=1e-4)
+    applied = norm.apply(embedded)
+    assert np.array_equal(applied.next_observations, norm(embedded.next_observations))
+    assert applied.actions is embedded.actions
+
+
+def test_normalizer_eps_guards_constant_features():
+    obs = np.ones((10, 2), np.float32)
+    assert np.all(np.isfinite(Normalizer.fit(obs)(obs)))
+
+
+def test_sampler_shapes_dtypes_and_seeded_repeatability():
+    data = make_transitions(np.arange(20), ends=[9, 19], terminal_ends=[19], obs_dim=3, act_dim=2)
+    returns = np.arange(20, dtype=np.float64)
+    a = BatchSampler(data, 8, seed=3, returns=returns).sample()
+    b = BatchSampler(data, 8, seed=3, returns=returns).sample()
+    assert a.observations.shape == (8, 3) and a.actions.shape == (8, 2) and a.rewards.shape == (8,)
+    assert a.observations.dtype == torch.float32 and a.terminals.dtype == torch.float32
+    assert torch.equal(a.rewards, b.rewards)
+    # rows stay aligned: reward i belongs to transition i and its return
+    idx = a.rewards.long()
+    assert torch.equal(a.observations, torch.as_tensor(data.observations)[idx])
+    assert torch.equal(a.returns, a.rewards) and torch.equal(a.terminals, (idx == 19).float())
+    c = BatchSampler(data, 8, seed=4).sample()
+    assert c.returns is None and not torch.equal(a.rewards, c.rewards)
+
+
+def test_sampler_rejects_misaligned_returns():
+    data = make_transitions([0, 0, 0], ends=[2])
+    with pytest.raises(DatasetError, match="returns"):
+        BatchSampler(data, 4, seed=0, returns=np.zeros(2))

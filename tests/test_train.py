@@ -1,0 +1,85 @@
+"""The training CLI: outputs, seeded repeatability, implementation loading and its errors."""
+
+import csv
+import json
+
+import pytest
+
+from conftest import ROOT
+from offrl import impl
+from offrl.train import ALGOS, main, train
+
+SHORT = dict(steps=60, eval_every=30, eval_episodes=2)
+
+
+def _rows(out):
+    with open(out / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_each_algorithm_trains_and_writes_its_logs(algo, tmp_path):
+    final = train(algo, impl="solutions", out=tmp_path, seed=0, progress=False, **SHORT)
+    rows = _rows(tmp_path)
+    assert [int(r["step"]) for r in rows] == [0, 30, 60]
+    for name in ("config.json", "final.json", "policy.pt", "rollouts.npz"):
+        assert (tmp_path / name).is_file()
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["config"]["hidden"] == 128  # the maze's defaults
+    if algo == "bc":
+        assert config["config"]["top_percent"] == 100.0
+    assert 0.0 <= final["success_rate"] <= 1.0 and final["steps"] == 60
+
+
+def test_same_seed_same_run_other_seed_other_run(tmp_path):
+    a = train("iql", out=tmp_path / "a", seed=3, progress=False, **SHORT)
+    b = train("iql", out=tmp_path / "b", seed=3, progress=False, **SHORT)
+    c = train("iql", out=tmp_path / "c", seed=4, progress=False, **SHORT)
+    keep = lambda rows: [{k: v for k, v in r.items() if "seconds" not in k} for r in rows]
+    assert keep(_rows(tmp_path / "a")) == keep(_rows(tmp_path / "b"))
+    assert keep(_rows(tmp_path / "a")) != keep(_rows(tmp_path / "c"))
+    assert a["return"] == b["return"]
+
+
+def test_cli_exposes_config_fields_and_applies_them(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--algo", "iql", "--help"])
+    help_text = capsys.readouterr().out
+    for flag in ("--expectile", "--temperature", "--max-weight", "--tau", "--hidden", "--batch-size"):
+        assert flag in help_text
+    assert main(["--algo", "iql", "--expectile", "0.6", "--hidden", "32", "--steps", "20", "--eval-every", "20",
+                 "--eval-episodes", "1", "--out", str(tmp_path), "--no-progress"]) == 0
+    config = json.loads((tmp_path / "config.json").read_text())["config"]
+    assert config["expectile"] == 0.6 and config["hidden"] == 32
+
+
+def test_impl_path_runs_a_copy_of_the_student_files(tmp_path):
+    for name in impl.STUDENT_FILES:
+        (tmp_path / f"{name}.py").write_text((ROOT / "solutions" / f"{name}.py").read_text())
+    loaded = impl.load(tmp_path)
+    assert loaded.source == tmp_path.resolve() and loaded.iql.__file__ == str(tmp_path / "iql.py")
+    final = train("filtered_bc", impl=str(tmp_path), out=tmp_path / "run", progress=False, **SHORT)
+    assert final["steps"] == 60
+
+
+def test_broken_student_files_give_a_one_line_reason(tmp_path):
+    for name in impl.STUDENT_FILES:
+        (tmp_path / f"{name}.py").write_text((ROOT / "solutions" / f"{name}.py").read_text())
+    (tmp_path / "awr.py").write_text("def awr_weights(:\n")
+    with pytest.raises(impl.ImplementationError, match=r"awr.py does not import \(line 1\): SyntaxError"):
+        impl.load(tmp_path)
+    (tmp_path / "awr.py").unlink()
+    with pytest.raises(impl.ImplementationError, match="missing awr.py"):
+        impl.load(tmp_path)
+
+
+def test_cli_reports_a_missing_dataset_without_a_traceback(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--algo", "bc", "--dataset", "no-such-dataset"])
+    assert exit_info.value.code == 2
+    assert "no dataset 'no-such-dataset'" in capsys.readouterr().err
+
+
+def test_unknown_config_field_is_rejected():
+    with pytest.raises(ValueError, match="no field"):
+        train("iql", overrides={"expectiles": 0.9}, progress=False, **SHORT)
