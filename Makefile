@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 DATASET ?= pointmaze-medium-stitch-v0
 SEEDS  ?= 0 1 2
 
-.PHONY: setup demo test datasets check-seeds bench clean
+.PHONY: setup demo test datasets reference-curves bench clean release release-check student-zip
 
 setup: $(STAMP)
 
@@ -27,9 +27,22 @@ test: setup
 datasets: setup
 	$(PY) datasets/make_pointmaze_stitch.py --out datasets
 
-# The demo's claim over several seeds (outside the test suite): results/seeds/summary.json
-check-seeds: setup
-	$(PY) -m offrl.demo --dataset $(DATASET) --out results/seeds --seeds $(SEEDS) --no-plots
+# The demo over seeds 0 1 2 (exits 1 unless the claim holds on every seed); its curves become the
+# reference curves that notebooks and `python -m offrl.compare` plot against.
+reference-curves: setup
+	$(PY) -m offrl.demo --dataset $(DATASET) --out results/reference --seeds $(SEEDS)
+	cp results/reference/curves.json notebooks/reference_curves.json
+
+# The student files in assignment/ are generated from solutions/ (the single source).
+release: setup
+	$(PY) tools/release.py release
+
+# Fails when the committed stubs differ from what `make release` writes or a solution line leaks.
+release-check: setup
+	$(PY) tools/release.py check
+
+student-zip: setup
+	$(PY) tools/release.py zip --zip dist/student-release.zip
 
 bench: setup
 	$(PY) -m offrl.bench

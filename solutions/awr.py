@@ -34,6 +34,9 @@ def discounted_returns_to_go(rewards: np.ndarray, episode_ends: np.ndarray, gamm
         [N] float array. No bootstrap at truncations: the sum stops at the episode's last reward.
     """
     # BEGIN SOLUTION
+    # TASK (Part 2a, HOMEWORK.md section 2): sweep t from N-1 down to 0 with R_t = r_t + gamma * R_{t+1},
+    # restarting from 0 wherever episode_ends[t] is True (R_{t+1} belongs to another episode there).
+    # Return a float array of shape [N].
     returns = np.zeros(len(rewards), dtype=np.float64)
     running = 0.0
     for t in reversed(range(len(rewards))):
@@ -55,6 +58,7 @@ def value_mse_loss(value: torch.nn.Module, obs: torch.Tensor, returns: torch.Ten
         A scalar tensor.
     """
     # BEGIN SOLUTION
+    # TASK (Part 2b, HOMEWORK.md section 2): mean over the batch of (value(obs) - returns)^2; value(obs) is [B].
     return (value(obs) - returns).pow(2).mean()
     # END SOLUTION
 
@@ -72,6 +76,8 @@ def awr_weights(advantages: torch.Tensor, temperature: float, max_weight: float 
         [B] weights that carry no gradient.
     """
     # BEGIN SOLUTION
+    # TASK (Part 2c, HOMEWORK.md section 2): exp(A / temperature), clipped above at max_weight, computed
+    # on a detached copy of A so that no gradient flows through the weights. Shape [B].
     return torch.exp(advantages.detach() / temperature).clamp(max=max_weight)
     # END SOLUTION
 
@@ -87,6 +93,7 @@ def weighted_bc_loss(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tenso
         A scalar tensor.
     """
     # BEGIN SOLUTION
+    # TASK (Part 2d, HOMEWORK.md section 2): -mean over the batch of weights * policy.log_prob(obs, act).
     return -(weights * policy.log_prob(obs, act)).mean()
     # END SOLUTION
 

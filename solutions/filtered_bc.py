@@ -34,9 +34,13 @@ def trajectory_returns(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndar
         [E] float array, one return per episode.
     """
     # BEGIN SOLUTION
-    ends = np.flatnonzero(episode_ends)
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    return np.add.reduceat(np.asarray(rewards, dtype=np.float64), starts) if len(ends) else np.zeros(0)
+    # TASK (Part 1a, HOMEWORK.md section 1): sum the rewards of each episode. Episode i ends at the
+    # i-th True of episode_ends. Return a float array of shape [E], in dataset order (np.add.reduceat helps).
+    rewards = np.asarray(rewards, dtype=np.float64)
+    if len(rewards) == 0:
+        return np.zeros(0)
+    first_steps = np.flatnonzero(np.concatenate([[True], np.asarray(episode_ends[:-1], dtype=bool)]))
+    return np.add.reduceat(rewards, first_steps)
     # END SOLUTION
 
 
@@ -52,6 +56,10 @@ def filter_top_trajectories(data: Transitions, top_percent: float) -> Transition
         A `Transitions` with only the kept episodes' transitions (use `data.select(mask)`).
     """
     # BEGIN SOLUTION
+    # TASK (Part 1b, HOMEWORK.md section 1): rank episodes by trajectory_returns, keep the top
+    # k = max(1, ceil(E * top_percent / 100)) (ties: the earlier episode wins; np.argsort(kind="stable")),
+    # build a bool mask [N] over transitions of the kept episodes (offrl.data.episode_slices) and
+    # return data.select(mask).
     returns = trajectory_returns(data.rewards, data.episode_ends)
     k = max(1, math.ceil(len(returns) * top_percent / 100))
     order = np.argsort(-returns, kind="stable")  # stable: equal returns keep dataset order
@@ -74,6 +82,7 @@ def bc_loss(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor) -> tor
         A scalar tensor.
     """
     # BEGIN SOLUTION
+    # TASK (Part 1c, HOMEWORK.md section 1): -mean over the batch of policy.log_prob(obs, act) ([B]).
     return -policy.log_prob(obs, act).mean()
     # END SOLUTION
 

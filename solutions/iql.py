@@ -40,6 +40,8 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
         The elementwise loss, same shape as diff (no reduction).
     """
     # BEGIN SOLUTION
+    # TASK (Part 3a, HOMEWORK.md section 3): weight each squared difference by tau where u >= 0 and by
+    # (1 - tau) where u < 0. Same shape as diff; no mean.
     weight = torch.abs(expectile - (diff < 0).to(diff.dtype))
     return weight * diff.pow(2)
     # END SOLUTION
@@ -54,6 +56,7 @@ def iql_value_loss(v: torch.Tensor, target_q: torch.Tensor, expectile: float) ->
         A scalar tensor.
     """
     # BEGIN SOLUTION
+    # TASK (Part 3b, HOMEWORK.md section 3): the mean of expectile_loss(u, expectile) with u = target_q - v.
     return expectile_loss(target_q - v, expectile).mean()
     # END SOLUTION
 
@@ -68,6 +71,8 @@ def iql_q_target(rewards: torch.Tensor, terminals: torch.Tensor, next_v: torch.T
         [B] TD targets with no gradient. A timeout is not a terminal: it still bootstraps.
     """
     # BEGIN SOLUTION
+    # TASK (Part 3c, HOMEWORK.md section 3): r + gamma * (1 - terminals) * next_v, with terminals cast to
+    # next_v's dtype, and detached. Shape [B].
     not_done = 1.0 - terminals.to(next_v.dtype)
     return (rewards + gamma * not_done * next_v).detach()
     # END SOLUTION
@@ -82,6 +87,7 @@ def iql_q_loss(q1: torch.Tensor, q2: torch.Tensor, q_target: torch.Tensor) -> to
         A scalar tensor.
     """
     # BEGIN SOLUTION
+    # TASK (Part 3d, HOMEWORK.md section 3): the sum of the two critics' mean squared errors to q_target.
     return (q1 - q_target).pow(2).mean() + (q2 - q_target).pow(2).mean()
     # END SOLUTION
 
@@ -90,6 +96,8 @@ def iql_q_loss(q1: torch.Tensor, q2: torch.Tensor, q_target: torch.Tensor) -> to
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
     """Polyak averaging in place: theta' <- (1 - tau) theta' + tau theta, for every parameter."""
     # BEGIN SOLUTION
+    # TASK (Part 3e, HOMEWORK.md section 3): for each pair of parameters (zip target.parameters() with
+    # source.parameters()), set theta' <- (1 - tau) theta' + tau theta in place (mul_, add_).
     for target_param, param in zip(target.parameters(), source.parameters()):
         target_param.mul_(1.0 - tau).add_(param, alpha=tau)
     # END SOLUTION
@@ -128,6 +136,17 @@ class IQL:
         s, a, r, s_next, done = (batch.observations, batch.actions, batch.rewards,
                                  batch.next_observations, batch.terminals)
         # BEGIN SOLUTION
+        # TASK (Part 3f, HOMEWORK.md section 3): the four steps of one IQL update, in this order.
+        # (1) V step: target_q = min of self.q_target(s, a) (no grad); value_loss = iql_value_loss(self.value(s), ...);
+        #     zero_grad, backward, step with self.value_optimizer.
+        # (2) policy step: advantages = target_q - self.value(s) with the *updated* V (no grad);
+        #     weights = awr_weights(advantages, cfg.temperature, cfg.max_weight);
+        #     policy_loss = weighted_bc_loss(self.policy, s, a, weights); step self.policy_optimizer.
+        # (3) Q step: y = iql_q_target(r, done, self.value(s_next), cfg.gamma); q1, q2 = self.q(s, a);
+        #     q_loss = iql_q_loss(q1, q2, y); step self.q_optimizer.
+        # (4) soft_update(self.q_target, self.q, cfg.tau).
+        # Keep the names value_loss, policy_loss, q_loss, weights and target_q: the return line uses them.
+
         # (1) value step: expectile regression of V(s) on min(Q1', Q2')(s, a).
         with torch.no_grad():
             target_q = torch.min(*self.q_target(s, a))

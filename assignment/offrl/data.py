@@ -7,6 +7,7 @@ timeout is a truncation by the time limit (the world goes on; bootstrap from s')
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from dataclasses import dataclass, fields
@@ -117,10 +118,18 @@ def load_metadata(dataset: str | os.PathLike) -> dict:
 
 def load_transitions(dataset: str | os.PathLike) -> Transitions:
     """Read a Minari dataset into flat `Transitions` (observations as float32, flags as bool)."""
+    path = dataset_path(dataset).resolve()
+    load_metadata(path)
+    stamp = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in sorted((path / "data").iterdir()))
+    cached = _read_minari(path, stamp)
+    return Transitions(**{f.name: getattr(cached, f.name).copy() for f in fields(Transitions)})
+
+
+@functools.lru_cache(maxsize=4)
+def _read_minari(path: Path, stamp: tuple) -> Transitions:
+    """Reading thousands of small episodes takes seconds: keep the last few datasets (keyed by file stamps)."""
     import minari
 
-    path = dataset_path(dataset)
-    load_metadata(path)
     try:
         episodes = list(minari.MinariDataset(path / "data").iterate_episodes())
     except Exception as err:  # h5py / minari raise many types for a damaged file

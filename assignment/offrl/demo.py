@@ -1,11 +1,11 @@
 """The lecture's central result in one command: BC, filtered BC, AWR and IQL on the stitching maze.
 
     python -m offrl.demo                       # what `make demo` runs: one seed, about 4 minutes on 2 cores
-    python -m offrl.demo --seeds 0 1 2         # the same claim checked on three seeds
+    python -m offrl.demo --seeds 0 1 2         # the same claim on three seeds (`make reference-curves`)
 
 Runs go in parallel worker processes (one torch thread each: on a 2-core laptop two single-thread
 processes beat one process with two threads). Writes to --out: learning_curves.png, trajectories.png,
-summary.json, and runs/<algo>/seed<k>/ with each run's logs. Exits 1 if the claim fails on any seed:
+summary.json, curves.json (every evaluation curve as data) and runs/<algo>/seed<k>/ with each run's logs. Exits 1 if the claim fails on any seed:
 IQL must beat BC, filtered BC and the dataset's best trajectory from the task's start.
 """
 
@@ -151,6 +151,7 @@ def main(argv=None) -> int:
     finals = run_all(args.algos, args.seeds, args.dataset, args.impl, args.steps, args.eval_every,
                      args.eval_episodes, args.out, args.jobs)
     summary = summarize(finals, args.algos, args.seeds, dataset_summary(args.dataset), time.time() - t0)
+    write_curves(args, args.out / "curves.json")
     if not args.no_plots:
         make_figures(args, summary)
     summary["wall_seconds"] = round(time.time() - t0, 1)
@@ -158,6 +159,32 @@ def main(argv=None) -> int:
     print_table(summary)
     print(f"wrote {args.out}/summary.json" + ("" if args.no_plots else ", learning_curves.png, trajectories.png"))
     return 0 if summary["claim"] is None or summary["claim"]["holds_on_every_seed"] else 1
+
+
+def git_commit() -> str | None:
+    import subprocess
+
+    try:
+        root = Path(__file__).resolve().parents[2]
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return commit + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def write_curves(args, path: Path) -> None:
+    """Every run's evaluation curve as data, with what produced it (the reference curves' format)."""
+    curves = {a: [{"seed": s, **read_curve(args.out / "runs" / a / f"seed{s}")} for s in args.seeds]
+              for a in args.algos}
+    configs = {a: json.loads((args.out / "runs" / a / f"seed{args.seeds[0]}" / "config.json").read_text())["config"]
+               for a in args.algos}
+    path.write_text(json.dumps({"commit": git_commit(), "dataset": args.dataset, "impl": args.impl,
+                                "steps": args.steps, "eval_every": args.eval_every,
+                                "eval_episodes": args.eval_episodes, "seeds": list(args.seeds),
+                                "configs": configs, "curves": curves}, indent=1) + "\n")
 
 
 def make_figures(args, summary: dict) -> None:

@@ -25,10 +25,18 @@ class Implementation:
 
 
 def resolve(impl: str | Path) -> Path:
-    """`solutions` and `assignment` name the kit's folders; anything else is a path."""
+    """`assignment`: the student files beside this package; `solutions`: the reference (instructors'
+    checkout only); anything else is a path to a folder."""
     from offrl.data import kit_root
 
-    path = kit_root() / impl if str(impl) in ("solutions", "assignment") else Path(impl)
+    if str(impl) == "assignment":
+        path = Path(__file__).resolve().parents[1]
+    elif str(impl) == "solutions":
+        path = kit_root() / "solutions"
+        if not path.is_dir():
+            raise ImplementationError("this copy of the kit has no solutions/ folder: use --impl assignment or a path")
+    else:
+        path = Path(impl)
     path = path.expanduser().resolve()
     missing = [f"{name}.py" for name in STUDENT_FILES if not (path / f"{name}.py").is_file()]
     if missing:

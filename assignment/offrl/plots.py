@@ -39,6 +39,14 @@ def draw_maze(ax, maze_map, start_cell=None, goal_cell=None):
     ax.set_ylabel("y (m)")
 
 
+def curve_style(name: str, index: int) -> dict:
+    """A method's colour and marker; "reference <algo>" keeps the algo's colour, "yours: <algo>" is black."""
+    if name.startswith("yours"):
+        return dict(color="k", marker="*", ms=11, lw=2.5)
+    algo = name.split()[-1]
+    return dict(color=COLORS.get(algo, f"C{index}"), marker=MARKERS.get(algo, "o"), ms=max(3.0, 9 - 1.5 * index), lw=2)
+
+
 def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_trajectory: float | None = None,
                          title: str = "") -> None:
     """curves: algo -> list over seeds of {"step": [...], "normalized_score": [...], "success_rate": [...]}.
@@ -49,12 +57,12 @@ def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_traject
     for i, (algo, runs) in enumerate(curves.items()):
         steps = np.asarray(runs[0]["step"])
         label = f"{LABELS.get(algo, algo)} ({len(runs)} seed{'s' if len(runs) > 1 else ''})"
-        style = dict(color=COLORS.get(algo), marker=MARKERS.get(algo), ms=9 - 1.5 * i, lw=2)
+        style = curve_style(algo, i)
         for axis, key in ((ax, "normalized_score"), (ax_success, "success_rate")):
             values = np.asarray([r[key] for r in runs], dtype=float) * (100 if key == "success_rate" else 1)
             mean, std = values.mean(0), values.std(0)
             axis.plot(steps, mean, label=label, **style)
-            axis.fill_between(steps, mean - std, mean + std, color=COLORS.get(algo), alpha=0.2)
+            axis.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.2)
     ax.axhline(100, color="k", ls=":", lw=1, label="controller driving the whole route (= 100)")
     if best_trajectory is not None:
         ax.axhline(best_trajectory, color="tab:red", ls="--", lw=1.5,

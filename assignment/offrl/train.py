@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from offrl import impl as impl_loader
-from offrl.data import DEFAULT_DATASET, Normalizer, dataset_path, load_metadata, load_transitions
+from offrl.data import DEFAULT_DATASET, DatasetError, Normalizer, dataset_path, load_metadata, load_transitions
 from offrl.evaluation import evaluate_policy, normalized_score
 
 # algo name -> (student file, algorithm class, config class, fixed config values)
@@ -202,9 +202,12 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     overrides = {name: parse_value(getattr(args, name), getattr(defaults, name))
                  for name in config_fields if getattr(args, name) is not None}
-    dataset_path(args.dataset)
-    final = train(args.algo, args.dataset, args.impl, args.steps, args.seed, args.eval_every, args.eval_episodes,
-                  args.out, overrides, args.device, progress=not args.no_progress)
+    try:
+        dataset_path(args.dataset)
+        final = train(args.algo, args.dataset, args.impl, args.steps, args.seed, args.eval_every,
+                      args.eval_episodes, args.out, overrides, args.device, progress=not args.no_progress)
+    except (NotImplementedError, impl_loader.ImplementationError, DatasetError) as err:
+        parser.exit(2, f"error: {err}\n")
     print(json.dumps(final, indent=2))
     return 0
 

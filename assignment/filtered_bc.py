@@ -1,0 +1,98 @@
+"""Behavior cloning and filtered behavior cloning (HOMEWORK.md section 1).
+
+Behavior cloning fits the policy to every action in the data by maximum likelihood:
+
+    L_BC(theta) = - E_{(s, a) ~ D} [ log pi_theta(a | s) ]
+
+Filtered BC ("%BC") first keeps only the best episodes, the top `top_percent` by undiscounted return
+R(tau) = sum_t r_t, and then runs BC on them. It is the baseline offline RL has to beat: it can copy the
+best trajectory in the data, but it cannot join parts of different trajectories (stitching).
+With top_percent = 100 it is plain BC.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from offrl.data import Batch, BatchSampler, Transitions, episode_slices
+from offrl.networks import GaussianPolicy, adam
+
+
+def trajectory_returns(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
+    """Undiscounted return of each episode, in dataset order.
+
+        R(tau_i) = sum_{t in episode i} r_t
+
+    Args:
+        rewards: [N] rewards, episodes stored one after another.
+        episode_ends: [N] bool, True at the last transition of each episode.
+    Returns:
+        [E] float array, one return per episode.
+    """
+    # TODO (Part 1a, HOMEWORK.md section 1): sum the rewards of each episode. Episode i ends at the
+    # i-th True of episode_ends. Return a float array of shape [E], in dataset order (np.add.reduceat helps).
+    raise NotImplementedError("Part 1a (trajectory_returns) is not implemented yet: see HOMEWORK.md section 1.")
+
+
+def filter_top_trajectories(data: Transitions, top_percent: float) -> Transitions:
+    """Keep the whole episodes with the k highest returns, k = max(1, ceil(E * top_percent / 100)).
+
+    Ties are broken in favour of the earlier episode; the kept episodes stay in dataset order.
+
+    Args:
+        data: the dataset, N transitions in E episodes.
+        top_percent: in (0, 100].
+    Returns:
+        A `Transitions` with only the kept episodes' transitions (use `data.select(mask)`).
+    """
+    # TODO (Part 1b, HOMEWORK.md section 1): rank episodes by trajectory_returns, keep the top
+    # k = max(1, ceil(E * top_percent / 100)) (ties: the earlier episode wins; np.argsort(kind="stable")),
+    # build a bool mask [N] over transitions of the kept episodes (offrl.data.episode_slices) and
+    # return data.select(mask).
+    raise NotImplementedError("Part 1b (filter_top_trajectories) is not implemented yet: see HOMEWORK.md section 1.")
+
+
+def bc_loss(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood of the data's actions: -mean_i log pi(a_i | s_i).
+
+    Args:
+        policy: has `policy.log_prob(obs, act) -> [B]`.
+        obs: [B, S]; act: [B, A].
+    Returns:
+        A scalar tensor.
+    """
+    # TODO (Part 1c, HOMEWORK.md section 1): -mean over the batch of policy.log_prob(obs, act) ([B]).
+    raise NotImplementedError("Part 1c (bc_loss) is not implemented yet: see HOMEWORK.md section 1.")
+
+
+@dataclass
+class FilteredBCConfig:
+    top_percent: float = 10.0  # 100 = plain BC
+    hidden: int = 256
+    layers: int = 2
+    lr: float = 3e-4
+    batch_size: int = 256
+
+
+class FilteredBC:
+    """Filtered BC: BC on the top `top_percent` of episodes by return."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: FilteredBCConfig, device: str | torch.device = "cpu"):
+        self.config, self.device = config, torch.device(device)
+        self.policy = GaussianPolicy(obs_dim, act_dim, config.hidden, config.layers).to(self.device)
+        self.policy_optimizer = adam(self.policy, config.lr)
+
+    def sampler(self, data: Transitions, seed: int) -> BatchSampler:
+        kept = filter_top_trajectories(data, self.config.top_percent)
+        return BatchSampler(kept, self.config.batch_size, seed, self.device)
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        loss = bc_loss(self.policy, batch.observations, batch.actions)
+        self.policy_optimizer.zero_grad()
+        loss.backward()
+        self.policy_optimizer.step()
+        return {"bc_loss": loss.item()}

@@ -1,0 +1,137 @@
+"""Implicit Q-learning (HOMEWORK.md section 3). Kostrikov, Nair & Levine, 2021.
+
+IQL never evaluates Q on an action outside the dataset. V(s) is fitted by expectile regression to the
+target Q of the data's actions, so for expectile tau > 0.5 it approaches the value of the best action the
+data shows in s; Q is fitted by TD to r + gamma V(s'); the policy is extracted by advantage weighting:
+
+    L_V  = E_D [ L_tau( min(Q1', Q2')(s, a) - V(s) ) ],   L_tau(u) = |tau - 1[u < 0]| u^2
+    y    = r + gamma (1 - terminal) V(s')                  (no gradient)
+    L_Q  = E_D [ (Q1(s, a) - y)^2 ] + E_D [ (Q2(s, a) - y)^2 ]
+    L_pi = - E_D [ min(exp((min(Q1', Q2')(s, a) - V(s)) / alpha), w_max) log pi(a | s) ]
+    theta' <- (1 - tau_target) theta' + tau_target theta     (target Q networks Q1', Q2')
+
+TD backups carry value across trajectories: this is what lets IQL stitch.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+
+from awr import awr_weights, weighted_bc_loss
+from offrl.data import Batch, BatchSampler, Transitions
+from offrl.networks import GaussianPolicy, TwinQ, ValueNet, adam
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """Asymmetric squared loss of expectile regression, elementwise.
+
+        L_tau(u) = |tau - 1[u < 0]| * u^2,   u = target - prediction
+
+    With tau > 0.5 an underestimate (u > 0) costs more than an overestimate, so the fitted V(s) moves
+    toward the upper expectile of Q(s, a) over the data's actions. tau = 0.5 gives half the squared error.
+
+    Args:
+        diff: u, any shape.
+        expectile: tau in (0, 1).
+    Returns:
+        The elementwise loss, same shape as diff (no reduction).
+    """
+    # TODO (Part 3a, HOMEWORK.md section 3): weight each squared difference by tau where u >= 0 and by
+    # (1 - tau) where u < 0. Same shape as diff; no mean.
+    raise NotImplementedError("Part 3a (expectile_loss) is not implemented yet: see HOMEWORK.md section 3.")
+
+
+def iql_value_loss(v: torch.Tensor, target_q: torch.Tensor, expectile: float) -> torch.Tensor:
+    """mean( L_tau(target_q - v) ).
+
+    Args:
+        v: [B] V(s), with gradient; target_q: [B] min of the target Qs at the data's (s, a), no gradient.
+    Returns:
+        A scalar tensor.
+    """
+    # TODO (Part 3b, HOMEWORK.md section 3): the mean of expectile_loss(u, expectile) with u = target_q - v.
+    raise NotImplementedError("Part 3b (iql_value_loss) is not implemented yet: see HOMEWORK.md section 3.")
+
+
+def iql_q_target(rewards: torch.Tensor, terminals: torch.Tensor, next_v: torch.Tensor,
+                 gamma: float) -> torch.Tensor:
+    """y = r + gamma * (1 - terminal) * V(s'), detached.
+
+    Args:
+        rewards, terminals, next_v: [B] (terminals as 0/1 floats or bools).
+    Returns:
+        [B] TD targets with no gradient. A timeout is not a terminal: it still bootstraps.
+    """
+    # TODO (Part 3c, HOMEWORK.md section 3): r + gamma * (1 - terminals) * next_v, with terminals cast to
+    # next_v's dtype, and detached. Shape [B].
+    raise NotImplementedError("Part 3c (iql_q_target) is not implemented yet: see HOMEWORK.md section 3.")
+
+
+def iql_q_loss(q1: torch.Tensor, q2: torch.Tensor, q_target: torch.Tensor) -> torch.Tensor:
+    """mean((q1 - y)^2) + mean((q2 - y)^2).
+
+    Args:
+        q1, q2: [B] the two critics at the data's (s, a); q_target: [B] the TD target y.
+    Returns:
+        A scalar tensor.
+    """
+    # TODO (Part 3d, HOMEWORK.md section 3): the sum of the two critics' mean squared errors to q_target.
+    raise NotImplementedError("Part 3d (iql_q_loss) is not implemented yet: see HOMEWORK.md section 3.")
+
+
+@torch.no_grad()
+def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    """Polyak averaging in place: theta' <- (1 - tau) theta' + tau theta, for every parameter."""
+    # TODO (Part 3e, HOMEWORK.md section 3): for each pair of parameters (zip target.parameters() with
+    # source.parameters()), set theta' <- (1 - tau) theta' + tau theta in place (mul_, add_).
+    raise NotImplementedError("Part 3e (soft_update) is not implemented yet: see HOMEWORK.md section 3.")
+
+
+@dataclass
+class IQLConfig:
+    gamma: float = 0.99
+    expectile: float = 0.7      # tau of L_tau
+    temperature: float = 1 / 3  # alpha (IQL's beta = 1 / alpha)
+    max_weight: float = 100.0
+    tau: float = 0.005          # target network update rate
+    hidden: int = 256
+    layers: int = 2
+    lr: float = 3e-4
+    batch_size: int = 256
+
+
+class IQL:
+    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, device: str | torch.device = "cpu"):
+        self.config, self.device = config, torch.device(device)
+        self.policy = GaussianPolicy(obs_dim, act_dim, config.hidden, config.layers).to(self.device)
+        self.value = ValueNet(obs_dim, config.hidden, config.layers).to(self.device)
+        self.q = TwinQ(obs_dim, act_dim, config.hidden, config.layers).to(self.device)
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        self.policy_optimizer = adam(self.policy, config.lr)
+        self.value_optimizer = adam(self.value, config.lr)
+        self.q_optimizer = adam(self.q, config.lr)
+
+    def sampler(self, data: Transitions, seed: int) -> BatchSampler:
+        return BatchSampler(data, self.config.batch_size, seed, self.device)
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One IQL step, in the official order: V, then the policy with the new V, then Q, then targets."""
+        cfg = self.config
+        s, a, r, s_next, done = (batch.observations, batch.actions, batch.rewards,
+                                 batch.next_observations, batch.terminals)
+        # TODO (Part 3f, HOMEWORK.md section 3): the four steps of one IQL update, in this order.
+        # (1) V step: target_q = min of self.q_target(s, a) (no grad); value_loss = iql_value_loss(self.value(s), ...);
+        #     zero_grad, backward, step with self.value_optimizer.
+        # (2) policy step: advantages = target_q - self.value(s) with the *updated* V (no grad);
+        #     weights = awr_weights(advantages, cfg.temperature, cfg.max_weight);
+        #     policy_loss = weighted_bc_loss(self.policy, s, a, weights); step self.policy_optimizer.
+        # (3) Q step: y = iql_q_target(r, done, self.value(s_next), cfg.gamma); q1, q2 = self.q(s, a);
+        #     q_loss = iql_q_loss(q1, q2, y); step self.q_optimizer.
+        # (4) soft_update(self.q_target, self.q, cfg.tau).
+        # Keep the names value_loss, policy_loss, q_loss, weights and target_q: the return line uses them.
+        raise NotImplementedError("Part 3f (IQL.update) is not implemented yet: see HOMEWORK.md section 3.")
+        return {"value_loss": value_loss.item(), "policy_loss": policy_loss.item(), "q_loss": q_loss.item(),
+                "mean_weight": weights.mean().item(), "mean_target_q": target_q.mean().item()}

@@ -1,0 +1,48 @@
+"""Public sanity tests for your student files. Run them from the kit's folder:
+
+    python -m pytest tests               # all parts
+    python -m pytest tests -k part3      # one part
+
+They load filtered_bc.py, awr.py and iql.py from the folder above tests/ (or from $OFFRL_IMPL).
+A part that is still a stub fails in one line that names it.
+"""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offrl import impl
+from offrl.data import Transitions
+
+HERE = Path(__file__).resolve().parent
+
+
+@pytest.fixture(scope="session")
+def student():
+    return impl.load(os.environ.get("OFFRL_IMPL", HERE.parent))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """An unimplemented part or a file that does not import is reported in one line, not a traceback."""
+    outcome = yield
+    report = outcome.get_result()
+    if call.excinfo is not None and call.excinfo.errisinstance((NotImplementedError, impl.ImplementationError)):
+        report.longrepr = str(call.excinfo.value)
+
+
+def transitions(rewards, ends, terminal_ends=(), obs_dim=3, act_dim=2, seed=0) -> Transitions:
+    """A tiny dataset whose episodes end at the indices `ends` (those in `terminal_ends` are terminals)."""
+    n = len(rewards)
+    rng = np.random.default_rng(seed)
+    episode_end = np.zeros(n, bool)
+    episode_end[list(ends)] = True
+    terminals = np.zeros(n, bool)
+    terminals[list(terminal_ends)] = True
+    return Transitions(observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
+                       actions=rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
+                       rewards=np.asarray(rewards, np.float32),
+                       next_observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
+                       terminals=terminals, timeouts=episode_end & ~terminals)
