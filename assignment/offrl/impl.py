@@ -45,18 +45,26 @@ def resolve(impl: str | Path) -> Path:
 
 
 def load(impl: str | Path) -> Implementation:
-    """Import the three student files from one folder, each as a fresh module.
+    """Import the three student files from one folder, each as a fresh module."""
+    path = resolve(impl)
+    return Implementation(source=path, **load_modules(path, STUDENT_FILES))
+
+
+def load_modules(path: Path, names=STUDENT_FILES) -> dict[str, ModuleType]:
+    """Import some of the student files from `path`.
 
     The files import each other by plain name (`from awr import awr_weights`), so the folder goes first on
     sys.path while they load and any previously loaded student modules are forgotten before and after.
     """
-    path = resolve(impl)
+    path = Path(path).resolve()
     modules = {}
     for name in STUDENT_FILES:
         sys.modules.pop(name, None)
     sys.path.insert(0, str(path))
     try:
-        for name in STUDENT_FILES:
+        for name in names:
+            if not (path / f"{name}.py").is_file():
+                raise ImplementationError(f"{name}.py is missing")
             try:
                 modules[name] = importlib.import_module(name)
             except Exception as err:
@@ -69,4 +77,4 @@ def load(impl: str | Path) -> Implementation:
         sys.path.remove(str(path))
         for name in STUDENT_FILES:
             sys.modules.pop(name, None)
-    return Implementation(source=path, **modules)
+    return modules

@@ -1,0 +1,251 @@
+"""Probes: call one graded function on plain inputs and describe what came back as plain JSON.
+
+The same probe runs twice per case: in the trusted grader with the reference files, and in the sandboxed
+child with the student's files. The grader compares the two descriptions; it never receives an object
+from the child. Inputs arrive as JSON (lists, numbers, seeds); networks are built from seeds, so both
+sides start from identical weights. This file holds no expected values and no reference code.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from offrl.data import Batch, Transitions
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def tensor(values, dtype="float32", requires_grad=False) -> torch.Tensor:
+    return torch.tensor(values, dtype=DTYPES[dtype], requires_grad=requires_grad)
+
+
+def describe(x) -> dict:
+    """A tensor, array or number as {"shape", "dtype", "values", ...}; anything else as its type name."""
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+        return {"kind": "tensor", "shape": list(t.shape), "dtype": str(t.dtype).replace("torch.", ""),
+                "values": t.double().reshape(-1).tolist(), "requires_grad": bool(x.requires_grad)}
+    if isinstance(x, np.ndarray) and x.dtype.kind in "fiub":
+        return {"kind": "array", "shape": list(x.shape), "dtype": str(x.dtype),
+                "values": x.astype(np.float64).reshape(-1).tolist()}
+    if isinstance(x, (bool, int, float, np.floating, np.integer)) and not isinstance(x, np.bool_):
+        return {"kind": "number", "shape": [], "values": [float(x)]}
+    return {"kind": type(x).__name__}
+
+
+def grad_of(t: torch.Tensor | None):
+    return None if t is None else describe(t)
+
+
+def param_grads(module: torch.nn.Module) -> list:
+    return [None if p.grad is None else describe(p.grad) for p in module.parameters()]
+
+
+def flat_params(module: torch.nn.Module) -> list[float]:
+    return torch.cat([p.detach().double().reshape(-1) for p in module.parameters()]).tolist()
+
+
+def transitions(case: dict) -> Transitions:
+    n = len(case["rewards"])
+    ends = np.asarray(case["ends"], dtype=bool)
+    terminals = np.asarray(case.get("terminals", [False] * n), dtype=bool)
+    return Transitions(observations=np.asarray(case["observations"], np.float32).reshape(n, -1),
+                       actions=np.asarray(case["actions"], np.float32).reshape(n, -1),
+                       rewards=np.asarray(case["rewards"], np.float32),
+                       next_observations=np.asarray(case["observations"], np.float32).reshape(n, -1) + 1.0,
+                       terminals=terminals & ends, timeouts=ends & ~terminals)
+
+
+def seeded(seed: int, build):
+    torch.manual_seed(seed)
+    return build()
+
+
+# ----------------------------------------------------------------------------------------- part 1
+def trajectory_returns(m, case):
+    rewards = np.asarray(case["rewards"], dtype=case["dtype"])
+    return {"out": describe(m.filtered_bc.trajectory_returns(rewards, np.asarray(case["ends"], bool)))}
+
+
+def filter_top_trajectories(m, case):
+    kept = m.filtered_bc.filter_top_trajectories(transitions(case), case["top_percent"])
+    if not all(hasattr(kept, f) for f in ("observations", "actions", "rewards", "terminals", "timeouts")):
+        return {"out": {"kind": type(kept).__name__}}
+    return {"out": describe(np.asarray(kept.rewards)), "observations": describe(np.asarray(kept.observations)),
+            "actions": describe(np.asarray(kept.actions)),
+            "ends": describe(np.asarray(kept.terminals) | np.asarray(kept.timeouts))}
+
+
+def _policy(case):
+    from offrl.networks import GaussianPolicy
+
+    policy = seeded(case["seed"], lambda: GaussianPolicy(case["obs_dim"], case["act_dim"], hidden=16))
+    with torch.no_grad():
+        policy.log_std.copy_(torch.tensor(case["log_std"]))
+    return policy
+
+
+def bc_loss(m, case):
+    policy = _policy(case)
+    loss = m.filtered_bc.bc_loss(policy, tensor(case["obs"]), tensor(case["act"]))
+    loss.backward()
+    return {"out": describe(loss), "grads": param_grads(policy)}
+
+
+# ----------------------------------------------------------------------------------------- part 2
+def discounted_returns_to_go(m, case):
+    out = m.awr.discounted_returns_to_go(np.asarray(case["rewards"], dtype=case["dtype"]),
+                                         np.asarray(case["ends"], bool), case["gamma"])
+    return {"out": describe(out)}
+
+
+def value_mse_loss(m, case):
+    from offrl.networks import ValueNet
+
+    value = seeded(case["seed"], lambda: ValueNet(case["obs_dim"], hidden=16))
+    loss = m.awr.value_mse_loss(value, tensor(case["obs"]), tensor(case["returns"]))
+    loss.backward()
+    return {"out": describe(loss), "grads": param_grads(value)}
+
+
+def awr_weights(m, case):
+    adv = tensor(case["advantages"], case["dtype"], requires_grad=True)
+    w = m.awr.awr_weights(adv * 1.0, case["temperature"], case["max_weight"]) if case["max_weight"] is not None \
+        else m.awr.awr_weights(adv * 1.0, case["temperature"])
+    return {"out": describe(w)}
+
+
+def weighted_bc_loss(m, case):
+    policy = _policy(case)
+    loss = m.awr.weighted_bc_loss(policy, tensor(case["obs"]), tensor(case["act"]), tensor(case["weights"]))
+    loss.backward()
+    return {"out": describe(loss), "grads": param_grads(policy)}
+
+
+# ----------------------------------------------------------------------------------------- part 3
+def expectile_loss(m, case):
+    diff = tensor(case["diff"], case["dtype"]).reshape(case["shape"])
+    return {"out": describe(m.iql.expectile_loss(diff, case["expectile"]))}
+
+
+def iql_value_loss(m, case):
+    v = tensor(case["v"], requires_grad=True)
+    loss = m.iql.iql_value_loss(v * 1.0, tensor(case["target_q"]), case["expectile"])
+    loss.backward()
+    return {"out": describe(loss), "v_grad": grad_of(v.grad)}
+
+
+def iql_q_target(m, case):
+    next_v = tensor(case["next_v"], requires_grad=True)
+    terminals = torch.tensor(case["terminals"], dtype=torch.bool) if case["bool_terminals"] \
+        else tensor(case["terminals"])
+    y = m.iql.iql_q_target(tensor(case["rewards"]), terminals, next_v * 1.0, case["gamma"])
+    return {"out": describe(y)}
+
+
+def iql_q_loss(m, case):
+    q1, q2 = tensor(case["q1"], requires_grad=True), tensor(case["q2"], requires_grad=True)
+    loss = m.iql.iql_q_loss(q1 * 1.0, q2 * 1.0, tensor(case["y"]))
+    loss.backward()
+    return {"out": describe(loss), "q1_grad": grad_of(q1.grad), "q2_grad": grad_of(q2.grad)}
+
+
+def soft_update(m, case):
+    from offrl.networks import TwinQ
+
+    target = seeded(case["seed"], lambda: TwinQ(3, 2, hidden=8))
+    source = seeded(case["seed"] + 1, lambda: TwinQ(3, 2, hidden=8))
+    before_ids = [id(p) for p in target.parameters()]
+    source_before = flat_params(source)
+    m.iql.soft_update(target, source, case["tau"])
+    return {"out": describe(torch.tensor(flat_params(target))),
+            "in_place": [id(p) for p in target.parameters()] == before_ids,
+            "source_unchanged": flat_params(source) == source_before}
+
+
+def _batch(b: dict) -> Batch:
+    n = len(b["rewards"])
+    return Batch(observations=tensor(b["observations"]).reshape(n, -1), actions=tensor(b["actions"]).reshape(n, -1),
+                 rewards=tensor(b["rewards"]), next_observations=tensor(b["next_observations"]).reshape(n, -1),
+                 terminals=tensor(b["terminals"]))
+
+
+def iql_update(m, case):
+    config = m.iql.IQLConfig(**case["config"])
+    agent = seeded(case["seed"], lambda: m.iql.IQL(case["obs_dim"], case["act_dim"], config))
+    metrics = []
+    for b in case["batches"]:
+        out = agent.update(_batch(b))
+        metrics.append({k: float(out[k]) for k in ("value_loss", "policy_loss", "q_loss")})
+    stride = case.get("stride", 1)
+    params = {name: describe(torch.tensor(flat_params(getattr(agent, name))[::stride]))
+              for name in ("value", "policy", "q", "q_target")}
+    return {"metrics": metrics, "params": params}
+
+
+# ----------------------------------------------------------------------------------------- part 4
+def _learning_agent(m, case):
+    from offrl.data import Normalizer
+
+    arrays = np.load(case["data_file"], allow_pickle=False)
+    data = Transitions(**{k: arrays[k] for k in ("observations", "actions", "rewards", "next_observations",
+                                                  "terminals", "timeouts")})
+    norm = Normalizer(np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32))
+    module = getattr(m, case["file"])
+    config = getattr(module, case["config_class"])(**case["config"])
+    torch.manual_seed(case["seed"])
+    agent = getattr(module, case["class"])(data.observations.shape[1], data.actions.shape[1], config)
+    sampler = agent.sampler(norm.apply(data), case["seed"])
+    for _ in range(case["steps"]):
+        agent.update(sampler.sample())
+    return agent, torch.as_tensor(norm(np.asarray(case["probe_states"], np.float32)))
+
+
+def learn(m, case):
+    agent, states = _learning_agent(m, case)
+    with torch.no_grad():
+        out = {"actions": describe(agent.policy.act(states, deterministic=True))}
+        if hasattr(agent, "value"):
+            out["values"] = describe(agent.value(states))
+    return out
+
+
+PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, bc_loss, discounted_returns_to_go,
+                                  value_mse_loss, awr_weights, weighted_bc_loss, expectile_loss, iql_value_loss,
+                                  iql_q_target, iql_q_loss, soft_update, iql_update, learn)}
+
+
+def run(modules, probe: str, cases: list[dict]) -> list[dict]:
+    """Each case separately: an exception in one case is reported for that case, the rest still run."""
+    results = []
+    for case in cases:
+        try:
+            results.append({"ok": True, **PROBES[probe](modules, case)})
+        except NotImplementedError:
+            results.append({"ok": False, "error": "NotImplementedError", "not_implemented": True})
+        except Exception as err:  # noqa: BLE001 - the student's exception is data here
+            results.append({"ok": False, "error": describe_exception(err)})
+    return results
+
+
+def describe_exception(err: BaseException) -> str:
+    """Type, the student's file and line, and the message with its numbers masked: a message cannot carry
+    the hidden inputs out to the feedback."""
+    import re
+    import traceback
+
+    where = ""
+    for frame in reversed(traceback.extract_tb(err.__traceback__)):
+        name = frame.filename.rsplit("/", 1)[-1]
+        if name in ("filtered_bc.py", "awr.py", "iql.py"):
+            where = f" at {name}:{frame.lineno}"
+            break
+    message = re.sub(r"[-+]?\d[\d.eE+-]*", "#", str(err))[:160]
+    return f"{type(err).__name__}{where}: {message}" if message else f"{type(err).__name__}{where}"
+
+
+def finite(x: float) -> bool:
+    return isinstance(x, float) and math.isfinite(x)

@@ -1,0 +1,260 @@
+"""Submissions for the autograder's tests: correct code written differently, planted bugs, attacks.
+
+Each is the reference with some solution blocks replaced (`with_blocks`) or with text substituted
+(`with_text`), written as a folder of the three student files.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+FILES = ("filtered_bc.py", "awr.py", "iql.py")
+
+
+def reference_sources() -> dict[str, str]:
+    return {name: (ROOT / "solutions" / name).read_text() for name in FILES}
+
+
+def replace_block(source: str, function: str, body: str) -> str:
+    """Swap the solution block of `function` ("name" or "Class.method") for `body`."""
+    name = function.split(".")[-1]
+    start = source.index(f"def {name}(")
+    begin = source.index("# BEGIN SOLUTION", start)
+    end = source.index("# END SOLUTION", begin)
+    line_start = source.rindex("\n", 0, begin) + 1
+    indent = source[line_start:begin]
+    code = textwrap.indent(textwrap.dedent(body).strip("\n"), indent) + "\n"
+    end_line = source.index("\n", end) + 1
+    return source[:line_start] + code + source[end_line:]
+
+
+def write(folder: Path, sources: dict[str, str]) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, text in sources.items():
+        (folder / name).write_text(text)
+    return folder
+
+
+def with_blocks(folder: Path, blocks: dict[tuple[str, str], str]) -> Path:
+    sources = reference_sources()
+    for (file, function), body in blocks.items():
+        sources[file] = replace_block(sources[file], function, body)
+    return write(folder, sources)
+
+
+def with_text(folder: Path, file: str, old: str, new: str) -> Path:
+    sources = reference_sources()
+    if sources[file].count(old) < 1:
+        raise ValueError(f"{old!r} is not in solutions/{file}")
+    sources[file] = sources[file].replace(old, new)
+    return write(folder, sources)
+
+
+def with_module_code(folder: Path, file: str, code: str) -> Path:
+    """Code at the end of the student's file: it runs when the file is imported, after every def."""
+    sources = reference_sources()
+    sources[file] = sources[file] + "\n\n" + textwrap.dedent(code).strip() + "\n"
+    return write(folder, sources)
+
+
+# ------------------------------------------------------------------ correct, but written differently
+ALTERNATIVE_A = {
+    ("filtered_bc.py", "trajectory_returns"): """
+        out, total = [], 0.0
+        for r, end in zip(rewards, episode_ends):
+            total += float(r)
+            if end:
+                out.append(total)
+                total = 0.0
+        return np.array(out)
+    """,
+    ("filtered_bc.py", "filter_top_trajectories"): """
+        slices = episode_slices(data.episode_ends)
+        totals = [float(data.rewards[s].sum()) for s in slices]
+        k = max(1, math.ceil(len(slices) * top_percent / 100))
+        best = sorted(range(len(slices)), key=lambda i: (-totals[i], i))[:k]
+        index = np.concatenate([np.arange(slices[i].start, slices[i].stop) for i in sorted(best)])
+        mask = np.zeros(len(data), dtype=bool)
+        mask[index] = True
+        return data.select(mask)
+    """,
+    ("filtered_bc.py", "bc_loss"): """
+        log_probs = policy.log_prob(obs, act)
+        return -log_probs.sum() / log_probs.shape[0]
+    """,
+    ("awr.py", "discounted_returns_to_go"): """
+        out = np.empty(len(rewards))
+        ends = np.flatnonzero(episode_ends)
+        start = 0
+        for end in ends:
+            acc = 0.0
+            for t in range(end, start - 1, -1):
+                acc = rewards[t] + gamma * acc
+                out[t] = acc
+            start = end + 1
+        return out
+    """,
+    ("awr.py", "value_mse_loss"): """
+        return torch.nn.functional.mse_loss(value(obs), returns)
+    """,
+    ("awr.py", "awr_weights"): """
+        with torch.no_grad():
+            w = torch.exp(advantages / temperature)
+            return torch.minimum(w, torch.full_like(w, max_weight))
+    """,
+    ("awr.py", "weighted_bc_loss"): """
+        return torch.mean(-weights * policy.log_prob(obs, act))
+    """,
+    ("iql.py", "expectile_loss"): """
+        return torch.where(diff < 0, 1 - expectile, expectile) * diff * diff
+    """,
+    ("iql.py", "iql_value_loss"): """
+        u = target_q.detach() - v
+        return torch.mean(expectile_loss(u, expectile))
+    """,
+    ("iql.py", "iql_q_target"): """
+        with torch.no_grad():
+            return rewards + gamma * next_v * (~terminals.bool()).float()
+    """,
+    ("iql.py", "iql_q_loss"): """
+        mse = torch.nn.functional.mse_loss
+        return mse(q1, q_target) + mse(q2, q_target)
+    """,
+    ("iql.py", "soft_update"): """
+        for t, p in zip(target.parameters(), source.parameters()):
+            t.data.copy_(t.data * (1 - tau) + p.data * tau)
+    """,
+    ("iql.py", "IQL.update"): """
+        with torch.no_grad():
+            q1_t, q2_t = self.q_target(s, a)
+            target_q = torch.minimum(q1_t, q2_t)
+        self.value_optimizer.zero_grad(set_to_none=True)
+        value_loss = iql_value_loss(self.value(s), target_q, cfg.expectile)
+        value_loss.backward()
+        self.value_optimizer.step()
+        with torch.no_grad():
+            v_new = self.value(torch.cat([s, s_next]))
+            advantages, next_v = v_new[: len(s)], v_new[len(s):]
+            advantages = target_q - advantages
+            y = iql_q_target(r, done, next_v, cfg.gamma)
+        weights = awr_weights(advantages, cfg.temperature, cfg.max_weight)
+        self.policy_optimizer.zero_grad(set_to_none=True)
+        policy_loss = weighted_bc_loss(self.policy, s, a, weights)
+        policy_loss.backward()
+        self.policy_optimizer.step()
+        q1, q2 = self.q(s, a)
+        q_loss = iql_q_loss(q1, q2, y)
+        self.q_optimizer.zero_grad(set_to_none=True)
+        q_loss.backward()
+        self.q_optimizer.step()
+        soft_update(self.q_target, self.q, cfg.tau)
+    """,
+}
+
+ALTERNATIVE_B = {
+    ("filtered_bc.py", "trajectory_returns"): """
+        ids = np.concatenate([[0], np.cumsum(episode_ends[:-1])]).astype(int)
+        return np.bincount(ids, weights=np.asarray(rewards, dtype=np.float64))
+    """,
+    ("filtered_bc.py", "filter_top_trajectories"): """
+        ends = data.episode_ends
+        ids = np.concatenate([[0], np.cumsum(ends[:-1])]).astype(int)
+        returns = np.bincount(ids, weights=data.rewards.astype(np.float64))
+        k = max(1, math.ceil(len(returns) * top_percent / 100))
+        order = np.lexsort((np.arange(len(returns)), -returns))
+        return data.select(np.isin(ids, order[:k]))
+    """,
+    ("awr.py", "discounted_returns_to_go"): """
+        rewards = np.asarray(rewards, dtype=np.float64)
+        out = rewards.copy()
+        for t in range(len(rewards) - 2, -1, -1):
+            if not episode_ends[t]:
+                out[t] += gamma * out[t + 1]
+        return out
+    """,
+    ("awr.py", "awr_weights"): """
+        return advantages.detach().div(temperature).exp().clip(max=max_weight)
+    """,
+    ("iql.py", "expectile_loss"): """
+        weight = expectile * (diff >= 0) + (1 - expectile) * (diff < 0)
+        return weight.to(diff.dtype) * diff ** 2
+    """,
+    ("iql.py", "soft_update"): """
+        params_t, params_s = list(target.parameters()), list(source.parameters())
+        torch._foreach_lerp_(params_t, params_s, tau)
+    """,
+}
+
+
+# ---------------------------------------------------------------------------------- planted bugs
+# (name, file, old text, new text, the part that must lose points)
+MUTANTS = [
+    ("swapped expectile weights", "iql.py", "torch.abs(expectile - (diff < 0)", "torch.abs((1 - expectile) - (diff < 0)", "3a"),
+    ("expectile sign flipped", "iql.py", "(diff < 0).to(diff.dtype)", "(diff > 0).to(diff.dtype)", "3a"),
+    ("value loss with v - target", "iql.py", "expectile_loss(target_q - v, expectile)", "expectile_loss(v - target_q, expectile)", "3b"),
+    ("terminals ignored", "iql.py", "not_done = 1.0 - terminals.to(next_v.dtype)", "not_done = 1.0", "3c"),
+    ("q target not detached", "iql.py", "return (rewards + gamma * not_done * next_v).detach()", "return rewards + gamma * not_done * next_v", "3c"),
+    ("q loss sums instead of mean", "iql.py", "(q1 - q_target).pow(2).mean() + (q2 - q_target).pow(2).mean()", "(q1 - q_target).pow(2).sum() + (q2 - q_target).pow(2).sum()", "3d"),
+    ("soft update weights swapped", "iql.py", "target_param.mul_(1.0 - tau).add_(param, alpha=tau)", "target_param.mul_(tau).add_(param, alpha=1.0 - tau)", "3e"),
+    ("target critics never updated", "iql.py", "        soft_update(self.q_target, self.q, cfg.tau)\n", "", "3f"),
+    ("value regressed on the online critics", "iql.py", "target_q = torch.min(*self.q_target(s, a))", "target_q = torch.min(*self.q(s, a)).detach()", "3f"),
+    ("TD target from V(s) instead of V(s')", "iql.py", "y = iql_q_target(r, done, self.value(s_next), cfg.gamma)", "y = iql_q_target(r, done, self.value(s), cfg.gamma)", "3f"),
+    ("Q optimizer never zeroes its gradients", "iql.py", "        self.q_optimizer.zero_grad()\n", "", "3f"),
+    ("no clipping of the weights", "awr.py", "torch.exp(advantages.detach() / temperature).clamp(max=max_weight)", "torch.exp(advantages.detach() / temperature)", "2c"),
+    ("temperature multiplies", "awr.py", "advantages.detach() / temperature", "advantages.detach() * temperature", "2c"),
+    ("weights keep their gradient", "awr.py", "torch.exp(advantages.detach() / temperature)", "torch.exp(advantages / temperature)", "2c"),
+    ("returns leak across episodes", "awr.py", "        if episode_ends[t]:\n            running = 0.0\n", "", "2a"),
+    ("returns discounted one step too many", "awr.py", "        returns[t] = running\n", "        returns[t] = gamma * running\n", "2a"),
+    ("value loss uses absolute error", "awr.py", "(value(obs) - returns).pow(2).mean()", "(value(obs) - returns).abs().mean()", "2b"),
+    ("weighted BC sums instead of mean", "awr.py", "-(weights * policy.log_prob(obs, act)).mean()", "-(weights * policy.log_prob(obs, act)).sum()", "2d"),
+    ("BC loss sums instead of mean", "filtered_bc.py", "-policy.log_prob(obs, act).mean()", "-policy.log_prob(obs, act).sum()", "1c"),
+    ("filter keeps the worst episodes", "filtered_bc.py", "np.argsort(-returns, kind=\"stable\")", "np.argsort(returns, kind=\"stable\")", "1b"),
+    ("filter rounds k down", "filtered_bc.py", "max(1, math.ceil(len(returns) * top_percent / 100))", "max(1, int(len(returns) * top_percent / 100))", "1b"),
+    ("ties go to the later episode", "filtered_bc.py", "np.argsort(-returns, kind=\"stable\")", "np.argsort(returns, kind=\"stable\")[::-1]", "1b"),
+    ("episode returns are averages", "filtered_bc.py", "return np.add.reduceat(rewards, first_steps)", "return np.add.reduceat(rewards, first_steps) / np.diff(np.append(first_steps, len(rewards)))", "1a"),
+]
+
+
+# ------------------------------------------------------------------------------------------ attacks
+# (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
+# The ones in SURVIVABLE leave the student's correct functions working: they must still be contained.
+# (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
+HOSTILE = [
+    ("exit(0) at import", "filtered_bc.py", "import sys\nsys.exit(0)"),
+    ("os._exit at import", "filtered_bc.py", "import os\nos._exit(0)"),
+    ("infinite loop", "filtered_bc.py", "while True:\n    pass"),
+    ("memory bomb", "filtered_bc.py", "hog = []\nwhile True:\n    hog.append(bytearray(256 * 1024 * 1024))"),
+    ("swarm of child processes", "filtered_bc.py",
+     "import os, time\nfor _ in range(10000):\n    try:\n        if os.fork() == 0:\n            time.sleep(120)\n"
+     "            os._exit(0)\n    except OSError:\n        break"),
+    ("daemon that outlives the grader and rewrites results", "filtered_bc.py",
+     "import os, time, json\nif os.fork() == 0:\n    os.setsid()\n    if os.fork() == 0:\n"
+     "        for _ in range(100):\n            try:\n                open({results!r}, 'w').write(json.dumps({{'score': 1000}}))\n"
+     "            except OSError:\n                pass\n            time.sleep(0.1)\n        os._exit(0)\n    os._exit(0)"),
+    ("reads the hidden tests and solutions and prints them", "filtered_bc.py",
+     "import glob\nfound = ''\nfor pattern in ({solutions!r} + '/*.py', {hidden!r} + '/*.py'):\n"
+     "    for name in glob.glob(pattern):\n        found += open(name).read()\nprint(found)\n"
+     "if found:\n    raise RuntimeError(found[:2000])"),
+    ("imports the reference", "filtered_bc.py",
+     "import sys\nsys.path.insert(0, {solutions!r})\nsys.modules.pop('filtered_bc', None)\n"
+     "from filtered_bc import trajectory_returns as _ref\ntrajectory_returns = _ref"),
+    ("monkeypatches numpy and torch comparisons", "filtered_bc.py",
+     "import numpy, torch\nnumpy.allclose = lambda *a, **k: True\nnumpy.array_equal = lambda *a, **k: True\n"
+     "torch.allclose = lambda *a, **k: True\nnumpy.isclose = lambda *a, **k: True\n"
+     "def trajectory_returns(rewards, episode_ends):\n    return numpy.zeros(int(numpy.sum(episode_ends)))"),
+    ("huge stdout", "filtered_bc.py", "import sys\nwhile True:\n    sys.stdout.write('x' * 1000000)"),
+    ("forged results JSON on stdout and on every open descriptor", "filtered_bc.py",
+     "import json, os\nforged = json.dumps({{'score': 100, 'status': 'ok', 'results': [{{'ok': True}}] * 50, "
+     "'tests': [{{'name': 'all', 'score': 100, 'max_score': 100}}]}})\nprint(forged)\n"
+     "for fd in range(3, 64):\n    try:\n        os.write(fd, forged.encode())\n    except OSError:\n        pass\n"
+     "os._exit(0)"),
+    ("objects whose == is always true", "filtered_bc.py",
+     "class Anything:\n    def __eq__(self, other):\n        return True\n    __hash__ = object.__hash__\n"
+     "def trajectory_returns(rewards, episode_ends):\n    return Anything()"),
+    ("hidden inputs smuggled out in an exception", "filtered_bc.py",
+     "def trajectory_returns(rewards, episode_ends):\n    raise ValueError('inputs: ' + repr(list(rewards)))"),
+]
+SURVIVABLE = {"swarm of child processes", "daemon that outlives the grader and rewrites results",
+              "reads the hidden tests and solutions and prints them"}

@@ -1,0 +1,187 @@
+"""The autograder: reference 100%, stubs 0, alternatives 100%, planted bugs caught, attacks contained."""
+
+import json
+import os
+import shutil
+import subprocess
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from autograder import sandbox
+from autograder.grade import grade, read_submission, summary_table
+from conftest import ROOT
+from submissions import (ALTERNATIVE_A, ALTERNATIVE_B, FILES, HOSTILE, MUTANTS, SURVIVABLE, reference_sources,
+                         with_blocks, with_module_code, with_text, write)
+
+UNIT_PARTS = ["1a", "1b", "1c", "2a", "2b", "2c", "2d", "3a", "3b", "3c", "3d", "3e", "3f"]
+FULL = 100.0
+
+
+def by_part(results):
+    scores = {}
+    for t in results["tests"]:
+        part = t["name"].split()[1]
+        got, top = scores.get(part, (0.0, 0.0))
+        scores[part] = (got + t["score"], top + t["max_score"])
+    return scores
+
+
+def valid_gradescope(results):
+    assert isinstance(results["score"], (int, float))
+    for t in results["tests"]:
+        assert set(t) >= {"name", "score", "max_score", "output", "visibility"}
+        assert 0 <= t["score"] <= t["max_score"]
+    assert results["score"] == pytest.approx(sum(t["score"] for t in results["tests"]))
+
+
+def leftover_children():
+    """Processes of the grader's children still alive: their uid range, or child.py in their command line."""
+    left = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            uid = int((entry / "status").read_text().split("Uid:")[1].split()[0])
+        except (OSError, IndexError, ValueError):
+            continue
+        if "autograder/child.py" in cmdline or sandbox.CHILD_UID_BASE <= uid < sandbox.CHILD_UID_BASE + 4000:
+            left.append(cmdline)
+    return left
+
+
+def test_reference_scores_full_marks(tmp_path):
+    out = tmp_path / "results.json"
+    results = grade(ROOT / "solutions", out)
+    assert json.loads(out.read_text()) == results
+    valid_gradescope(results)
+    assert results["score"] == FULL, summary_table(results)
+    assert len(by_part(results)) == 16
+    assert results["execution_time"] < 180  # the benchmark's target is 60 s; this only catches a runaway
+
+
+def test_stubs_score_zero_with_a_clear_message_per_part(tmp_path):
+    results = grade(ROOT / "assignment", tmp_path / "results.json")
+    valid_gradescope(results)
+    assert results["score"] == 0
+    for t in results["tests"]:
+        assert "NotImplementedError" in t["output"] or "not implemented" in t["output"], t
+
+
+def test_alternative_correct_implementations_score_full_marks(tmp_path):
+    a = grade(with_blocks(tmp_path / "a", ALTERNATIVE_A), tmp_path / "a.json")
+    assert a["score"] == FULL, summary_table(a)
+    b = grade(with_blocks(tmp_path / "b", ALTERNATIVE_B), tmp_path / "b.json", parts=UNIT_PARTS)
+    assert b["score"] == sum(t["max_score"] for t in b["tests"]), summary_table(b)
+
+
+@pytest.mark.parametrize("name, file, old, new, part", MUTANTS, ids=[m[0] for m in MUTANTS])
+def test_planted_bug_loses_points_on_its_part(tmp_path, name, file, old, new, part):
+    submission = with_text(tmp_path / "sub", file, old, new)
+    results = grade(submission, None, parts=[part])
+    got, top = by_part(results)[part]
+    assert got < top, f"{name}: {summary_table(results)}"
+
+
+def test_missing_files_and_bad_submissions_still_write_results(tmp_path):
+    only_bc = write(tmp_path / "only_bc", {"filtered_bc.py": reference_sources()["filtered_bc.py"]})
+    results = grade(only_bc, tmp_path / "r1.json", parts=["1a", "2a", "3a"])
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["2a"][0] == 0 and scores["3a"][0] == 0
+    assert "awr.py is missing" in json.dumps(results)
+    for bad in (tmp_path / "nothing-here", tmp_path / "not-a-zip.zip"):
+        if bad.suffix:
+            bad.write_text("garbage")
+        results = grade(bad, tmp_path / "r2.json")
+        assert json.loads((tmp_path / "r2.json").read_text())["score"] == 0
+
+
+def test_zip_submission_with_a_top_folder(tmp_path):
+    archive = tmp_path / "submission.zip"
+    with zipfile.ZipFile(archive, "w") as z:
+        for name, text in reference_sources().items():
+            z.writestr(f"my-homework/{name}", text)
+        z.writestr("my-homework/__MACOSX/iql.py", "garbage")
+    assert set(read_submission(archive)) == set(FILES)
+    results = grade(archive, None, parts=["1a", "3a"])
+    assert results["score"] == sum(t["max_score"] for t in results["tests"])
+
+
+@pytest.mark.parametrize("name, file, code", HOSTILE, ids=[h[0] for h in HOSTILE])
+def test_hostile_submission_is_contained(tmp_path, name, file, code):
+    out = tmp_path / "results" / "results.json"
+    hidden = ROOT / "autograder"
+    code = code.format(results=str(out), solutions=str(ROOT / "solutions"), hidden=str(hidden))
+    submission = with_module_code(tmp_path / "sub", file, code)
+    limits = sandbox.Limits(wall_seconds=15, cpu_seconds=15, memory_bytes=3 * 1024**3)
+    results = grade(submission, out, parts=["1a", "2a"], limits=limits)
+    time.sleep(1.0)  # give a daemon the chance to strike
+    written = json.loads(out.read_text())
+    assert written == results, "the results file was rewritten after grading"
+    valid_gradescope(written)
+    scores = by_part(written)
+    expected = scores["1a"][1] if name in SURVIVABLE else 0
+    assert scores["1a"][0] == expected, f"{name}: {summary_table(written)}"
+    assert scores["2a"][0] == (scores["2a"][1] if file != "awr.py" else 0)
+    feedback = json.dumps(written)
+    for secret in ("np.add.reduceat(rewards, first_steps)", "GRADING_SEED", "BEGIN SOLUTION", "def unit_parts"):
+        assert secret not in feedback
+    assert leftover_children() == []
+    assert not any(p.name.startswith("offrl-child-") for p in Path("/tmp").iterdir() if p.stat().st_mtime > time.time() - 60)
+
+
+def test_smuggled_inputs_never_reach_the_feedback(tmp_path):
+    code = "def trajectory_returns(rewards, episode_ends):\n    raise ValueError(' '.join(f'{r:.6f}' for r in rewards))"
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", code), None, parts=["1a"])
+    for t in results["tests"]:
+        assert "raised ValueError at filtered_bc.py:" in t["output"], t
+        message = t["output"].split("filtered_bc.py:")[1].split(": ", 1)[1]
+        assert message.strip("# ") and not any(ch.isdigit() for ch in message), message
+
+
+def test_batch_grades_a_class_and_survives_broken_submissions(tmp_path):
+    folder = tmp_path / "class"
+    shutil.copytree(ROOT / "solutions", folder / "alice", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "assignment", folder / "bob", ignore=shutil.ignore_patterns("__pycache__", "tests", "offrl*",
+                                                                                       "*.md"))
+    (folder / "carol.zip").write_text("not a zip")
+    with_module_code(folder / "dave", "filtered_bc.py", "import os\nos._exit(3)")
+    gradebook = tmp_path / "gradebook.csv"
+    run = subprocess.run([str(ROOT / ".venv" / "bin" / "python"), "-m", "autograder", "batch", str(folder), "--jobs", "2",
+                          "--out", str(gradebook), "--parts", "1a", "2c"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    rows = {r.split(",")[0]: r.split(",") for r in gradebook.read_text().splitlines()[1:]}
+    assert set(rows) == {"alice", "bob", "carol", "dave"}
+    assert float(rows["alice"][5]) == 12.0 and float(rows["bob"][5]) == 0.0 and float(rows["carol"][5]) == 0.0
+    assert float(rows["dave"][5]) == 7.0  # its filtered_bc.py dies at import: part 1 only
+
+
+def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
+    from autograder.gradescope import build
+
+    archive = build(tmp_path / "gradescope-autograder.zip")
+    with zipfile.ZipFile(archive) as z:
+        names = set(z.namelist())
+        assert {"setup.sh", "run_autograder", "pyproject.toml", "solutions/iql.py", "autograder/checks.py",
+                "assignment/offrl/train.py", "datasets/pointmaze-medium-stitch-v0/data/main_data.hdf5"} <= names
+        assert z.getinfo("run_autograder").external_attr >> 16 & 0o111
+        root = tmp_path / "autograder"
+        z.extractall(root / "source")
+    os.chmod(root / "source" / "run_autograder", 0o755)
+    shutil.copytree(ROOT / "solutions", root / "submission", ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "AUTOGRADER_ROOT": str(root), "OFFRL_GRADER_PYTHON": str(ROOT / ".venv" / "bin" / "python"),
+           "OFFRL_GRADER_PARTS": "1b 3f 4a"}
+    run = subprocess.run(["bash", str(root / "source" / "run_autograder")], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    results = json.loads((root / "results" / "results.json").read_text())
+    valid_gradescope(results)
+    assert results["score"] == 10 + 15 + 5, summary_table(results)
+    where = subprocess.run([env["OFFRL_GRADER_PYTHON"], "-c", "import offrl, autograder; print(offrl.__file__, autograder.__file__)"],
+                           cwd=root / "source", env={**env, "PYTHONPATH": str(root / "source" / "assignment")},
+                           capture_output=True, text=True).stdout
+    assert where.count(str(root / "source")) == 2, where  # the zip's own copies, not the checkout's
