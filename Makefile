@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 DATASET ?= pointmaze-medium-stitch-v0
 SEEDS  ?= 0 1 2
 
-.PHONY: setup demo test datasets reference-curves bench clean release release-check student-zip
+.PHONY: setup demo test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate
 
 setup: $(STAMP)
 
@@ -44,8 +44,27 @@ release-check: setup
 student-zip: setup
 	$(PY) tools/release.py zip --zip dist/student-release.zip
 
+# Grading. SUBMISSION is a folder or zip holding filtered_bc.py, awr.py and iql.py.
+SUBMISSION ?= solutions
+RESULTS ?= results/results.json
+SUBMISSIONS ?= submissions
+JOBS ?= 2
+grade: setup
+	$(PY) -m autograder grade $(SUBMISSION) --out $(RESULTS)
+
+batch: setup
+	$(PY) -m autograder batch $(SUBMISSIONS) --jobs $(JOBS) --out results/gradebook.csv
+
+gradescope: setup
+	$(PY) -m autograder gradescope --out dist/gradescope-autograder.zip
+
+# Part 4's thresholds from the reference over seeds 0 1 2 (writes autograder/thresholds.json).
+calibrate: setup
+	$(PY) -m autograder calibrate --seeds $(SEEDS)
+
 bench: setup
 	$(PY) -m offrl.bench
+	$(PY) -m autograder.bench
 
 clean:
 	rm -rf results dist build

@@ -41,6 +41,7 @@ LEARNING = {
                what="IQL's value ranks the maze's cells by their distance to the goal"),
 }
 LEARNING_SEED = 0
+PART_SECONDS: dict[str, float] = {}  # wall seconds of each part's child in the last grading (for the instructor)
 
 
 class SubmissionError(ValueError):
@@ -209,6 +210,7 @@ def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
     child = sandbox.run_child(request, files, [],
                               sandbox.Limits(**{**limits.__dict__, "wall_seconds": min(limits.wall_seconds,
                                                                                        part.wall_seconds)}), slot)
+    PART_SECONDS[part.id] = round(child.wall_seconds, 2)
     failure = _child_failure(child.payload, child.error)
     results = []
     answers = child.payload.get("results", []) if failure is None else []
@@ -247,6 +249,7 @@ def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.L
     child = sandbox.run_child(request, files, [folder],
                               sandbox.Limits(**{**limits.__dict__, "wall_seconds": max(limits.wall_seconds, 120),
                                                 "cpu_seconds": max(limits.cpu_seconds, 120)}), slot)
+    PART_SECONDS[part_id] = round(child.wall_seconds, 2)
     failure = _child_failure(child.payload, child.error)
     if failure is None:
         result = child.payload["results"][0] if child.payload["results"] else None
@@ -272,6 +275,7 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
     """Grade and write `out` (Gradescope format). Never raises for anything the submission does."""
     start = time.monotonic()
     limits = limits or sandbox.Limits()
+    PART_SECONDS.clear()
     try:
         files = read_submission(submission)
         unit = [p for p in unit_parts() if parts is None or p.id in parts]
@@ -288,7 +292,8 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
         results = {"score": round(sum(t.score for t in tests), 4), "tests": [t.to_json() for t in tests],
                    "output": notice + f"Graded in {time.monotonic() - start:.0f} s; sandbox: {sandbox.sandbox_level()}.",
                    "execution_time": round(time.monotonic() - start, 1), "visibility": "visible",
-                   "stdout_visibility": "hidden"}
+                   "stdout_visibility": "hidden", "extra_data": {"part_seconds": dict(sorted(PART_SECONDS.items())),
+                                                                 "sandbox": sandbox.sandbox_level()}}
     except SubmissionError as err:
         results = {"score": 0, "tests": [], "output": f"The submission could not be read: {err}",
                    "execution_time": round(time.monotonic() - start, 1)}
