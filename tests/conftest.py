@@ -1,3 +1,4 @@
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -21,23 +22,16 @@ def embedded():
     return load_transitions(DATASET)
 
 
-def make_transitions(rewards, ends, terminal_ends=(), obs_dim=3, act_dim=2, seed=0):
-    """A small synthetic dataset: episodes end at `ends`; those in `terminal_ends` are terminals."""
-    import numpy as np
+def _public_helpers():
+    """The public sanity tests' helpers (assignment/tests/conftest.py), shared rather than copied."""
+    spec = importlib.util.spec_from_file_location("public_test_helpers", ROOT / "assignment" / "tests" / "conftest.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
-    from offrl.data import Transitions
 
-    n = len(rewards)
-    rng = np.random.default_rng(seed)
-    episode_end = np.zeros(n, bool)
-    episode_end[list(ends)] = True
-    terminals = np.zeros(n, bool)
-    terminals[list(terminal_ends)] = True
-    return Transitions(observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
-                       actions=rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
-                       rewards=np.asarray(rewards, np.float32),
-                       next_observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
-                       terminals=terminals, timeouts=episode_end & ~terminals)
-
+_helpers = _public_helpers()
+make_transitions = _helpers.transitions
+random_batch = _helpers.random_batch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

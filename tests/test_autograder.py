@@ -139,7 +139,7 @@ def test_smuggled_inputs_never_reach_the_feedback(tmp_path):
     for t in results["tests"]:
         assert "raised ValueError at filtered_bc.py:" in t["output"], t
         message = t["output"].split("filtered_bc.py:")[1].split(": ", 1)[1]
-        assert message.strip("# ") and not any(ch.isdigit() for ch in message), message
+        assert "#" in message and not any(ch.isdigit() for ch in message), message
 
 
 def test_batch_grades_a_class_and_survives_broken_submissions(tmp_path):

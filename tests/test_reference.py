@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import make_transitions
-from offrl.data import Batch
+from conftest import make_transitions, random_batch
 from offrl.networks import GaussianPolicy, ValueNet
 
 
@@ -112,19 +111,13 @@ def test_soft_update_is_polyak_in_place(reference):
     assert target.weight is weight_object
 
 
-def _batch(n=32, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return Batch(torch.randn(n, 4, generator=g), torch.rand(n, 2, generator=g) * 2 - 1, -torch.ones(n),
-                 torch.randn(n, 4, generator=g), (torch.rand(n, generator=g) < 0.2).float())
-
-
 def test_iql_update_follows_the_official_order(reference):
     """Rebuild one update by hand from the same start: V step, actor with V_new, Q with V_new(s'), targets."""
     torch.manual_seed(0)
     cfg = reference.iql.IQLConfig(hidden=32, tau=0.1)
     agent = reference.iql.IQL(4, 2, cfg)
     manual = copy.deepcopy(agent)
-    batch = _batch()
+    batch = random_batch()
     metrics = agent.update(batch)
 
     s, a, r, s2, d = batch.observations, batch.actions, batch.rewards, batch.next_observations, batch.terminals
@@ -159,7 +152,7 @@ def test_iql_targets_move_slowly_and_losses_stay_finite(reference):
     agent = reference.iql.IQL(4, 2, reference.iql.IQLConfig(hidden=32))
     start = [p.clone() for p in agent.q_target.parameters()]
     for k in range(20):
-        metrics = agent.update(_batch(seed=k))
+        metrics = agent.update(random_batch(seed=k))
     assert all(np.isfinite(v) for v in metrics.values())
     moved = sum((p - s).abs().sum().item() for p, s in zip(agent.q_target.parameters(), start))
     online = sum((p - s).abs().sum().item() for p, s in zip(agent.q.parameters(), start))
@@ -169,7 +162,7 @@ def test_iql_targets_move_slowly_and_losses_stay_finite(reference):
 def test_awr_update_fits_value_toward_returns(reference):
     torch.manual_seed(0)
     agent = reference.awr.AWR(4, 2, reference.awr.AWRConfig(hidden=32, lr=1e-2))
-    batch = _batch()
+    batch = random_batch()
     batch.returns = torch.full((32,), -5.0)
     first = agent.update(batch)["value_loss"]
     for _ in range(100):

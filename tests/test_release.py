@@ -108,6 +108,7 @@ def test_student_zip_holds_what_a_student_needs_and_nothing_else(student_zip):
     assert top >= {"offrl", "tests", "datasets", "HOMEWORK.md", "pyproject.toml", "filtered_bc.py", "awr.py", "iql.py"}
     assert not top & {"solutions", "autograder", "tools", ".ci", "Makefile"}
     assert "offrl-homework/datasets/pointmaze-medium-stitch-v0/data/main_data.hdf5" in names
+    assert "offrl-homework/notebooks/reference_curves.json" in names
     assert not any("__pycache__" in n for n in names)
     assert stub == (ROOT / "assignment" / "iql.py").read_text()
     assert release.check(student_zip) == []
@@ -140,3 +141,7 @@ def test_student_zip_installs_and_runs_its_public_tests(student_zip, tmp_path):
                            cwd=kit, env=env, capture_output=True, text=True, timeout=600)
     assert train.returncode == 0, train.stderr[-3000:]
     assert (kit / "run" / "final.json").is_file()
+    compare = subprocess.run([python, "-m", "offrl.compare", "run"], cwd=kit, env=env, capture_output=True, text=True,
+                             timeout=300)
+    assert compare.returncode == 0, compare.stderr[-3000:]
+    assert (kit / "run" / "comparison.png").is_file()

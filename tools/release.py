@@ -172,6 +172,9 @@ def zip_members() -> dict[str, Path | str]:
     for path in sorted((ROOT / "datasets").rglob("*")):
         if path.is_file() and "__pycache__" not in path.parts:
             members[str(path.relative_to(ROOT))] = path
+    curves = ROOT / "notebooks" / "reference_curves.json"
+    if curves.is_file():
+        members["notebooks/reference_curves.json"] = curves
     notebooks = ROOT / "notebooks" / "release"
     if notebooks.is_dir():
         for path in sorted(notebooks.rglob("*.ipynb")):

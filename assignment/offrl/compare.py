@@ -37,10 +37,11 @@ def main(argv=None) -> int:
     curves = {f"reference {algo}": runs for algo, runs in ref["curves"].items()}
     mine = f"yours: {config['algo']}"
     curves[mine] = [read_curve(args.run)]
+    name = LABELS.get(config["algo"], config["algo"])
     LABELS.update({f"reference {a}": f"reference {LABELS.get(a, a)}" for a in ref["curves"]})
-    LABELS[mine] = f"your {LABELS.get(config['algo'], config['algo'])}"
+    LABELS[mine] = f"your {name}"
     out = args.run / "comparison.png"
-    plot_learning_curves(curves, out, title=f"Your {config['algo']} against the reference baselines")
+    plot_learning_curves(curves, out, title=f"Your {name} against the reference baselines")
     print(f"wrote {out}")
     return 0
 

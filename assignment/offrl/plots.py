@@ -61,8 +61,11 @@ def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_traject
         for axis, key in ((ax, "normalized_score"), (ax_success, "success_rate")):
             values = np.asarray([r[key] for r in runs], dtype=float) * (100 if key == "success_rate" else 1)
             mean, std = values.mean(0), values.std(0)
+            low, high = mean - std, mean + std
+            if key == "success_rate":  # a rate stays within 0-100%
+                low, high = np.clip(low, 0, 100), np.clip(high, 0, 100)
             axis.plot(steps, mean, label=label, **style)
-            axis.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.2)
+            axis.fill_between(steps, low, high, color=style["color"], alpha=0.2)
     ax.axhline(100, color="k", ls=":", lw=1, label="controller driving the whole route (= 100)")
     if best_trajectory is not None:
         ax.axhline(best_trajectory, color="tab:red", ls="--", lw=1.5,

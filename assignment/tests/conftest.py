@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import torch
+
 from offrl import impl
-from offrl.data import Transitions
+from offrl.data import Batch, Transitions
 
 HERE = Path(__file__).resolve().parent
 
@@ -46,3 +48,10 @@ def transitions(rewards, ends, terminal_ends=(), obs_dim=3, act_dim=2, seed=0) -
                        rewards=np.asarray(rewards, np.float32),
                        next_observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
                        terminals=terminals, timeouts=episode_end & ~terminals)
+
+
+def random_batch(n=32, seed=0) -> Batch:
+    """A minibatch of random 4-D observations and 2-D actions, -1 rewards, about 20% terminals."""
+    g = torch.Generator().manual_seed(seed)
+    return Batch(torch.randn(n, 4, generator=g), torch.rand(n, 2, generator=g) * 2 - 1, -torch.ones(n),
+                 torch.randn(n, 4, generator=g), (torch.rand(n, generator=g) < 0.2).float())

@@ -4,7 +4,7 @@ import copy
 
 import torch
 
-from offrl.data import Batch
+from conftest import random_batch
 
 
 def test_part3a_expectile_loss_by_hand(student):
@@ -51,18 +51,12 @@ def test_part3e_soft_update_in_place(student):
     assert not any(p.requires_grad and p.grad is not None for p in target.parameters())
 
 
-def _batch(n=32, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return Batch(torch.randn(n, 4, generator=g), torch.rand(n, 2, generator=g) * 2 - 1, -torch.ones(n),
-                 torch.randn(n, 4, generator=g), (torch.rand(n, generator=g) < 0.2).float())
-
-
 def test_part3f_update_changes_every_network_and_targets_slowly(student):
     torch.manual_seed(0)
     agent = student.iql.IQL(4, 2, student.iql.IQLConfig(hidden=32))
     start = {name: [p.clone() for p in getattr(agent, name).parameters()]
              for name in ("value", "policy", "q", "q_target")}
-    metrics = agent.update(_batch())
+    metrics = agent.update(random_batch())
     assert {"value_loss", "policy_loss", "q_loss"} <= set(metrics)
     for name in ("value", "policy", "q"):
         assert any(not torch.equal(p, s) for p, s in zip(getattr(agent, name).parameters(), start[name])), \
@@ -77,7 +71,7 @@ def test_part3f_value_step_uses_the_target_critics(student):
     torch.manual_seed(0)
     agent = student.iql.IQL(4, 2, student.iql.IQLConfig(hidden=32))
     probe = copy.deepcopy(agent)
-    batch = _batch()
+    batch = random_batch()
     with torch.no_grad():
         for p in probe.q.parameters():  # the online critics differ from the targets: V must ignore them
             p.add_(torch.randn_like(p))
