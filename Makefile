@@ -6,7 +6,9 @@ STAMP  := $(VENV)/.installed
 DATASET ?= pointmaze-medium-stitch-v0
 SEEDS  ?= 0 1 2
 
-.PHONY: setup demo test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate
+NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
+
+.PHONY: notebooks notebooks-release setup demo test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate
 
 setup: $(STAMP)
 
@@ -15,7 +17,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,notebooks]"
 	touch $(STAMP)
 
 demo: setup
@@ -42,7 +44,7 @@ release-check: setup
 	$(PY) tools/release.py check
 
 student-zip: setup
-	$(PY) tools/release.py zip --zip dist/student-release.zip
+	$(NOTEBOOKS_ENV) $(PY) tools/release.py zip --zip dist/student-release.zip
 
 # Grading. SUBMISSION is a folder or zip holding filtered_bc.py, awr.py and iql.py.
 SUBMISSION ?= solutions
@@ -61,6 +63,17 @@ gradescope: setup
 # Part 4's thresholds from the reference over seeds 0 1 2 (writes autograder/thresholds.json).
 calibrate: setup
 	$(PY) -m autograder calibrate --seeds $(SEEDS)
+
+# nbgrader: the student notebooks (no solutions, no hidden tests) in notebooks/release/offrl/.
+notebooks-release: setup
+	cd notebooks && $(NOTEBOOKS_ENV) nbgrader generate_assignment offrl --force
+
+# Run every source notebook top to bottom with the reference files (full mode; OFFRL_QUICK=1 for CI's
+# quick mode) into results/notebooks/, figures included.
+notebooks: setup
+	rm -rf results/notebooks && mkdir -p results/notebooks && cp notebooks/source/offrl/*.ipynb results/notebooks/
+	cd results/notebooks && $(NOTEBOOKS_ENV) OFFRL_IMPL=$(CURDIR)/solutions jupyter nbconvert --execute --to notebook \
+		--inplace --ExecutePreprocessor.timeout=3600 *.ipynb
 
 bench: setup
 	$(PY) -m offrl.bench

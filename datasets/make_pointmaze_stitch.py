@@ -32,8 +32,12 @@ from offrl.maze import MazeTask, PointMazeTask, WaypointController, bfs_distance
 DATASET_ID = "pointmaze-medium-stitch-v0"
 
 
-def generate_episodes(episodes: int, horizon: int, max_hops: int, seed: int) -> list[dict]:
-    """Episodes as dicts of arrays: observations [T+1, 4], actions [T, 2], rewards, terminations, truncations."""
+def generate_episodes(episodes: int, horizon: int, max_hops: int, seed: int, noise_std: float = 0.4,
+                      target_cell=None) -> list[dict]:
+    """Episodes as dicts of arrays: observations [T+1, 4], actions [T, 2], rewards, terminations, truncations.
+
+    With `target_cell` every episode drives to that one cell (from any start), so that with noise_std = 0
+    the action is a function of the state: a dataset without action variability."""
     env = PointMazeTask()
     rng = np.random.default_rng(seed)
     starts = [cell for cell in free_cells(env.maze_map) if cell != env.task.goal_cell]
@@ -42,8 +46,8 @@ def generate_episodes(episodes: int, horizon: int, max_hops: int, seed: int) -> 
         start = starts[rng.integers(len(starts))]
         hops = bfs_distances(env.maze_map, start)
         targets = sorted(cell for cell, d in hops.items() if 1 <= d <= max_hops)
-        target = targets[rng.integers(len(targets))]
-        controller = WaypointController(env, target, rng)
+        target = targets[rng.integers(len(targets))] if target_cell is None else tuple(target_cell)
+        controller = WaypointController(env, target, rng, noise_std=noise_std)
         obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"reset_cell": start})
         observations, actions, rewards, terminations = [obs], [], [], []
         for _ in range(horizon):

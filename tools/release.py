@@ -146,6 +146,9 @@ def check(zip_path: Path | None = None) -> list[str]:
         problems += [f"leaked solution line: {leak}" for leak in find_leaks(zip_texts(zip_path), secrets)]
         with zipfile.ZipFile(zip_path) as z:
             names = z.namelist()
+        texts = zip_texts(zip_path)
+        problems += [f"{where} holds an nbgrader solution or hidden-test marker" for where, text in texts.items()
+                     if "### BEGIN SOLUTION" in text or "BEGIN HIDDEN TESTS" in text]
         problems += [f"{zip_path.name} holds {n}: instructors only" for n in names
                      if n.split("/")[1:2] in (["solutions"], ["autograder"], ["tools"]) or n.startswith("solutions/")]
     return problems
@@ -175,11 +178,33 @@ def zip_members() -> dict[str, Path | str]:
     curves = ROOT / "notebooks" / "reference_curves.json"
     if curves.is_file():
         members["notebooks/reference_curves.json"] = curves
-    notebooks = ROOT / "notebooks" / "release"
-    if notebooks.is_dir():
-        for path in sorted(notebooks.rglob("*.ipynb")):
-            members[f"notebooks/{path.relative_to(notebooks)}"] = path
+    members.update({f"notebooks/{name}": text for name, text in released_notebooks().items()})
     return members
+
+
+def released_notebooks() -> dict[str, str]:
+    """The student versions of the nbgrader notebooks: `nbgrader generate_assignment` in a scratch copy of
+    the course, so that the checkout's own course folder and gradebook stay untouched."""
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+
+    course = ROOT / "notebooks"
+    if not (course / "source").is_dir():
+        return {}
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copy(course / "nbgrader_config.py", tmp)
+        shutil.copytree(course / "source", Path(tmp) / "source", ignore=shutil.ignore_patterns("runs", "figures",
+                                                                                              ".ipynb_checkpoints"))
+        env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
+        for assignment in sorted(p.name for p in (Path(tmp) / "source").iterdir() if p.is_dir()):
+            run = subprocess.run([sys.executable, "-m", "nbgrader", "generate_assignment", assignment, "--force"],
+                                 cwd=tmp, env=env, capture_output=True, text=True)
+            if run.returncode != 0 or "ERROR" in run.stderr:
+                raise ReleaseError(f"nbgrader generate_assignment {assignment} failed:\n{run.stderr[-2000:]}")
+        release = Path(tmp) / "release"
+        return {str(p.relative_to(release)): p.read_text() for p in sorted(release.rglob("*.ipynb"))}
 
 
 def build_zip(path: Path) -> Path:

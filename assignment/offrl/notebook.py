@@ -1,0 +1,123 @@
+"""Helpers for the notebooks: quick or full mode, training runs as curves, figures saved as PNG.
+
+    OFFRL_QUICK=1      run every experiment short, on one seed (what CI does; a few minutes in all)
+    OFFRL_IMPL=...     which student files the notebooks use: `assignment` (yours, the default), `solutions`
+                       (the instructors' reference) or a folder
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from offrl import impl as impl_loader
+from offrl.data import DEFAULT_DATASET, kit_root, load_metadata
+from offrl.train import train
+
+QUICK = os.environ.get("OFFRL_QUICK", "0") == "1"
+IMPL = os.environ.get("OFFRL_IMPL", "assignment")
+FIGURES = Path("figures")
+RUNS = Path("runs")
+
+
+def steps(full: int, quick: int) -> int:
+    return quick if QUICK else full
+
+
+def seeds(full=(0, 1, 2)) -> list[int]:
+    return [0] if QUICK else list(full)
+
+
+def student():
+    """Your three files (or OFFRL_IMPL's); a part you have not written raises NotImplementedError when used."""
+    return impl_loader.load(IMPL)
+
+
+def run(algo: str, n_steps: int, seed_list, overrides: dict | None = None, tag: str = "",
+        dataset: str = DEFAULT_DATASET, eval_episodes: int | None = None) -> list[dict]:
+    """Train `algo` once per seed with the notebook's implementation; return one curve per seed."""
+    curves = []
+    eval_every = max(n_steps // 8, 1)
+    for seed in seed_list:
+        out = RUNS / f"{algo}{tag}" / f"seed{seed}"
+        final = train(algo, dataset=dataset, impl=IMPL, steps=n_steps, seed=seed, eval_every=eval_every,
+                      eval_episodes=eval_episodes or (5 if QUICK else 20), out=out, overrides=overrides,
+                      progress=True)
+        curves.append({"seed": seed, "out": str(out), "final": final, **read_curve(out)})
+    return curves
+
+
+def read_curve(out: Path) -> dict:
+    from offrl.demo import read_curve as read
+
+    return read(Path(out))
+
+
+def reference_curves() -> dict:
+    return json.loads((kit_root() / "notebooks" / "reference_curves.json").read_text())
+
+
+def best_trajectory_score(dataset: str = DEFAULT_DATASET) -> float | None:
+    from offrl.data import dataset_path
+
+    summary = dataset_path(dataset) / "summary.json"
+    return json.loads(summary.read_text()).get("best_trajectory_normalized_score") if summary.is_file() else None
+
+
+def task_cells(dataset: str = DEFAULT_DATASET):
+    """The maze map, start cell and goal cell of the dataset's evaluation task."""
+    from offrl.maze import MAZES, MazeTask
+
+    kwargs = json.loads(load_metadata(dataset)["eval_env_spec"]).get("kwargs", {})
+    task = MazeTask(**{k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items()})
+    return MAZES[task.maze], task.start_cell, task.goal_cell
+
+
+def save(fig, name: str) -> Path:
+    """Save a figure as figures/<name>.png next to the notebook and show it."""
+    FIGURES.mkdir(exist_ok=True)
+    path = FIGURES / f"{name}.png"
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.show()
+    return path
+
+
+def mean_and_spread(curves: list[dict], key: str = "normalized_score"):
+    values = np.asarray([c[key] for c in curves], dtype=float)
+    return np.asarray(curves[0]["step"]), values.mean(0), values.std(0)
+
+
+def make_dataset(name: str, episodes: int, **generate) -> Path:
+    """A variant of the embedded dataset (same task and reference scores), written under runs/datasets/."""
+    import importlib.util
+    import sys
+
+    path = kit_root() / "datasets" / "make_pointmaze_stitch.py"
+    spec = importlib.util.spec_from_file_location("make_pointmaze_stitch", path)
+    generator = sys.modules["make_pointmaze_stitch"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(generator)
+    metadata = load_metadata(DEFAULT_DATASET)
+    refs = {k: metadata[k] for k in ("ref_min_score", "ref_max_score")}
+    data = generator.generate_episodes(episodes, horizon=25, max_hops=3, seed=1, **generate)
+    out = RUNS / "datasets"
+    generator.write_minari(data, out, name, refs, 25, f"variant of {DEFAULT_DATASET}: {generate}")
+    return out / name
+
+
+def load_policy(run_dir: str | Path):
+    """The final policy a run saved (policy.pt), rebuilt with the run's network size."""
+    import torch
+
+    from offrl.networks import GaussianPolicy
+
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    state = torch.load(run_dir / "policy.pt", weights_only=True)
+    obs_dim = len(config["normalizer"]["mean"])
+    policy = GaussianPolicy(obs_dim, state["log_std"].shape[0], config["config"]["hidden"], config["config"]["layers"])
+    policy.load_state_dict(state)
+    return policy, config["normalizer"]
