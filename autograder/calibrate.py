@@ -5,7 +5,6 @@ a learning check)."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 from autograder import sandbox
 from autograder.grade import (LEARNING, THRESHOLDS, _case_failure, _child_failure, learning_case, learning_inputs,

@@ -4,6 +4,7 @@ write a Gradescope results.json. The trusted grader alone writes the results, wh
 
 from __future__ import annotations
 
+import atexit
 import io
 import json
 import os
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from autograder import probes, sandbox
-from autograder.checks import Check, Part, spearman, unit_parts
+from autograder.checks import Part, spearman, unit_parts
 
 STUDENT_FILES = ("filtered_bc.py", "awr.py", "iql.py")
 MAX_FILE_BYTES = 512 * 1024
@@ -114,6 +115,7 @@ def learning_inputs() -> tuple[Path, dict]:
 
     data = load_transitions(DATASET)
     folder = Path(tempfile.mkdtemp(prefix="offrl-grader-data-"))
+    atexit.register(shutil.rmtree, folder, True)
     os.chmod(folder, 0o755)
     data_file = folder / "transitions.npz"
     np.savez(data_file, **{k: getattr(data, k) for k in ("observations", "actions", "rewards", "next_observations",
@@ -339,8 +341,3 @@ def part_scores(results: dict) -> dict[str, float]:
         part = t["name"].split()[1][0]
         scores[part] = scores.get(part, 0.0) + t["score"]
     return scores
-
-
-def cleanup() -> None:
-    if learning_inputs.cache_info().currsize:
-        shutil.rmtree(learning_inputs()[0], ignore_errors=True)

@@ -8,8 +8,6 @@ sides start from identical weights. This file holds no expected values and no re
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
@@ -245,7 +243,3 @@ def describe_exception(err: BaseException) -> str:
             break
     message = re.sub(r"[-+]?\d[\d.eE+-]*", "#", str(err))[:160]
     return f"{type(err).__name__}{where}: {message}" if message else f"{type(err).__name__}{where}"
-
-
-def finite(x: float) -> bool:
-    return isinstance(x, float) and math.isfinite(x)

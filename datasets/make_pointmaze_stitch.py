@@ -102,7 +102,6 @@ def summarize(episodes: list[dict], refs: dict, task: MazeTask) -> dict:
 
 
 def write_minari(episodes: list[dict], out: Path, dataset_id: str, refs: dict, horizon: int, description: str):
-    import gymnasium as gym
     import minari
     from minari.data_collector import EpisodeBuffer
 

@@ -4,7 +4,6 @@ import importlib.util
 import json
 
 import numpy as np
-import pytest
 
 from conftest import DATASET, ROOT
 from offrl.data import dataset_path, episode_slices

@@ -34,7 +34,7 @@ def test_each_algorithm_trains_and_writes_its_logs(algo, tmp_path):
 def test_same_seed_same_run_other_seed_other_run(tmp_path):
     a = train("iql", out=tmp_path / "a", seed=3, progress=False, **SHORT)
     b = train("iql", out=tmp_path / "b", seed=3, progress=False, **SHORT)
-    c = train("iql", out=tmp_path / "c", seed=4, progress=False, **SHORT)
+    train("iql", out=tmp_path / "c", seed=4, progress=False, **SHORT)
     keep = lambda rows: [{k: v for k, v in r.items() if "seconds" not in k} for r in rows]
     assert keep(_rows(tmp_path / "a")) == keep(_rows(tmp_path / "b"))
     assert keep(_rows(tmp_path / "a")) != keep(_rows(tmp_path / "c"))

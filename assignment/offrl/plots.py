@@ -73,7 +73,7 @@ def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_traject
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("normalized score (0 = random, 100 = controller)")
     ax.set_title(title or "Offline RL on the stitching maze: does the method beat the data?", fontsize=10)
-    ax.legend(fontsize=8, loc="center right")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     ax_success.set_xlabel("gradient steps")
     ax_success.set_ylabel("episodes reaching the goal (%)")
     ax_success.set_ylim(-5, 105)
@@ -98,9 +98,9 @@ def plot_rollouts(paths_by_algo: dict[str, list[np.ndarray]], maze_map, start_ce
         rate = "" if success_by_algo is None else f": {100 * success_by_algo[algo]:.0f}% reach the goal"
         ax.set_title(f"{LABELS.get(algo, algo)}{rate}", fontsize=9)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper right", fontsize=8)
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8)
     fig.suptitle("Final policies from the start cell (deterministic actions, one line per evaluation episode)",
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=130)
     plt.close(fig)
