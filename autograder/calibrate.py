@@ -7,8 +7,7 @@ from __future__ import annotations
 import json
 
 from autograder import sandbox
-from autograder.grade import (LEARNING, THRESHOLDS, _case_failure, _child_failure, learning_case, learning_inputs,
-                              learning_metric)
+from autograder.grade import LEARNING, THRESHOLDS, learning_inputs, learning_metric, run_learning
 
 MARGIN = {"4a": ("max", 1.5), "4b": ("max", 1.3), "4c": ("min", 0.25)}
 METRIC = {"4a": "mean squared action error on top-10% states", "4b": "mean squared error of V to the returns",
@@ -19,20 +18,16 @@ def calibrate(seeds: list[int]) -> int:
     from offrl.data import kit_root
 
     files = {f"{n}.py": (kit_root() / "solutions" / f"{n}.py").read_bytes() for n in ("filtered_bc", "awr", "iql")}
-    folder, inputs = learning_inputs()
+    _, inputs = learning_inputs()
     out = {}
     for part_id, spec in LEARNING.items():
         measured = []
         for seed in seeds:
-            needed = [spec["file"]] + (["awr"] if spec["file"] == "iql" else [])
-            request = {"probe": "learn", "files": needed, "cases": [learning_case(part_id, seed=seed)]}
-            child = sandbox.run_child(request, files, [folder],
-                                      sandbox.Limits(wall_seconds=300, cpu_seconds=300))
-            failure = _child_failure(child.payload, child.error) or \
-                _case_failure(child.payload["results"][0], {}, lambda s, r: None)
+            result, failure, child = run_learning(part_id, files, sandbox.Limits(wall_seconds=300, cpu_seconds=300),
+                                                  seed=seed)
             if failure:
                 raise RuntimeError(f"the reference failed part {part_id}: {failure}\n{child.log_tail}")
-            measured.append(learning_metric(part_id, child.payload["results"][0], inputs[part_id]["targets"]))
+            measured.append(learning_metric(part_id, result, inputs[part_id]["targets"]))
             print(f"{part_id} seed {seed}: {measured[-1]:.4f} ({child.wall_seconds:.1f} s)")
         direction, margin = MARGIN[part_id]
         threshold = max(measured) * margin if direction == "max" else min(measured) - margin

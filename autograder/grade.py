@@ -14,7 +14,7 @@ import time
 import traceback
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -209,9 +209,8 @@ def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
         return [TestResult(f"{label}: {c.name}", 0, c.points, f"{', '.join(missing)} is missing from the submission")
                 for c in part.checks]
     request = {"probe": part.probe, "files": part.files, "cases": cases}
-    child = sandbox.run_child(request, files, [],
-                              sandbox.Limits(**{**limits.__dict__, "wall_seconds": min(limits.wall_seconds,
-                                                                                       part.wall_seconds)}), slot)
+    child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=min(limits.wall_seconds,
+                                                                                   part.wall_seconds)), slot)
     PART_SECONDS[part.id] = round(child.wall_seconds, 2)
     failure = _child_failure(child.payload, child.error)
     results = []
@@ -239,28 +238,40 @@ def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
     return results
 
 
-def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, slot: int) -> TestResult:
-    spec = LEARNING[part_id]
-    name = f"Part {part_id} (learning check): {spec['what']}"
-    needed = [f"{spec['file']}.py"] + (["awr.py"] if spec["file"] == "iql" else [])
-    missing = [f for f in needed if f not in files]
-    if missing:
-        return TestResult(name, 0, spec["points"], f"{', '.join(missing)} is missing from the submission")
-    folder, inputs = learning_inputs()
-    request = {"probe": "learn", "files": [f[:-3] for f in needed], "cases": [learning_case(part_id)]}
-    child = sandbox.run_child(request, files, [folder],
-                              sandbox.Limits(**{**limits.__dict__, "wall_seconds": max(limits.wall_seconds, 120),
-                                                "cpu_seconds": max(limits.cpu_seconds, 120)}), slot)
-    PART_SECONDS[part_id] = round(child.wall_seconds, 2)
+def learning_files(part_id: str) -> list[str]:
+    """The student files a learning check imports (iql.py imports awr.py)."""
+    file = LEARNING[part_id]["file"]
+    return [file] + (["awr"] if file == "iql" else [])
+
+
+def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, slot: int = 0,
+                 seed: int | None = None) -> tuple[dict | None, str | None, sandbox.ChildResult]:
+    """Train the part's algorithm in a sandboxed child: (its answer, why there is none, the child)."""
+    folder, _ = learning_inputs()
+    request = {"probe": "learn", "files": learning_files(part_id), "cases": [learning_case(part_id, seed=seed)]}
+    child = sandbox.run_child(request, files, [folder], limits, slot)
     failure = _child_failure(child.payload, child.error)
+    result = None
     if failure is None:
         result = child.payload["results"][0] if child.payload["results"] else None
         failure = _case_failure(result, {}, lambda s, r: None)
+    return result, failure, child
+
+
+def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, slot: int) -> TestResult:
+    spec = LEARNING[part_id]
+    name = f"Part {part_id} (learning check): {spec['what']}"
+    missing = [f"{f}.py" for f in learning_files(part_id) if f"{f}.py" not in files]
+    if missing:
+        return TestResult(name, 0, spec["points"], f"{', '.join(missing)} is missing from the submission")
+    longer = replace(limits, wall_seconds=max(limits.wall_seconds, 120), cpu_seconds=max(limits.cpu_seconds, 120))
+    result, failure, child = run_learning(part_id, files, longer, slot)
+    PART_SECONDS[part_id] = round(child.wall_seconds, 2)
     if failure:
         return TestResult(name, 0, spec["points"], failure)
     limit = thresholds()[part_id]
     try:
-        value = learning_metric(part_id, result, inputs[part_id]["targets"])
+        value = learning_metric(part_id, result, learning_inputs()[1][part_id]["targets"])
     except (ValueError, TypeError, KeyError):
         return TestResult(name, 0, spec["points"], "the trained networks' outputs could not be read")
     ok = value <= limit["threshold"] if limit["direction"] == "max" else value >= limit["threshold"]

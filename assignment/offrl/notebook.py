@@ -16,6 +16,7 @@ import numpy as np
 
 from offrl import impl as impl_loader
 from offrl.data import DEFAULT_DATASET, kit_root, load_metadata
+from offrl.demo import read_curve
 from offrl.train import train
 
 QUICK = os.environ.get("OFFRL_QUICK", "0") == "1"
@@ -49,12 +50,6 @@ def run(algo: str, n_steps: int, seed_list, overrides: dict | None = None, tag: 
                       progress=True)
         curves.append({"seed": seed, "out": str(out), "final": final, **read_curve(out)})
     return curves
-
-
-def read_curve(out: Path) -> dict:
-    from offrl.demo import read_curve as read
-
-    return read(Path(out))
 
 
 def reference_curves() -> dict:
