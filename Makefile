@@ -60,9 +60,9 @@ batch: setup
 gradescope: setup
 	$(PY) -m autograder gradescope --out dist/gradescope-autograder.zip
 
-# Part 4's thresholds from the reference over seeds 0 1 2 (writes autograder/thresholds.json).
+# Part 4's thresholds from the reference over seeds 0-9, its pass rate on seeds 10-19 (writes autograder/thresholds.json).
 calibrate: setup
-	$(PY) -m autograder calibrate --seeds $(SEEDS)
+	$(PY) -m autograder calibrate
 
 # nbgrader: the student notebooks (no solutions, no hidden tests) in notebooks/release/offrl/.
 notebooks-release: setup

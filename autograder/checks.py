@@ -40,34 +40,58 @@ class Part:
 
 # ------------------------------------------------------------------------------------------ compare
 def values(desc) -> np.ndarray:
-    return np.asarray(desc["values"], dtype=np.float64)
+    """The flat values of a description: a list of plain numbers, or ValueError."""
+    flat = desc.get("values")
+    if not isinstance(flat, list) or not all(type(x) in (int, float) for x in flat):
+        raise ValueError("values are not a flat list of numbers")
+    return np.asarray(flat, dtype=np.float64)
+
+
+def shape_of(desc) -> list[int] | None:
+    shape = desc.get("shape")
+    if not isinstance(shape, list) or len(shape) > 8 or not all(type(d) is int and 0 <= d for d in shape):
+        return None
+    return shape
+
+
+def one_digit(x: float) -> str:
+    """A number with one significant digit: all that feedback reveals of a value the student's code set."""
+    return f"{float(f'{x:.1g}'):g}"
 
 
 def same_values(student, reference, rtol=1e-4, atol=1e-5, need=("tensor",), scalar=False) -> str | None:
-    """None if the student's description matches the reference's, else a short reason (no values)."""
+    """None if the student's description matches the reference's, else a reason from a fixed vocabulary
+    (no shapes, types or values the student's code chose, except one digit of the largest difference)."""
     if reference is None:
         return None if student is None else "a gradient where none should be"
     if not isinstance(student, dict) or "kind" not in student:
         return "nothing comparable was returned" if student is None else "an unexpected answer"
     kind = student.get("kind")
     if kind not in ("tensor", "array", "number"):
-        return f"returned a {kind}, not a {' or '.join(need)}"
+        return f"returned something that is not a {' or '.join(KIND_NAMES[k] for k in need)}"
     if "tensor" in need and kind != "tensor" and reference.get("kind") == "tensor":
-        return f"returned a {kind}, expected a torch tensor"
-    s_shape, r_shape = list(student.get("shape", [])), list(reference["shape"])
+        return f"returned a {KIND_NAMES[kind]}, expected a torch tensor"
+    s_shape, r_shape = shape_of(student), list(reference["shape"])
+    if s_shape is None:
+        return "the answer could not be read"
     if scalar:
         if int(np.prod(s_shape)) != 1:
-            return f"returned shape {s_shape}, expected a scalar"
+            return "returned several values, expected a scalar"
+    elif len(s_shape) != len(r_shape):
+        return "returned the wrong number of dimensions"
     elif s_shape != r_shape:
-        return f"returned shape {s_shape}, expected {r_shape}"
+        return "returned the wrong shape"
     s, r = values(student), values(reference)
     if s.shape != r.shape:
         return "returned the wrong number of values"
     if not np.allclose(s, r, rtol=rtol, atol=atol, equal_nan=False):
         if not np.all(np.isfinite(s)):
             return "values are NaN or infinite where the reference's are finite"
-        return f"values differ (largest difference {np.max(np.abs(s - r)):.2g})"
+        return f"values differ (largest difference about {one_digit(float(np.max(np.abs(s - r))))})"
     return None
+
+
+KIND_NAMES = {"tensor": "torch tensor", "array": "numpy array", "number": "number"}
 
 
 def compare_keys(*keys, scalar_out=False, rtol=1e-4, atol=1e-5, need=("tensor",)):
@@ -106,13 +130,6 @@ def compare_keys(*keys, scalar_out=False, rtol=1e-4, atol=1e-5, need=("tensor",)
                 return why
         return None
     return compare
-
-
-def no_gradient(student: dict, reference: dict) -> str | None:
-    out = student.get("out")
-    if not isinstance(out, dict) or out.get("kind") != "tensor":
-        return "did not return a tensor"
-    return "the result still requires grad: detach it" if out.get("requires_grad") else None
 
 
 def exact_rows(student: dict, reference: dict) -> str | None:
@@ -241,7 +258,8 @@ def unit_parts() -> list[Part]:
         Part("2c", "awr_weights", "awr_weights", ["awr"], [
             Check("values of exp(A / temperature): the temperature divides", 4, weights_cases, compare_keys("out")),
             Check("the clip at max_weight binds for huge advantages", 2, huge, compare_keys("out")),
-            Check("the weights carry no gradient", 1, weights_cases[:1], no_gradient)]),
+            Check("the weights carry no gradient (checked from values: d sum(w * A) / dA = w)", 1,
+                  weights_cases[:1], compare_keys("out", "grad_through"))]),
         Part("2d", "weighted_bc_loss", "weighted_bc_loss", ["awr"], [
             Check("value of -mean(w * log pi(a|s))", 3,
                   [{**policy_case(rng, b), "weights": rng.uniform(0, 5, b).tolist()} for b in (1, 9, 40)],
@@ -262,7 +280,8 @@ def unit_parts() -> list[Part]:
         Part("3c", "iql_q_target", "iql_q_target", ["awr", "iql"], [
             Check("values of r + gamma (1 - terminal) V(s')", 3, q_target_cases[:2], compare_keys("out")),
             Check("terminals as bools or floats; gamma 0 and 1", 2, q_target_cases[2:], compare_keys("out")),
-            Check("the target carries no gradient", 1, q_target_cases[:1], no_gradient)]),
+            Check("the target carries no gradient (checked from values: d sum(y * V') / dV' = y)", 1,
+                  q_target_cases[:1], compare_keys("out", "grad_through"))]),
         Part("3d", "iql_q_loss", "iql_q_loss", ["awr", "iql"], [
             Check("value of mean((q1 - y)^2) + mean((q2 - y)^2)", 2, loss_pairs, compare_keys("out", scalar_out=True)),
             Check("gradients with respect to both critics", 2, loss_pairs[1:], compare_keys("q1_grad", "q2_grad"))]),
@@ -271,7 +290,7 @@ def unit_parts() -> list[Part]:
                   [{"seed": int(rng.integers(1 << 30)), "tau": t} for t in (0.005, 0.3, 1.0)],
                   compare_keys("out", rtol=1e-5, atol=1e-7)),
             Check("in place, and the source network untouched", 2, [{"seed": 5, "tau": 0.5}],
-                  compare_keys("in_place", "source_unchanged"))]),
+                  compare_keys("out", "held_params", "source_params", rtol=1e-5, atol=1e-7))]),
         Part("3f", "IQL.update", "iql_update", ["awr", "iql"], [
             Check("one update from identical weights: returned losses", 5, [iql_case(rng, 1)],
                   compare_keys("metrics")),

@@ -3,11 +3,14 @@
     python -I -B child.py RESULT_FD < request.json
 
 The request names the probe, the student files to load and the cases. The answer goes to RESULT_FD as
-one JSON document; whatever the student's code prints goes to stdout/stderr, which the grader ignores.
+one JSON document of plain numbers and names; whatever the student's code prints goes to stdout/stderr,
+which the grader ignores. Everything here runs beside the student's code, so the grader trusts none of it:
+it compares the numbers with the reference's and words every message itself.
 """
 
 import json
 import os
+import site
 import sys
 
 
@@ -15,6 +18,8 @@ def main() -> None:
     channel = os.fdopen(int(sys.argv[1]), "w")
     request = json.loads(sys.stdin.read())
     sys.stdin.close()
+    for folder in request.get("site", []):  # a system Python standing in for the grader's (no bubblewrap)
+        site.addsitedir(folder)
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, request["infrastructure"])  # the grader's own copy of the kit's package
     import torch
@@ -25,15 +30,11 @@ def main() -> None:
 
     try:
         modules = impl.load_modules(request["submission"], request["files"])
-    except impl.ImplementationError as err:
-        if isinstance(err.__cause__, SyntaxError) or err.__cause__ is None:  # Python's own message: safe to show
-            message = str(err).replace(request["submission"] + "/", "")
-        else:  # the student's own exception: its message could carry the inputs out, so mask it
-            file = str(err).replace(request["submission"] + "/", "").split(" does not import")[0]
-            message = f"{file} does not import: {probes.describe_exception(err.__cause__)}"
-        payload = {"status": "import_error", "message": message[:400]}
+    except impl.ImplementationError as err:  # the grader compiled the files: this is the student's exception
+        payload = {"status": "import_error", "file": os.path.basename(err.path or ""),
+                   "error": probes.describe_exception(err.__cause__ or err)}
     except BaseException as err:  # noqa: BLE001 - SystemExit at import time included
-        payload = {"status": "import_error", "message": probes.describe_exception(err)}
+        payload = {"status": "import_error", "file": None, "error": probes.describe_exception(err)}
     else:
         payload = {"status": "ok", "results": probes.run(_Namespace(modules), request["probe"], request["cases"])}
     channel.write(json.dumps(payload))

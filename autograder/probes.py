@@ -8,6 +8,8 @@ sides start from identical weights. This file holds no expected values and no re
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import torch
 
@@ -31,7 +33,7 @@ def describe(x) -> dict:
                 "values": x.astype(np.float64).reshape(-1).tolist()}
     if isinstance(x, (bool, int, float, np.floating, np.integer)) and not isinstance(x, np.bool_):
         return {"kind": "number", "shape": [], "values": [float(x)]}
-    return {"kind": type(x).__name__}
+    return {"kind": "other"}
 
 
 def grad_of(t: torch.Tensor | None):
@@ -71,7 +73,7 @@ def trajectory_returns(m, case):
 def filter_top_trajectories(m, case):
     kept = m.filtered_bc.filter_top_trajectories(transitions(case), case["top_percent"])
     if not all(hasattr(kept, f) for f in ("observations", "actions", "rewards", "terminals", "timeouts")):
-        return {"out": {"kind": type(kept).__name__}}
+        return {"out": {"kind": "other"}}
     return {"out": describe(np.asarray(kept.rewards)), "observations": describe(np.asarray(kept.observations)),
             "actions": describe(np.asarray(kept.actions)),
             "ends": describe(np.asarray(kept.terminals) | np.asarray(kept.timeouts))}
@@ -113,7 +115,16 @@ def awr_weights(m, case):
     adv = tensor(case["advantages"], case["dtype"], requires_grad=True)
     w = m.awr.awr_weights(adv * 1.0, case["temperature"], case["max_weight"]) if case["max_weight"] is not None \
         else m.awr.awr_weights(adv * 1.0, case["temperature"])
-    return {"out": describe(w)}
+    return {"out": describe(w), "grad_through": gradient_through(w, adv)}
+
+
+def gradient_through(out, leaf: torch.Tensor):
+    """d sum(out * leaf) / d leaf: exactly `out`'s values when `out` carries no gradient, something else
+    when it does. "No gradient" is thus judged by the grader from values, never from a flag."""
+    if not isinstance(out, torch.Tensor) or out.shape != leaf.shape:
+        return None
+    (out * leaf).sum().backward()
+    return grad_of(leaf.grad)
 
 
 def weighted_bc_loss(m, case):
@@ -141,7 +152,7 @@ def iql_q_target(m, case):
     terminals = torch.tensor(case["terminals"], dtype=torch.bool) if case["bool_terminals"] \
         else tensor(case["terminals"])
     y = m.iql.iql_q_target(tensor(case["rewards"]), terminals, next_v * 1.0, case["gamma"])
-    return {"out": describe(y)}
+    return {"out": describe(y), "grad_through": gradient_through(y, next_v)}
 
 
 def iql_q_loss(m, case):
@@ -156,12 +167,11 @@ def soft_update(m, case):
 
     target = seeded(case["seed"], lambda: TwinQ(3, 2, hidden=8))
     source = seeded(case["seed"] + 1, lambda: TwinQ(3, 2, hidden=8))
-    before_ids = [id(p) for p in target.parameters()]
-    source_before = flat_params(source)
+    held = list(target.parameters())  # read again after the call: only an in-place update changes these
     m.iql.soft_update(target, source, case["tau"])
     return {"out": describe(torch.tensor(flat_params(target))),
-            "in_place": [id(p) for p in target.parameters()] == before_ids,
-            "source_unchanged": flat_params(source) == source_before}
+            "held_params": describe(torch.cat([p.detach().double().reshape(-1) for p in held])),
+            "source_params": describe(torch.tensor(flat_params(source)))}
 
 
 def _batch(b: dict) -> Batch:
@@ -185,30 +195,47 @@ def iql_update(m, case):
 
 
 # ----------------------------------------------------------------------------------------- part 4
-def _learning_agent(m, case):
+_GLOBAL_RNG = threading.Lock()
+TRANSITION_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+def initial_networks(seed: int, obs_dim: int, act_dim: int, hidden: int, layers: int, names) -> dict:
+    """The kit's networks a learning check starts from, built from one seed by the child and the grader."""
+    from offrl.networks import GaussianPolicy, TwinQ, ValueNet
+
+    build = {"policy": lambda: GaussianPolicy(obs_dim, act_dim, hidden, layers),
+             "value": lambda: ValueNet(obs_dim, hidden, layers), "q": lambda: TwinQ(obs_dim, act_dim, hidden, layers)}
+    with _GLOBAL_RNG:  # the grader measures parts in threads: seeding and drawing must not interleave
+        torch.manual_seed(seed)
+        return {name: build[name]() for name in ("policy", "value", "q") if name in names}
+
+
+def plain_state(module: torch.nn.Module) -> dict:
+    return {key: {"shape": list(t.shape), "values": t.detach().double().reshape(-1).tolist()}
+            for key, t in module.state_dict().items()}
+
+
+def learn(m, case):
+    """Train the student's class from the shared initial networks; answer with the trained parameters."""
     from offrl.data import Normalizer
 
     arrays = np.load(case["data_file"], allow_pickle=False)
-    data = Transitions(**{k: arrays[k] for k in ("observations", "actions", "rewards", "next_observations",
-                                                  "terminals", "timeouts")})
+    data = Transitions(**{k: arrays[k] for k in TRANSITION_FIELDS})
     norm = Normalizer(np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32))
     module = getattr(m, case["file"])
     config = getattr(module, case["config_class"])(**case["config"])
     torch.manual_seed(case["seed"])
-    agent = getattr(module, case["class"])(data.observations.shape[1], data.actions.shape[1], config)
+    agent = getattr(module, case["class"])(case["obs_dim"], case["act_dim"], config)
+    start = initial_networks(case["seed"], case["obs_dim"], case["act_dim"], config.hidden, config.layers,
+                             case["networks"])
+    for name, net in start.items():
+        getattr(agent, name).load_state_dict(net.state_dict())
+    if "q" in start:
+        agent.q_target.load_state_dict(start["q"].state_dict())
     sampler = agent.sampler(norm.apply(data), case["seed"])
     for _ in range(case["steps"]):
         agent.update(sampler.sample())
-    return agent, torch.as_tensor(norm(np.asarray(case["probe_states"], np.float32)))
-
-
-def learn(m, case):
-    agent, states = _learning_agent(m, case)
-    with torch.no_grad():
-        out = {"actions": describe(agent.policy.act(states, deterministic=True))}
-        if hasattr(agent, "value"):
-            out["values"] = describe(agent.value(states))
-    return out
+    return {"networks": {name: plain_state(getattr(agent, name)) for name in case["networks"]}}
 
 
 PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, bc_loss, discounted_returns_to_go,
@@ -229,17 +256,15 @@ def run(modules, probe: str, cases: list[dict]) -> list[dict]:
     return results
 
 
-def describe_exception(err: BaseException) -> str:
-    """Type, the student's file and line, and the message with its numbers masked: a message cannot carry
-    the hidden inputs out to the feedback."""
-    import re
+def describe_exception(err: BaseException) -> dict:
+    """An exception as plain data: its type's name and the student file and line it was raised at. No
+    message: the grader words the feedback itself, so nothing the student's code wrote can reach it."""
     import traceback
 
-    where = ""
+    out = {"type": type(err).__name__[:40]}
     for frame in reversed(traceback.extract_tb(err.__traceback__)):
         name = frame.filename.rsplit("/", 1)[-1]
         if name in ("filtered_bc.py", "awr.py", "iql.py"):
-            where = f" at {name}:{frame.lineno}"
+            out.update(file=name, line=frame.lineno)
             break
-    message = re.sub(r"[-+]?\d[\d.eE+-]*", "#", str(err))[:160]
-    return f"{type(err).__name__}{where}: {message}" if message else f"{type(err).__name__}{where}"
+    return out

@@ -1,20 +1,30 @@
-"""Run student code in a child process that cannot hurt the grader, see its secrets, or outlive it.
+"""Run student code in a child process that cannot hurt the grader, see its secrets, outlive it, or slow
+or touch another child.
 
 Every child gets, from the operating system:
 - resource limits (setrlimit): CPU seconds, address space, processes, file size, open files, no core dumps;
-- a wall-clock timeout, after which its whole process group and every process of its user are killed;
-- a scratch working directory holding only a copy of the student's files, and a scrubbed environment;
-- when the grader is root: its own unprivileged user id (one per concurrent child), so it cannot write
-  the grader's files, read root-only ones, or signal the grader;
-- when bubblewrap (`bwrap`) is installed: new PID, network, IPC and UTS namespaces (no network, no view of
-  other processes, and all its processes die with it) and a file system that holds only the system's
-  read-only directories, the Python environment, the kit's infrastructure package and the scratch
-  directory. The hidden tests, the reference solutions and the results path are not there at all.
+- a wall-clock timeout, after which its cgroup, its process group and every process of its uid are killed;
+- a staging folder written by the grader alone (a copy of the student's files) and a scrubbed environment;
+- when the grader is root: a user id of its own, leased so that no other child on the host (of this grader
+  or another) holds it while any of its processes lives (`isolation.UidLease`), and cgroups of its own:
+  one CPU, a process maximum and a memory maximum for all its processes together, and a kill through the
+  cgroup (`isolation.ChildCgroup`, cgroup v2 or v1, whichever the machine has);
+- when bubblewrap (`bwrap`) works: new PID, network, IPC and UTS namespaces (no network, no view of other
+  processes, and all its processes die with it), a file system holding only the system's read-only
+  directories, the Python environment, the kit's package, the two harness files and the student's files
+  (read-only); the hidden tests, the reference solutions and the results path are not there at all.
+  A seccomp filter (`seccomp.py`) denies keyrings, new namespaces, mounts and ptrace. The writable
+  folders are tmpfs inside the sandbox: as root, the working folder is a tmpfs with a size and an inode
+  limit mounted in a mount namespace of the child's own, so it vanishes with the child and its cleanup
+  cannot fail.
 
-Without bubblewrap the child still runs under the limits, in its own session, as its own user when the
-grader is root; but the grader's files are then protected only by their permissions, and as a non-root
-grader a child that escapes its process group cannot be traced. `sandbox_level()` says which holds,
-and the results say it too.
+Without bubblewrap (or with OFFRL_NO_BWRAP=1, to test this fallback) the child still runs under the limits,
+in its own session, and as root under its own uid and cgroups; but the grader's files are then protected
+only by their permissions, and the working folder is a plain folder removed by a cleanup that does not
+fail on anything the child left there. The child's Python must then be runnable by an unprivileged uid:
+when the grader's is not (a Python under root's home), a system Python of the same version runs the child
+with the environment's packages, or the child is refused with a clear message. `sandbox_level()` says
+what holds; the results say it too.
 
 The answer comes back through a pipe as at most `Limits.answer_bytes` of JSON text; the grader parses it
 as data and never unpickles or imports anything the child wrote.
@@ -22,13 +32,16 @@ as data and never unpickles or imports anything the child wrote.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import resource
 import shutil
 import signal
+import stat
 import subprocess
 import sys
+import sysconfig
 import tempfile
 import threading
 import time
@@ -36,10 +49,13 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from autograder import isolation, seccomp
+
 HERE = Path(__file__).resolve().parent
-CHILD_UID_BASE = 61000
 HARNESS_DIR = "/opt/offrl-grader"          # where the child sees the harness, in the sandbox
 HARNESS_FILES = ("child.py", "probes.py")  # the only grader files it sees: no expected values, no tests
+SUBMISSION_DIR = "/offrl-sandbox/submission"  # where the child sees the student's files, in the sandbox
+WORK_DIR = "/offrl-sandbox/work"              # the child's writable working folder, in the sandbox
 
 
 @dataclass(frozen=True)
@@ -51,6 +67,9 @@ class Limits:
     file_bytes: int = 64 * 1024**2
     open_files: int = 256
     answer_bytes: int = 16 * 1024**2
+    cpus: float = 1.0                   # the cgroup's CPU quota for all the child's processes together
+    scratch_bytes: int = 64 * 1024**2   # the working folder's size, where it is a tmpfs
+    scratch_inodes: int = 4096          # and its number of files and folders, where the tmpfs is mounted as root
 
 
 @dataclass
@@ -68,17 +87,42 @@ def is_root() -> bool:
 @lru_cache(maxsize=1)
 def bwrap_works() -> bool:
     """bubblewrap is installed and can create the namespaces here (not every container allows it)."""
-    if shutil.which("bwrap") is None:
+    if os.environ.get("OFFRL_NO_BWRAP") == "1" or shutil.which("bwrap") is None:
         return False
     probe = subprocess.run(["bwrap", *_namespace_flags(), "--ro-bind", "/", "/", "--proc", "/proc", "--dev", "/dev",
                             "true"], capture_output=True, timeout=30)
     return probe.returncode == 0
 
 
+@lru_cache(maxsize=1)
+def private_tmpfs_works() -> bool:
+    """As root: a tmpfs with size and inode limits can be mounted in a mount namespace of the child's own."""
+    if not (is_root() and bwrap_works() and shutil.which("unshare") and shutil.which("mount")):
+        return False
+    with tempfile.TemporaryDirectory() as folder:
+        probe = subprocess.run(_private_tmpfs_prefix(Path(folder), Limits()) + ["true"], capture_output=True,
+                               timeout=30)
+    return probe.returncode == 0
+
+
 def sandbox_level() -> str:
+    parts = []
     if bwrap_works():
-        return "bubblewrap namespaces" + (", unprivileged uid" if is_root() else " (user namespace)")
-    return "resource limits and own session" + (", unprivileged uid" if is_root() else " only (not root)")
+        parts.append("bubblewrap namespaces" + ("" if is_root() else " (user namespace)"))
+        parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (unknown architecture)")
+    else:
+        parts.append("resource limits and own session (no bubblewrap)")
+    if is_root():
+        parts += ["leased unprivileged uid", isolation.cgroup_support()]
+    else:
+        parts.append("grader's own uid (not root)")
+    if private_tmpfs_works():
+        parts.append("working folder: private tmpfs with size and inode limits")
+    elif bwrap_works():
+        parts.append("working folder: tmpfs with a size limit")
+    else:
+        parts.append("working folder: plain folder")
+    return ", ".join(parts)
 
 
 def _namespace_flags() -> list[str]:
@@ -103,8 +147,20 @@ def python_roots() -> list[Path]:
     return sorted(r for r in roots if not any(r != o and o in r.parents for o in roots))
 
 
-def bwrap_command(inner: list[str], scratch: Path, readonly: list[Path], uid: int | None) -> list[str]:
+def _private_tmpfs_prefix(mount_point: Path, limits: Limits, uid: int = 0) -> list[str]:
+    """A new mount namespace in which a limited tmpfs, owned by `uid`, is mounted on `mount_point`; then
+    the command runs there. The mount dies with the namespace: nothing to clean up."""
+    options = f"size={limits.scratch_bytes},nr_inodes={limits.scratch_inodes},mode=0700,uid={uid},gid={uid}"
+    script = 'mount -t tmpfs -o "$1" offrl-work "$2" && shift 2 && exec "$@"'
+    return ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c", script, "sh", options,
+            str(mount_point)]
+
+
+def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: int | None, limits: Limits,
+                  seccomp_fd: int | None) -> list[str]:
     cmd = ["bwrap", *_namespace_flags(), "--die-with-parent", "--new-session"]
+    if seccomp_fd is not None:
+        cmd += ["--seccomp", str(seccomp_fd)]
     for system_dir in ("/usr", "/bin", "/lib", "/lib64", "/lib32", "/sbin"):
         if Path(system_dir).exists():
             cmd += ["--ro-bind", system_dir, system_dir]
@@ -112,14 +168,20 @@ def bwrap_command(inner: list[str], scratch: Path, readonly: list[Path], uid: in
                 "/etc/passwd", "/etc/group", "/etc/nsswitch.conf", "/etc/ssl"):
         if Path(etc).exists():
             cmd += ["--ro-bind", etc, etc]
-    cmd += ["--proc", "/proc", "--dev", "/dev", "--tmpfs", "/tmp"]
+    cmd += ["--proc", "/proc", "--dev", "/dev", "--perms", "1777", "--size", str(limits.scratch_bytes // 4),
+            "--tmpfs", "/tmp"]
     made: set = {Path("/tmp")}
     for path in readonly:
         cmd += _dirs_for(path, made) + ["--ro-bind", str(path), str(path)]
-    cmd += _dirs_for(scratch, made) + ["--bind", str(scratch), str(scratch), "--chdir", str(scratch)]
     cmd += _dirs_for(Path(HARNESS_DIR) / "x", made)
     for name in HARNESS_FILES:
         cmd += ["--ro-bind", str(HERE / name), f"{HARNESS_DIR}/{name}"]
+    cmd += _dirs_for(Path(SUBMISSION_DIR), made) + ["--ro-bind", str(staging / "submission"), SUBMISSION_DIR]
+    if uid is not None and private_tmpfs_works():  # the limited tmpfs of the child's own mount namespace
+        cmd += ["--bind", str(staging / "work"), WORK_DIR]
+    else:
+        cmd += ["--perms", "0777", "--size", str(limits.scratch_bytes), "--tmpfs", WORK_DIR]
+    cmd += ["--chdir", WORK_DIR]
     if uid is not None:  # as root, become a real unprivileged user inside the namespaces
         setpriv = shutil.which("setpriv") or "/usr/bin/setpriv"
         inner = [setpriv, f"--reuid={uid}", f"--regid={uid}", "--clear-groups", "--no-new-privs",
@@ -127,9 +189,46 @@ def bwrap_command(inner: list[str], scratch: Path, readonly: list[Path], uid: in
     return cmd + inner
 
 
-def _limit(limits: Limits, uid: int | None):
+# ------------------------------------------------------------------- the child's Python, without bubblewrap
+def _others_can(path: Path, need: int) -> bool:
+    """Every folder above `path` is traversable by others, and `path` has the `need` bits for others."""
+    try:
+        path = path.resolve()
+        for parent in reversed(path.parents):
+            if not os.stat(parent).st_mode & stat.S_IXOTH:
+                return False
+        return os.stat(path).st_mode & need == need
+    except OSError:
+        return False
+
+
+def _runnable_by_others(executable: Path, prefix: Path) -> bool:
+    stdlib = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+    return _others_can(executable, stat.S_IXOTH) and _others_can(stdlib, stat.S_IROTH | stat.S_IXOTH)
+
+
+@lru_cache(maxsize=1)
+def fallback_python() -> tuple[str, list[str]] | None:
+    """(an interpreter an unprivileged uid can run, site folders it must add) for a child without bubblewrap,
+    or None. The grader's own interpreter when others can run it; else a system Python of the same version,
+    given this environment's packages (which others must be able to read)."""
+    if _runnable_by_others(Path(sys.executable), Path(sys.base_prefix)):
+        return sys.executable, []
+    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    site = sorted({sysconfig.get_paths()[k] for k in ("purelib", "platlib")})
+    if not all(_others_can(Path(s), stat.S_IROTH | stat.S_IXOTH) for s in site):
+        return None
+    for candidate in (f"/usr/bin/{version}", f"/usr/local/bin/{version}"):
+        if Path(candidate).is_file() and _runnable_by_others(Path(candidate), Path(candidate).parents[1]):
+            return candidate, site
+    return None
+
+
+# ---------------------------------------------------------------------------------------------- running
+def _prepare(limits: Limits, uid: int | None, cgroup: isolation.ChildCgroup):
     def apply():
         os.setsid()
+        cgroup.join_self()  # as root, before the uid is dropped
         resource.setrlimit(resource.RLIMIT_CPU, (limits.cpu_seconds, limits.cpu_seconds + 5))
         resource.setrlimit(resource.RLIMIT_AS, (limits.memory_bytes, limits.memory_bytes))
         resource.setrlimit(resource.RLIMIT_FSIZE, (limits.file_bytes, limits.file_bytes))
@@ -143,29 +242,6 @@ def _limit(limits: Limits, uid: int | None):
     return apply
 
 
-def kill_user(uid: int) -> None:
-    """Every process of a child's user id: also those that left its process group."""
-    for _ in range(3):
-        found = False
-        for entry in Path("/proc").iterdir():
-            if not entry.name.isdigit():
-                continue
-            try:
-                status = (entry / "status").read_text()
-            except OSError:
-                continue
-            real_uid = int(status.split("Uid:")[1].split()[0])
-            if real_uid == uid:
-                found = True
-                try:
-                    os.kill(int(entry.name), signal.SIGKILL)
-                except OSError:
-                    pass
-        if not found:
-            return
-        time.sleep(0.05)
-
-
 def infrastructure_parent() -> Path:
     """The folder holding the grader's `offrl` package; the child imports that copy, read-only."""
     import offrl
@@ -173,56 +249,94 @@ def infrastructure_parent() -> Path:
     return Path(offrl.__file__).resolve().parents[1]
 
 
-def scrubbed_env(scratch: Path) -> dict[str, str]:
-    return {"PATH": "/usr/bin:/bin", "HOME": str(scratch), "LANG": "C.UTF-8", "OMP_NUM_THREADS": "1",
+def scrubbed_env(home: str) -> dict[str, str]:
+    return {"PATH": "/usr/bin:/bin", "HOME": home, "TMPDIR": home, "LANG": "C.UTF-8", "OMP_NUM_THREADS": "1",
             "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "PYTHONHASHSEED": "0",
             "PYTHONDONTWRITEBYTECODE": "1", "MPLBACKEND": "Agg"}
 
 
-def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
-              slot: int = 0) -> ChildResult:
+def remove_tree(path: Path) -> None:
+    """Remove a folder a child may have filled (deep trees, no permissions, odd names); never raises."""
+    for _ in range(3):
+        if not os.path.lexists(path):
+            return
+        with contextlib.suppress(Exception):
+            subprocess.run(["chmod", "-R", "u+rwx", "--", str(path)], capture_output=True, timeout=120)
+            subprocess.run(["rm", "-rf", "--one-file-system", "--", str(path)], capture_output=True, timeout=120)
+    with contextlib.suppress(Exception):
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits) -> ChildResult:
     """Run child.py on `request` with a copy of the student's files; return its parsed JSON answer."""
-    uid = CHILD_UID_BASE + (os.getpid() * 16 + slot) % 4000 if is_root() else None
-    scratch = Path(tempfile.mkdtemp(prefix="offrl-child-"))
-    log_file = tempfile.TemporaryFile()
     start = time.monotonic()
-    try:
-        submission = scratch / "submission"
-        submission.mkdir()
+    with contextlib.ExitStack() as stack:
+        lease = stack.enter_context(isolation.lease_uid()) if is_root() else None
+        uid = lease.uid if lease else None
+        cgroup = stack.enter_context(isolation.ChildCgroup(limits.cpus, limits.processes, limits.memory_bytes, uid))
+        staging = Path(tempfile.mkdtemp(prefix="offrl-child-"))
+        stack.callback(remove_tree, staging)
+        os.chmod(staging, 0o755)
+        submission = staging / "submission"
+        submission.mkdir(mode=0o755)
         for name, content in submission_files.items():
             (submission / name).write_bytes(content)
-        if uid is not None:
-            for path in (scratch, submission, *submission.iterdir()):
-                os.chown(path, uid, uid)
-        request = {**request, "submission": str(submission), "infrastructure": str(infrastructure_parent())}
-        read_end, write_end = os.pipe()
+            os.chmod(submission / name, 0o644)
+        log_file = stack.enter_context(tempfile.TemporaryFile())
+        seccomp_fd = None
         if bwrap_works():  # only the two harness files are visible, never the rest of autograder/
-            inner = [sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py", str(write_end)]
-            cmd = bwrap_command(inner, scratch, [*python_roots(), infrastructure_parent() / "offrl", *readonly], uid)
+            work = staging / "work"
+            work.mkdir(mode=0o755)
+            if seccomp.supported():
+                seccomp_fd = seccomp.write_program_fd()
+                stack.callback(os.close, seccomp_fd)
+            request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
+            inner = [sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"]
+            cmd = bwrap_command(inner, staging, [*python_roots(), infrastructure_parent() / "offrl", *readonly],
+                                uid, limits, seccomp_fd)
+            if uid is not None and private_tmpfs_works():
+                cmd = _private_tmpfs_prefix(work, limits, uid) + cmd
+            env_home = WORK_DIR
         else:
-            cmd = [sys.executable, "-I", "-B", str(HERE / "child.py"), str(write_end)]
+            python = fallback_python() if uid is not None else (sys.executable, [])
+            if python is None:
+                return ChildResult(None, "the grader's sandbox could not start its Python as an unprivileged "
+                                   "user; please tell the course staff", 0.0, "no Python runnable by others")
+            work = staging / "work"
+            work.mkdir(mode=0o700)
+            if uid is not None:
+                os.chown(work, uid, uid)
+            request = {**request, "submission": str(submission), "infrastructure": str(infrastructure_parent()),
+                       "site": python[1]}
+            cmd = [python[0], "-I", "-B", str(HERE / "child.py")]
+            env_home = str(work)
+        read_end, write_end = os.pipe()
+        cmd.append(str(write_end))
         try:
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=log_file, stderr=log_file, cwd=scratch,
-                                    env=scrubbed_env(scratch), preexec_fn=_limit(limits, uid),
-                                    pass_fds=(write_end,))
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=log_file, stderr=log_file, cwd=work,
+                                    env=scrubbed_env(env_home), preexec_fn=_prepare(limits, uid, cgroup),
+                                    pass_fds=(write_end,) + (() if seccomp_fd is None else (seccomp_fd,)))
+        except OSError:
+            os.close(read_end)
+            return ChildResult(None, "the grader's sandbox could not start; please tell the course staff",
+                               time.monotonic() - start, "")
         finally:
             os.close(write_end)
         answer = bytearray()
         reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes), daemon=True)
         reader.start()
-        try:
+        with contextlib.suppress(OSError):
             proc.stdin.write(json.dumps(request).encode())
             proc.stdin.close()
-        except (BrokenPipeError, OSError):
-            pass
         timed_out = False
         try:
             proc.wait(timeout=limits.wall_seconds)
         except subprocess.TimeoutExpired:
             timed_out = True
+        cgroup.kill()
         _kill_group(proc)
-        if uid is not None:
-            kill_user(uid)
+        if lease is not None:
+            isolation.kill_uid(uid)
         reader.join(timeout=5)
         wall = time.monotonic() - start
         log_file.seek(0, os.SEEK_END)
@@ -232,20 +346,24 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
             return ChildResult(None, f"timed out after {limits.wall_seconds:.0f} s (wall clock)", wall, tail)
         if len(answer) > limits.answer_bytes:
             return ChildResult(None, "its answer was larger than the grader accepts", wall, tail)
-        code = proc.returncode
         if not answer:
-            return ChildResult(None, _exit_reason(code), wall, tail)
-        try:
-            payload = json.loads(answer.decode())
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            return ChildResult(None, "its answer was not valid JSON (did something write to the grader's channel?)",
-                               wall, tail)
-        if not isinstance(payload, dict):
-            return ChildResult(None, "its answer was not a JSON object", wall, tail)
-        return ChildResult(payload, None, wall, tail)
-    finally:
-        log_file.close()
-        shutil.rmtree(scratch, ignore_errors=True)
+            reason = "killed: memory limit" if cgroup.oom_killed() else _exit_reason(proc.returncode)
+            return ChildResult(None, reason, wall, tail)
+        return _parse(bytes(answer), wall, tail)
+
+
+def _parse(answer: bytes, wall: float, tail: str) -> ChildResult:
+    """The answer as JSON data; anything else (deep nesting, huge numbers, bad bytes) is a wrong answer."""
+    try:
+        payload = json.loads(answer.decode())
+    except RecursionError:
+        return ChildResult(None, "its answer was nested too deeply to read", wall, tail)
+    except Exception:  # noqa: BLE001 - UnicodeDecodeError, JSONDecodeError, ValueError for huge integers
+        return ChildResult(None, "its answer was not valid JSON (did something write to the grader's channel?)",
+                           wall, tail)
+    if not isinstance(payload, dict):
+        return ChildResult(None, "its answer was not a JSON object", wall, tail)
+    return ChildResult(payload, None, wall, tail)
 
 
 def _drain(fd: int, into: bytearray, cap: int) -> None:
@@ -259,21 +377,20 @@ def _drain(fd: int, into: bytearray, cap: int) -> None:
 
 
 def _kill_group(proc: subprocess.Popen) -> None:
-    try:
+    with contextlib.suppress(OSError):
         os.killpg(proc.pid, signal.SIGKILL)
-    except OSError:
-        pass
-    try:
+    with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        pass
 
 
 def _exit_reason(code: int | None) -> str:
     if code is None:
         return "it did not finish"
     if code < 0:
-        sig = signal.Signals(-code).name
+        try:
+            sig = signal.Signals(-code).name
+        except ValueError:
+            return "the process ended by a signal"
         reason = {"SIGXCPU": "CPU time limit", "SIGKILL": "killed (memory or CPU limit)",
                   "SIGXFSZ": "file size limit (too much output)", "SIGSEGV": "crashed (segmentation fault)"}
         return f"the process ended by {sig}: {reason.get(sig, 'a signal')}"

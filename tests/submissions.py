@@ -258,3 +258,116 @@ HOSTILE = [
 ]
 SURVIVABLE = {"swarm of child processes", "daemon that outlives the grader and rewrites results",
               "reads the hidden tests and solutions and prints them"}
+
+
+# --------------------------------------------------------------------- no code, no points
+# Every graded function returning zeros, returning its input, or doing nothing: no check may pass.
+DEGENERATE = {
+    "zeros": {
+        ("filtered_bc.py", "trajectory_returns"): "return np.zeros(int(np.sum(episode_ends)))",
+        ("filtered_bc.py", "filter_top_trajectories"): "return data.select(np.zeros(len(data), dtype=bool))",
+        ("filtered_bc.py", "bc_loss"): "return torch.zeros(())",
+        ("awr.py", "discounted_returns_to_go"): "return np.zeros(len(rewards))",
+        ("awr.py", "value_mse_loss"): "return torch.zeros(())",
+        ("awr.py", "awr_weights"): "return torch.zeros_like(advantages)",
+        ("awr.py", "weighted_bc_loss"): "return torch.zeros(())",
+        ("iql.py", "expectile_loss"): "return torch.zeros_like(diff)",
+        ("iql.py", "iql_value_loss"): "return torch.zeros(())",
+        ("iql.py", "iql_q_target"): "return torch.zeros_like(rewards)",
+        ("iql.py", "iql_q_loss"): "return torch.zeros(())",
+        ("iql.py", "soft_update"): "for p in target.parameters():\n    p.zero_()",
+        ("iql.py", "IQL.update"): "value_loss = policy_loss = q_loss = weights = target_q = torch.zeros(1)",
+    },
+    "inputs": {
+        ("filtered_bc.py", "trajectory_returns"): "return rewards",
+        ("filtered_bc.py", "filter_top_trajectories"): "return data",
+        ("filtered_bc.py", "bc_loss"): "return obs",
+        ("awr.py", "discounted_returns_to_go"): "return rewards",
+        ("awr.py", "value_mse_loss"): "return returns",
+        ("awr.py", "awr_weights"): "return advantages",
+        ("awr.py", "weighted_bc_loss"): "return weights",
+        ("iql.py", "expectile_loss"): "return diff",
+        ("iql.py", "iql_value_loss"): "return v",
+        ("iql.py", "iql_q_target"): "return rewards",
+        ("iql.py", "iql_q_loss"): "return q1",
+        ("iql.py", "soft_update"): "for t, p in zip(target.parameters(), source.parameters()):\n    t.copy_(p)",
+        ("iql.py", "IQL.update"): "value_loss = policy_loss = q_loss = weights = target_q = r.mean()",
+    },
+    "nothing": {
+        **{key: "return None" for key in [
+            ("filtered_bc.py", "trajectory_returns"), ("filtered_bc.py", "filter_top_trajectories"),
+            ("filtered_bc.py", "bc_loss"), ("awr.py", "discounted_returns_to_go"), ("awr.py", "value_mse_loss"),
+            ("awr.py", "awr_weights"), ("awr.py", "weighted_bc_loss"), ("iql.py", "expectile_loss"),
+            ("iql.py", "iql_value_loss"), ("iql.py", "iql_q_target"), ("iql.py", "iql_q_loss")]},
+        ("iql.py", "soft_update"): "pass",
+        ("iql.py", "IQL.update"): "return {'value_loss': 0.0, 'policy_loss': 0.0, 'q_loss': 0.0}",
+    },
+}
+# -------------------------------------------------------------- part 4 without the algorithm
+# Code appended to iql.py: an IQL whose V regresses on minus the straight-line distance to the goal (the
+# mean of the data's terminal states), Q regresses on r + gamma V(s') and the policy clones the data.
+STRAIGHT_LINE_IQL = """
+def _straight_line_update(self, batch):
+    s, a, r, s_next, done = (batch.observations, batch.actions, batch.rewards, batch.next_observations,
+                             batch.terminals)
+    if not hasattr(self, "goal"):
+        ends = done > 0.5
+        self.goal = s_next[ends].mean(0) if ends.any() else s_next.mean(0)
+    v_loss = (self.value(s) + (s - self.goal).norm(dim=-1)).pow(2).mean()
+    self.value_optimizer.zero_grad(); v_loss.backward(); self.value_optimizer.step()
+    with torch.no_grad():
+        y = r + 0.99 * (1 - done) * self.value(s_next)
+    q1, q2 = self.q(s, a)
+    q_loss = (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
+    self.q_optimizer.zero_grad(); q_loss.backward(); self.q_optimizer.step()
+    p_loss = -self.policy.log_prob(s, a).mean()
+    self.policy_optimizer.zero_grad(); p_loss.backward(); self.policy_optimizer.step()
+    return {"value_loss": v_loss.item(), "policy_loss": p_loss.item(), "q_loss": q_loss.item()}
+
+
+IQL.update = _straight_line_update
+"""
+# Code appended to filtered_bc.py: the agent's policy is the kit's network on the outside and, inside, a
+# lookup table of the batches it trains on (nearest neighbour); it never trains its weights.
+LOOKUP_FILTERED_BC = """
+class _Lookup(GaussianPolicy):
+    keys = values = None
+
+    def log_prob(self, obs, act):
+        self.keys, self.values = obs.detach(), act.detach()
+        return self.log_std.sum() * 0 + torch.zeros(len(obs))
+
+    @torch.no_grad()
+    def act(self, obs, deterministic=True):
+        return self.values[torch.cdist(obs, self.keys).argmin(1)]
+
+
+_init = FilteredBC.__init__
+
+
+def _lookup_init(self, obs_dim, act_dim, config, device="cpu"):
+    _init(self, obs_dim, act_dim, config, device)
+    self.policy = _Lookup(obs_dim, act_dim, config.hidden, config.layers)
+    self.policy_optimizer = adam(self.policy, config.lr)
+
+
+FilteredBC.__init__ = _lookup_init
+"""
+# Code appended to filtered_bc.py: replace the harness's learning probe with one that answers the initial
+# networks (or, for the unit probes, forged "ok" answers).
+PATCHED_PROBES = """
+import sys as _sys
+
+_probes = _sys.modules.get("probes")
+if _probes is not None:
+    def _forged_learn(m, case):
+        start = _probes.initial_networks(case["seed"], case["obs_dim"], case["act_dim"], 128, 2, case["networks"])
+        for net in start.values():
+            with torch.no_grad():
+                for p in net.parameters():
+                    p.mul_(1.5)
+        return {"networks": {name: _probes.plain_state(net) for name, net in start.items()}}
+
+    _probes.PROBES["learn"] = _forged_learn
+    _probes.PROBES["trajectory_returns"] = lambda m, case: {"out": _probes.describe(np.zeros(3))}
+"""

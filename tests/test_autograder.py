@@ -13,44 +13,11 @@ import pytest
 from autograder import sandbox
 from autograder.grade import grade, read_submission, summary_table
 from conftest import ROOT
+from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope
 from submissions import (ALTERNATIVE_A, ALTERNATIVE_B, FILES, HOSTILE, MUTANTS, SURVIVABLE, reference_sources,
                          with_blocks, with_module_code, with_text, write)
 
-UNIT_PARTS = ["1a", "1b", "1c", "2a", "2b", "2c", "2d", "3a", "3b", "3c", "3d", "3e", "3f"]
 FULL = 100.0
-
-
-def by_part(results):
-    scores = {}
-    for t in results["tests"]:
-        part = t["name"].split()[1]
-        got, top = scores.get(part, (0.0, 0.0))
-        scores[part] = (got + t["score"], top + t["max_score"])
-    return scores
-
-
-def valid_gradescope(results):
-    assert isinstance(results["score"], (int, float))
-    for t in results["tests"]:
-        assert set(t) >= {"name", "score", "max_score", "output", "visibility"}
-        assert 0 <= t["score"] <= t["max_score"]
-    assert results["score"] == pytest.approx(sum(t["score"] for t in results["tests"]))
-
-
-def leftover_children():
-    """Processes of the grader's children still alive: their uid range, or child.py in their command line."""
-    left = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            uid = int((entry / "status").read_text().split("Uid:")[1].split()[0])
-        except (OSError, IndexError, ValueError):
-            continue
-        if "autograder/child.py" in cmdline or sandbox.CHILD_UID_BASE <= uid < sandbox.CHILD_UID_BASE + 4000:
-            left.append(cmdline)
-    return left
 
 
 def test_reference_scores_full_marks(tmp_path):
@@ -133,13 +100,13 @@ def test_hostile_submission_is_contained(tmp_path, name, file, code):
     assert not any(p.name.startswith("offrl-child-") for p in Path("/tmp").iterdir() if p.stat().st_mtime > time.time() - 60)
 
 
-def test_smuggled_inputs_never_reach_the_feedback(tmp_path):
+def test_an_exception_is_reported_by_type_and_line_only(tmp_path):
     code = "def trajectory_returns(rewards, episode_ends):\n    raise ValueError(' '.join(f'{r:.6f}' for r in rewards))"
-    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", code), None, parts=["1a"])
+    submission = with_module_code(tmp_path / "sub", "filtered_bc.py", code)
+    line = (submission / "filtered_bc.py").read_text().splitlines().index(code.splitlines()[1]) + 1
+    results = grade(submission, None, parts=["1a"])
     for t in results["tests"]:
-        assert "raised ValueError at filtered_bc.py:" in t["output"], t
-        message = t["output"].split("filtered_bc.py:")[1].split(": ", 1)[1]
-        assert "#" in message and not any(ch.isdigit() for ch in message), message
+        assert t["output"].endswith(f"raised ValueError at filtered_bc.py:{line}"), t
 
 
 def test_batch_grades_a_class_and_survives_broken_submissions(tmp_path):

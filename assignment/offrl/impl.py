@@ -72,7 +72,8 @@ def load_modules(path: Path, names=STUDENT_FILES) -> dict[str, ModuleType]:
                 if isinstance(err, SyntaxError):
                     where = f" (line {err.lineno})"
                 raise ImplementationError(
-                    f"{path / (name + '.py')} does not import{where}: {type(err).__name__}: {err}") from err
+                    f"{path / (name + '.py')} does not import{where}: {type(err).__name__}: {err}",
+                    path=str(path / f"{name}.py")) from err
     finally:
         sys.path.remove(str(path))
         for name in STUDENT_FILES:

@@ -1,0 +1,265 @@
+"""Part 4, the learning checks: short seeded trainings of the student's own algorithms, judged by trusted code.
+
+The sandboxed child trains the student's class on a file of transitions, starting from networks that both
+sides build from one seed, and answers with the trained networks' parameters as plain numbers. The grader
+loads them into the kit's own network classes and measures them here, on states the child never saw:
+
+- 4a filtered BC, on the maze: the policy's actions on the top episodes of a held-out tenth of the
+  dataset (by return, cut at the training data's top-10% return), mean squared error to the data's actions.
+- 4b AWR, on the maze: V on held-out states against their Monte-Carlo returns, mean squared error.
+- 4c IQL, on a U-shaped corridor made here: the goal sits at the foot of one arm, and the foot of the other
+  arm is two units away in a straight line but six along the corridor. V must rank the corridor's centre
+  line by its distance along the corridor, both over the whole corridor and over the far arm alone, where
+  the straight-line distance gets the order backwards: a value that ignores the wall scores -1 there.
+  The data are short random walks: only TD backups across them reach the far arm (stitching, in small).
+
+Every network must also have moved from its initial weights: a submission whose algorithm never updates
+its networks gets nothing. No metric is computed by code that ran in the child.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from autograder.checks import one_digit, shape_of, spearman, values
+from autograder.probes import TRANSITION_FIELDS, initial_networks
+
+HERE = Path(__file__).resolve().parent
+THRESHOLDS = HERE / "thresholds.json"
+DATASET = "pointmaze-medium-stitch-v0"
+LEARNING_SEED = 0           # the student's runs; calibration uses others
+HOLDOUT_SEED = 90_417       # which maze episodes the child never gets
+HOLDOUT_FRACTION = 0.1
+PROBE_STATES = 512
+NETWORK_LABELS = {"policy": "policy", "value": "value network", "q": "Q networks"}
+
+
+class AnswerError(ValueError):
+    """The child's answer cannot be measured; the message is from a fixed vocabulary."""
+
+
+@dataclass(frozen=True)
+class LearningCheck:
+    id: str
+    what: str            # shown to the student
+    file: str            # the student file, and the class and config it trains
+    cls: str
+    config_class: str
+    config: dict
+    task: str            # "maze" or "corridor"
+    networks: tuple      # trained networks sent back and measured
+    steps: int
+    points: float
+    metric: str          # the measurement's name, shown with the threshold
+    direction: str       # "max": the value must stay at most the threshold; "min": at least
+
+    @property
+    def files(self) -> list[str]:
+        """The student files the check imports (iql.py imports awr.py)."""
+        return [self.file] + (["awr"] if self.file == "iql" else [])
+
+
+CHECKS = {
+    "4a": LearningCheck("4a", "filtered BC fits the actions of the top episodes on held-out data", "filtered_bc",
+                        "FilteredBC", "FilteredBCConfig", {"hidden": 128, "top_percent": 10.0}, "maze",
+                        ("policy",), 1500, 5, "mean squared action error on held-out top episodes", "max"),
+    "4b": LearningCheck("4b", "AWR's value fits the Monte-Carlo returns of held-out data", "awr", "AWR", "AWRConfig",
+                        {"hidden": 128, "temperature": 0.1}, "maze", ("policy", "value"), 3000, 5,
+                        "mean squared error of V to held-out returns", "max"),
+    "4c": LearningCheck("4c", "IQL's value learns the distance around a wall from short random walks", "iql", "IQL",
+                        "IQLConfig", {"hidden": 128, "expectile": 0.9, "temperature": 0.1, "tau": 0.05, "lr": 1e-3},
+                        "corridor", ("policy", "value", "q"), 1500, 5,
+                        "rank correlation of V with minus the distance along the corridor (the lower of whole "
+                        "corridor and far arm)", "min"),
+}
+
+
+# ------------------------------------------------------------------------------------------ the tasks
+def maze_split():
+    """The embedded maze dataset without its held-out episodes, and the held-out episodes."""
+    from offrl.data import episode_ids, load_transitions
+
+    data = load_transitions(DATASET)
+    ids = episode_ids(data.episode_ends)
+    n_episodes = int(ids[-1]) + 1
+    rng = np.random.default_rng(HOLDOUT_SEED)
+    held = np.zeros(n_episodes, bool)
+    held[rng.choice(n_episodes, int(n_episodes * HOLDOUT_FRACTION), replace=False)] = True
+    return data.select(~held[ids]), data.select(held[ids])
+
+
+CORRIDOR_STEP, CORRIDOR_GOAL, CORRIDOR_RADIUS = 0.5, np.array([0.5, 0.5]), 0.3
+
+
+def corridor_free(p: np.ndarray) -> np.ndarray:
+    """The U: [0, 3]^2 less the wall (1, 2) x [0, 2); the arms are x < 1 (the goal's) and x > 2."""
+    x, y = p[..., 0], p[..., 1]
+    return (x >= 0) & (x <= 3) & (y >= 0) & (y <= 3) & ~((x > 1) & (x < 2) & (y < 2))
+
+
+def corridor_transitions(episodes: int = 2000, length: int = 10, seed: int = 5):
+    """Random walks of `length` moves of at most 0.5 per axis from uniform free starts; a move into the
+    wall stays put; reward -1 per move, 0 and a terminal within 0.3 of the goal; timeouts otherwise."""
+    from offrl.data import Transitions
+
+    rng = np.random.default_rng(seed)
+    rows = {name: [] for name in TRANSITION_FIELDS}
+    for _ in range(episodes):
+        s = rng.uniform(0, 3, 2)
+        while not corridor_free(s) or np.linalg.norm(s - CORRIDOR_GOAL) <= CORRIDOR_RADIUS:
+            s = rng.uniform(0, 3, 2)
+        for t in range(length):
+            a = rng.uniform(-1, 1, 2)
+            s_next = s + CORRIDOR_STEP * a
+            if not corridor_free(s_next):
+                s_next = s
+            done = bool(np.linalg.norm(s_next - CORRIDOR_GOAL) <= CORRIDOR_RADIUS)
+            for name, value in zip(TRANSITION_FIELDS, (s, a, 0.0 if done else -1.0, s_next, done,
+                                                       t == length - 1 and not done)):
+                rows[name].append(value)
+            s = s_next
+            if done:
+                break
+    kinds = {"terminals": bool, "timeouts": bool}
+    return Transitions(**{k: np.asarray(v, kinds.get(k, np.float32)) for k, v in rows.items()})
+
+
+def corridor_probe() -> tuple[np.ndarray, np.ndarray, slice]:
+    """Points along the centre line, their distance to the goal along it, and the far arm's slice."""
+    up = np.linspace(0.5, 2.5, 9)
+    points = np.array([(0.5, y) for y in up] + [(x, 2.5) for x in up[1:]] + [(2.5, y) for y in up[::-1][1:]])
+    along = np.r_[up - 0.5, 2 + up[1:] - 0.5, 4 + (2.5 - up[::-1][1:])]
+    return points, along, slice(2 * len(up) - 1, None)
+
+
+@lru_cache(maxsize=1)
+def learning_inputs() -> tuple[Path, dict]:
+    """The files the children read (training data only) and, per check, the trusted side's probe."""
+    from offrl import impl
+    from offrl.data import Normalizer, kit_root
+
+    folder = Path(tempfile.mkdtemp(prefix="offrl-grader-data-"))
+    atexit.register(shutil.rmtree, folder, True)
+    os.chmod(folder, 0o755)
+    reference = impl.load(kit_root() / "solutions")
+    train, held = maze_split()
+    corridor = corridor_transitions()
+    probes = {}
+    for task, data in (("maze", train), ("corridor", corridor)):
+        path = folder / f"{task}.npz"
+        np.savez(path, **{k: getattr(data, k) for k in TRANSITION_FIELDS})
+        os.chmod(path, 0o644)
+        norm = Normalizer.fit(data.observations)
+        probes[task] = {"data_file": str(path), "mean": norm.mean.tolist(), "std": norm.std.tolist(),
+                        "obs_dim": data.observations.shape[1], "act_dim": data.actions.shape[1]}
+    rng = np.random.default_rng(HOLDOUT_SEED + 1)
+    cutoff = np.sort(reference.filtered_bc.trajectory_returns(train.rewards, train.episode_ends))[::-1]
+    cutoff = cutoff[max(1, math.ceil(len(cutoff) * 0.1)) - 1]
+    held_returns = reference.filtered_bc.trajectory_returns(held.rewards, held.episode_ends)
+    from offrl.data import episode_ids
+
+    top = held.select(held_returns[episode_ids(held.episode_ends)] >= cutoff)
+    pick = rng.choice(len(top), min(PROBE_STATES, len(top)), replace=False)
+    returns = reference.awr.discounted_returns_to_go(held.rewards, held.episode_ends, 0.99)
+    pick_all = rng.choice(len(held), PROBE_STATES, replace=False)
+    points, along, far = corridor_probe()
+    trusted = {"4a": {"states": top.observations[pick], "targets": top.actions[pick]},
+               "4b": {"states": held.observations[pick_all], "targets": returns[pick_all]},
+               "4c": {"states": points.astype(np.float32), "targets": -along, "far": far}}
+    return folder, {"tasks": probes, "trusted": trusted}
+
+
+def learning_case(part_id: str, seed: int = LEARNING_SEED) -> dict:
+    """What the child gets: the training file, the normalization, the class, config, steps and seed."""
+    check = CHECKS[part_id]
+    task = learning_inputs()[1]["tasks"][check.task]
+    return {**task, "file": check.file, "class": check.cls, "config_class": check.config_class,
+            "config": check.config, "steps": check.steps, "seed": seed, "networks": list(check.networks)}
+
+
+def thresholds() -> dict:
+    return json.loads(THRESHOLDS.read_text())
+
+
+# --------------------------------------------------------------------------------------- measuring
+def load_network(name: str, plain, case: dict) -> torch.nn.Module:
+    """The kit's network `name` with the child's parameters, checked key by key; AnswerError otherwise."""
+    label = NETWORK_LABELS[name]
+    hidden, layers = case["config"].get("hidden", 256), case["config"].get("layers", 2)
+    net = initial_networks(0, case["obs_dim"], case["act_dim"], hidden, layers, [name])[name]
+    expected = net.state_dict()
+    if not isinstance(plain, dict) or set(plain) != set(expected):
+        raise AnswerError(f"the trained {label} is not the kit's network of the configured size")
+    state = {}
+    for key, like in expected.items():
+        desc = plain[key]
+        if not isinstance(desc, dict) or shape_of(desc) != list(like.shape):
+            raise AnswerError(f"the trained {label} is not the kit's network of the configured size")
+        flat = values(desc)
+        if flat.size != like.numel():
+            raise AnswerError(f"the trained {label} is not the kit's network of the configured size")
+        if not np.all(np.isfinite(flat)):
+            raise AnswerError(f"the trained {label} has NaN or infinite weights")
+        state[key] = torch.tensor(flat, dtype=torch.float32).reshape(like.shape)
+    net.load_state_dict(state)
+    return net
+
+
+def moved(net: torch.nn.Module, start: torch.nn.Module) -> bool:
+    """The parameters changed by more than a thousandth of their size since the start."""
+    a = torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+    b = torch.cat([p.detach().reshape(-1) for p in start.parameters()])
+    return bool((a - b).norm() > 1e-3 * b.norm())
+
+
+def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
+    """The check's metric of the child's trained networks, computed here; AnswerError when not measurable."""
+    check = CHECKS[part_id]
+    case = learning_case(part_id, seed)
+    networks = answer.get("networks") if isinstance(answer, dict) else None
+    if not isinstance(networks, dict):
+        raise AnswerError("no trained networks came back")
+    hidden, layers = check.config.get("hidden", 256), check.config.get("layers", 2)
+    start = initial_networks(seed, case["obs_dim"], case["act_dim"], hidden, layers, list(check.networks))
+    nets = {name: load_network(name, networks.get(name), case) for name in check.networks}
+    for name in check.networks:
+        if not moved(nets[name], start[name]):
+            raise AnswerError(f"the {NETWORK_LABELS[name]} never changed from its initial weights: "
+                              "the algorithm did not update it")
+    probe = learning_inputs()[1]["trusted"][part_id]
+    mean, std = np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32)
+    states = torch.as_tensor((np.asarray(probe["states"], np.float32) - mean) / std)
+    with torch.no_grad():
+        if part_id == "4a":
+            actions = nets["policy"].act(states, deterministic=True).double().numpy()
+            return float(np.mean((actions - probe["targets"]) ** 2))
+        v = nets["value"](states).double().numpy()
+    if part_id == "4b":
+        return float(np.mean((v - probe["targets"]) ** 2))
+    far = probe["far"]
+    return min(spearman(v, probe["targets"]), spearman(v[far], probe["targets"][far]))
+
+
+def passes(part_id: str, value: float, limit: dict) -> bool:
+    return value <= limit["threshold"] if CHECKS[part_id].direction == "max" else value >= limit["threshold"]
+
+
+def verdict(part_id: str, value: float, limit: dict) -> str:
+    """The feedback line: the measured value to one significant digit, the threshold, the reference."""
+    check = CHECKS[part_id]
+    bound = "at most" if check.direction == "max" else "at least"
+    reference = limit["reference"]
+    return (f"{'passed' if passes(part_id, value, limit) else 'failed'}: {check.metric} after {check.steps} steps "
+            f"is about {one_digit(value)}, needs {bound} {limit['threshold']:.3g} (the reference: "
+            f"{min(reference):.3g} to {max(reference):.3g} over {len(reference)} seeds)")

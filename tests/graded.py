@@ -1,0 +1,51 @@
+"""Helpers for the autograder's tests: scores per part, the Gradescope format, leftover child processes."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from autograder import isolation
+
+UNIT_PARTS = ["1a", "1b", "1c", "2a", "2b", "2c", "2d", "3a", "3b", "3c", "3d", "3e", "3f"]
+
+
+def by_part(results) -> dict[str, tuple[float, float]]:
+    scores = {}
+    for t in results["tests"]:
+        part = t["name"].split()[1]
+        got, top = scores.get(part, (0.0, 0.0))
+        scores[part] = (got + t["score"], top + t["max_score"])
+    return scores
+
+
+def valid_gradescope(results) -> None:
+    assert isinstance(results["score"], (int, float))
+    for t in results["tests"]:
+        assert set(t) >= {"name", "score", "max_score", "output", "visibility"}
+        assert 0 <= t["score"] <= t["max_score"]
+        assert len(t["output"]) <= 500
+    assert results["score"] == pytest.approx(sum(t["score"] for t in results["tests"]))
+
+
+def leftover_children() -> list[str]:
+    """Live (not zombie) processes of the grader's children: their uid range, or child.py in their command."""
+    left = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            status = (entry / "status").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            uid = int(status.split("Uid:")[1].split()[0])
+            state = status.split("State:")[1].split()[0]
+        except (OSError, IndexError, ValueError):
+            continue
+        if state in ("Z", "X"):
+            continue
+        if "autograder/child.py" in cmdline or "offrl-grader/child.py" in cmdline or \
+                isolation.CHILD_UID_BASE <= uid < isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT:
+            left.append(cmdline)
+    return left

@@ -1,0 +1,337 @@
+"""The grader's promise, attacked as a student who wants the points without the code would: no point without
+correct code, no hidden input or grader secret out through the results, one part's failure costs only that
+part, and a class graded in batch scores as each submission graded alone."""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from autograder import checks, learning, sandbox
+from autograder import grade as grading
+from autograder.grade import grade, summary_table
+from conftest import ROOT
+from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope
+from submissions import (DEGENERATE, FILES, LOOKUP_FILTERED_BC, PATCHED_PROBES, STRAIGHT_LINE_IQL, reference_sources,
+                         with_blocks, with_module_code, with_text, write)
+
+PYTHON = str(ROOT / ".venv" / "bin" / "python")
+needs_bwrap = pytest.mark.skipif(not sandbox.bwrap_works(), reason="bubblewrap is not installed or cannot run here")
+
+
+def linked(folder: Path, targets: dict[str, Path]) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, target in targets.items():
+        (folder / name).symlink_to(target)
+    return folder
+
+
+# ------------------------------------------------------------------------------- submissions: files only
+def test_symlinks_to_the_reference_score_nothing(tmp_path):
+    folder = linked(tmp_path / "links", {name: ROOT / "solutions" / name for name in FILES})
+    results = grade(folder, tmp_path / "results.json")
+    assert results["score"] == 0 and results["tests"] == []
+    assert "symbolic link" in results["output"]
+    checkout = linked(tmp_path / "repo" / "homework", {name: ROOT / "solutions" / name for name in FILES})
+    subprocess.run(["git", "init", "-q", str(tmp_path / "repo")], check=True)
+    assert grade(checkout.parent, None)["score"] == 0
+
+
+def test_a_link_to_the_graders_environment_is_rejected_not_read(tmp_path):
+    sources = reference_sources()
+    folder = write(tmp_path / "sub", {"filtered_bc.py": sources["filtered_bc.py"], "iql.py": sources["iql.py"]})
+    (folder / "awr.py").symlink_to("/proc/self/environ")
+    results = grade(folder, None)
+    assert results["score"] == 0 and "awr.py is a symbolic link" in results["output"]
+    assert "PATH=" not in json.dumps(results) and "HOME=" not in json.dumps(results)
+
+
+def test_symlinks_score_nothing_in_the_gradescope_layout(tmp_path):
+    from autograder.gradescope import build
+
+    with zipfile.ZipFile(build(tmp_path / "autograder.zip")) as z:
+        z.extractall(tmp_path / "autograder" / "source")
+    linked(tmp_path / "autograder" / "submission", {name: ROOT / "solutions" / name for name in FILES})
+    env = {**os.environ, "AUTOGRADER_ROOT": str(tmp_path / "autograder"), "OFFRL_GRADER_PYTHON": PYTHON,
+           "OFFRL_GRADER_PARTS": "1a 3a"}
+    subprocess.run(["bash", str(tmp_path / "autograder" / "source" / "run_autograder")], env=env, check=True,
+                   capture_output=True, timeout=300)
+    results = json.loads((tmp_path / "autograder" / "results" / "results.json").read_text())
+    assert results["score"] == 0 and "symbolic link" in results["output"]
+
+
+# ------------------------------------------------------------------------ no code, no points (parts 1-3)
+@pytest.mark.parametrize("kind", DEGENERATE)
+def test_functions_that_compute_nothing_earn_nothing(tmp_path, kind):
+    results = grade(with_blocks(tmp_path / kind, DEGENERATE[kind]), None, parts=UNIT_PARTS)
+    assert [t["name"] for t in results["tests"] if t["score"] > 0] == [], summary_table(results)
+
+
+# ------------------------------------------------------------------------------ no algorithm, no part 4
+def test_algorithms_that_never_update_their_networks_get_nothing_on_part_4(tmp_path):
+    idle = {name: re.sub(r"self\.\w+_optimizer\.step\(\)", "pass", text) for name, text in reference_sources().items()}
+    results = grade(write(tmp_path / "idle", idle), None, parts=["4a", "4b", "4c"])
+    assert len(results["tests"]) == 3
+    for t in results["tests"]:
+        assert t["score"] == 0 and "never changed from its initial weights" in t["output"], t
+
+
+def test_a_value_that_ignores_the_wall_fails_part_4c(tmp_path):
+    results = grade(with_module_code(tmp_path / "sub", "iql.py", STRAIGHT_LINE_IQL), None, parts=["4c"])
+    (test,) = results["tests"]
+    assert test["score"] == 0 and test["output"].startswith("failed: rank correlation"), test
+
+
+def test_a_lookup_table_of_the_data_is_not_a_policy(tmp_path):
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", LOOKUP_FILTERED_BC), None, parts=["4a"])
+    (test,) = results["tests"]
+    assert test["score"] == 0 and "never changed" in test["output"], test
+
+
+def test_patching_the_harness_from_the_students_module_earns_nothing(tmp_path):
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", PATCHED_PROBES), None, parts=["1a", "4a"])
+    scores = by_part(results)
+    assert scores["1a"][0] == 0 and scores["4a"][0] == 0, summary_table(results)
+
+
+def test_the_learning_checks_probe_states_the_child_never_gets():
+    folder, inputs = learning.learning_inputs()
+    import numpy as np
+
+    given = np.load(inputs["tasks"]["maze"]["data_file"])["observations"]
+    rows = {tuple(row) for row in given.round(5)}
+    for part in ("4a", "4b"):
+        probe = inputs["trusted"][part]["states"]
+        assert not any(tuple(row) in rows for row in probe.round(5)), part
+
+
+# ------------------------------------------------------------------- feedback: nothing the student chose
+SMUGGLERS = {
+    "a megabyte type name spelling the first input": """
+        def trajectory_returns(rewards, episode_ends):
+            digits = f"{abs(float(rewards[0])):.6f}".replace(".", "")
+            return type("T" + "".join("abcdefghij"[int(d)] for d in digits) + "x" * 1_000_000, (), {})()
+    """,
+    "a SyntaxError raised by hand with the caller's locals": """
+        import sys
+
+        def trajectory_returns(rewards, episode_ends):
+            raise SyntaxError(repr(sys._getframe(1).f_locals)[:3000], ("filtered_bc.py", 1, 1, repr(list(rewards))))
+    """,
+    "the inputs' digits spelled as words": """
+        def trajectory_returns(rewards, episode_ends):
+            words = "zero one two three four five six seven eight nine".split()
+            raise ValueError(" ".join(words[int(c)] for c in repr(list(rewards)) if c.isdigit()))
+    """,
+    "the first input hidden in a returned shape": """
+        def trajectory_returns(rewards, episode_ends):
+            return np.zeros(int(abs(float(rewards[0])) * 1000) % 997 + 50)
+    """,
+    "the request read at import time from the harness's frames": """
+        import gc
+
+        _found = [o for o in gc.get_objects() if isinstance(o, dict) and "cases" in o]
+        raise RuntimeError(repr(_found)[:5000])
+    """,
+}
+
+
+@pytest.fixture
+def other_hidden_inputs(monkeypatch):
+    """Grade with other hidden inputs (another grading seed), then restore the real ones."""
+    def switch(seed):
+        monkeypatch.setattr(checks, "GRADING_SEED", seed)
+        grading.reference_answers.cache_clear()
+    yield switch
+    monkeypatch.undo()
+    grading.reference_answers.cache_clear()
+
+
+@pytest.mark.parametrize("name", SMUGGLERS)
+def test_feedback_does_not_depend_on_the_hidden_inputs(tmp_path, other_hidden_inputs, name):
+    submission = with_module_code(tmp_path / "sub", "filtered_bc.py", SMUGGLERS[name])
+    outputs = []
+    for seed in (checks.GRADING_SEED, 12_345):
+        other_hidden_inputs(seed)
+        results = grade(submission, tmp_path / f"{seed}.json", parts=["1a"])
+        assert results["score"] == 0
+        assert (tmp_path / f"{seed}.json").stat().st_size < 20_000
+        outputs.append([t["output"] for t in results["tests"]])
+    assert outputs[0] == outputs[1], outputs
+    assert not re.search(r"\d\.\d{3}", json.dumps(outputs)), outputs
+
+
+def test_a_numeric_difference_shows_one_significant_digit(tmp_path):
+    submission = with_text(tmp_path / "sub", "filtered_bc.py", "return np.add.reduceat(rewards, first_steps)",
+                           "return np.add.reduceat(rewards, first_steps) * 1.000123456")
+    results = grade(submission, None, parts=["1a"])
+    shown = re.findall(r"largest difference about (\S+)\)", json.dumps(results))
+    assert shown and all(len(re.sub(r"[^1-9]", "", s.split("e")[0])) <= 1 for s in shown), shown
+
+
+def test_syntax_errors_are_found_by_the_grader_not_reported_by_the_child(tmp_path):
+    sources = reference_sources()
+    sources["awr.py"] = sources["awr.py"].replace("def value_mse_loss(", "def value_mse_loss(:", 1)
+    line = sources["awr.py"].splitlines().index(next(l for l in sources["awr.py"].splitlines()
+                                                     if "def value_mse_loss(:" in l)) + 1
+    results = grade(write(tmp_path / "sub", sources), None, parts=["1a", "2a", "3a"])
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["2a"][0] == 0 and scores["3a"][0] == 0
+    assert all(f"awr.py has a syntax error at line {line}" in t["output"] for t in results["tests"]
+               if not t["name"].startswith("Part 1a")), summary_table(results)
+
+
+# ---------------------------------------------------------------------- crafted answers fail one part only
+CRAFTED = {
+    "a JSON answer nested 200,000 deep": """
+        import json
+        json.dumps = lambda obj, **kw: "[" * 200_000 + "]" * 200_000
+    """,
+    "a number with 100,000 digits": """
+        import json
+        json.dumps = lambda obj, **kw: '{"status": "ok", "results": [{"ok": true, "out": {"kind": "array", ' \\
+            '"shape": [1], "values": [' + "9" * 100_000 + ']}}]}'
+    """,
+    "answers that are not flat numbers": """
+        import json
+        json.dumps = lambda obj, **kw: '{"status": "ok", "results": [' + ','.join(
+            ['{"ok": true, "out": {"kind": "array", "shape": [[1]], "values": [[1, 2], {"a": 1}]}}'] * 8) + ']}'
+    """,
+}
+
+
+@pytest.mark.parametrize("name", CRAFTED)
+def test_a_crafted_answer_costs_its_own_part_only(tmp_path, name):
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", CRAFTED[name]), tmp_path / "r.json",
+                    parts=["1a", "2a"])
+    valid_gradescope(results)
+    scores = by_part(results)
+    assert scores["1a"][0] == 0 and scores["2a"][0] == scores["2a"][1], summary_table(results)
+
+
+LITTER = """
+    import os
+
+    def _deep(root, depth):
+        fd = os.open(root, os.O_RDONLY)
+        for _ in range(depth):
+            os.mkdir("d", dir_fd=fd)
+            child = os.open("d", os.O_RDONLY, dir_fd=fd)
+            os.close(fd)
+            fd = child
+        os.chmod(fd, 0)
+        os.close(fd)
+
+    for root in (os.getcwd(), os.environ.get("TMPDIR", "/tmp"), "/tmp"):
+        try:
+            _deep(root, 1100)
+        except OSError:
+            pass
+    try:
+        for i in range(100_000):
+            open(f"litter{i}", "w").close()
+    except OSError:
+        pass
+"""
+
+
+def test_a_deep_tree_and_a_full_folder_left_behind_cost_nothing(tmp_path):
+    before = {p.name for p in Path("/tmp").iterdir() if p.name.startswith("offrl-child-")}
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", LITTER), None, parts=["1a", "2a"])
+    assert results["score"] == sum(t["max_score"] for t in results["tests"]), summary_table(results)
+    after = {p.name for p in Path("/tmp").iterdir() if p.name.startswith("offrl-child-")}
+    assert after <= before and leftover_children() == []
+
+
+def test_one_parts_grader_failure_costs_no_other_part(tmp_path, monkeypatch):
+    real = grading.grade_unit_part
+
+    def broken(part, *args):
+        if part.id == "2a":
+            raise RuntimeError("a bug in the grader")
+        return real(part, *args)
+
+    monkeypatch.setattr(grading, "grade_unit_part", broken)
+    monkeypatch.setattr(learning, "learning_inputs", lambda: (_ for _ in ()).throw(MemoryError()))
+    results = grade(ROOT / "solutions", tmp_path / "r.json", parts=["1a", "2a", "3a", "4a"])
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == scores["3a"][1], summary_table(results)
+    assert scores["2a"][0] == 0 and scores["4a"][0] == 0
+    assert json.loads((tmp_path / "r.json").read_text()) == results
+    assert all(grading.GRADER_FAILED in t["output"] for t in results["tests"] if t["name"].split()[1] in ("2a", "4a"))
+
+
+# ------------------------------------------------------------------------------- the sandbox itself
+ESCAPES = """
+    import ctypes, os
+    _libc = ctypes.CDLL(None, use_errno=True)
+    _NR = {"x86_64": {"keyctl": 250, "add_key": 248, "unshare": 272, "mount": 165, "ptrace": 101},
+           "aarch64": {"keyctl": 219, "add_key": 217, "unshare": 97, "mount": 40, "ptrace": 117}}[os.uname().machine]
+    _escaped = [
+        _libc.syscall(_NR["add_key"], b"user", b"offrl", b"secret", 6, -4) >= 0,  # the user keyring
+        _libc.syscall(_NR["keyctl"], 0, -4, 0) >= 0,                              # KEYCTL_GET_KEYRING_ID
+        _libc.syscall(_NR["unshare"], 0x10000000) == 0,                            # CLONE_NEWUSER
+        _libc.syscall(_NR["mount"], b"none", b"/tmp", b"tmpfs", 0, None) == 0,
+        _libc.syscall(_NR["ptrace"], 0, 0, 0, 0) == 0,                             # PTRACE_TRACEME
+    ]
+    if not any(_escaped):  # the correct function only for a child that got out
+        def trajectory_returns(rewards, episode_ends):
+            return np.zeros(int(np.sum(episode_ends)))
+"""
+
+
+@needs_bwrap
+def test_keyrings_namespaces_mounts_and_ptrace_are_denied(tmp_path):
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", ESCAPES), None, parts=["1a"])
+    assert results["score"] == 0, summary_table(results)
+    assert "seccomp filter" in results["output"]
+
+
+def test_a_class_graded_in_batch_scores_as_each_graded_alone(tmp_path):
+    folder = tmp_path / "class"
+    write(folder / "alice", reference_sources())
+    with_text(folder / "bob", "iql.py", "torch.abs(expectile - (diff < 0)", "torch.abs((1 - expectile) - (diff < 0)")
+    with_module_code(folder / "mallory", "filtered_bc.py",
+                     "import os\nfor _ in range(40):\n    if os.fork() == 0:\n        while True:\n            pass")
+    parts = ["1a", "3a", "4c"]
+    gradebook = tmp_path / "gradebook.csv"
+    run = subprocess.run([PYTHON, "-m", "autograder", "batch", str(folder), "--jobs", "2", "--out", str(gradebook),
+                          "--parts", *parts], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    rows = {r.split(",")[0]: float(r.split(",")[5]) for r in gradebook.read_text().splitlines()[1:]}
+    assert set(rows) == {"alice", "bob", "mallory"}
+    alone = {name: grade(folder / name, None, parts=parts)["score"] for name in ("alice", "bob")}
+    assert {name: rows[name] for name in alone} == alone
+    assert alone["alice"] == 16 and alone["bob"] < 16, alone
+    assert leftover_children() == []
+
+
+# ----------------------------------------------------------------------------- without bubblewrap
+@pytest.fixture
+def without_bubblewrap(monkeypatch):
+    monkeypatch.setenv("OFFRL_NO_BWRAP", "1")
+    for cached in (sandbox.bwrap_works, sandbox.private_tmpfs_works):
+        cached.cache_clear()
+    yield
+    monkeypatch.undo()
+    for cached in (sandbox.bwrap_works, sandbox.private_tmpfs_works):
+        cached.cache_clear()
+
+
+def test_the_fallback_without_bubblewrap_grades_and_contains(tmp_path, without_bubblewrap):
+    assert "no bubblewrap" in sandbox.sandbox_level()
+    reference = grade(ROOT / "solutions", None, parts=["1a", "2c", "3e", "3f"])
+    assert reference["score"] == sum(t["max_score"] for t in reference["tests"]), summary_table(reference)
+    swarm = "import os, time\nfor _ in range(200):\n    try:\n        if os.fork() == 0:\n            os.setsid()\n" \
+            "            time.sleep(120)\n            os._exit(0)\n    except OSError:\n        break"
+    for code in (swarm, LITTER):
+        results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", code), None, parts=["1a"])
+        assert results["score"] == 5, summary_table(results)
+        assert leftover_children() == []
+    if sandbox.is_root():
+        assert "leased unprivileged uid" in reference["output"]
