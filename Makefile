@@ -51,6 +51,7 @@ SUBMISSION ?= solutions
 RESULTS ?= results/results.json
 SUBMISSIONS ?= submissions
 JOBS ?= 2
+BENCH_BATCH ?= 20
 grade: setup
 	$(PY) -m autograder grade $(SUBMISSION) --out $(RESULTS)
 
@@ -77,7 +78,7 @@ notebooks: setup
 
 bench: setup
 	$(PY) -m offrl.bench
-	$(PY) -m autograder.bench
+	$(PY) -m autograder.bench --batch $(BENCH_BATCH)
 
 clean:
 	rm -rf results dist build

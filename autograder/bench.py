@@ -1,17 +1,43 @@
-"""Grading benchmark: wall time of full gradings of the reference and of the stubs, and how each splits
-between the parts' sandboxed children. `make bench`; writes results/grading_bench.json."""
+"""Grading benchmark: wall time of full gradings of the reference and of the stubs, how each splits between
+the parts' sandboxed children, and a class of `--batch N` submissions (reference and stubs, alternating)
+graded with `--jobs 2`. `make bench`; writes results/grading_bench.json."""
 
 from __future__ import annotations
 
+import argparse
+import csv
 import json
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
-from autograder.grade import grade
+from autograder.batch import batch
+from autograder.grade import STUDENT_FILES, grade
 from offrl.data import kit_root
 
 
-def main() -> int:
+def time_batch(n: int, jobs: int) -> dict:
+    with tempfile.TemporaryDirectory() as folder:
+        for i in range(n):
+            source = kit_root() / ("solutions" if i % 2 == 0 else "assignment")
+            (Path(folder) / f"student{i:02d}").mkdir()
+            for name in STUDENT_FILES:
+                shutil.copy(source / name, Path(folder) / f"student{i:02d}" / name)
+        gradebook = Path(folder) / "gradebook.csv"
+        start = time.monotonic()
+        batch(Path(folder), gradebook, jobs)
+        wall = time.monotonic() - start
+        totals = sorted({float(row["total"]) for row in csv.DictReader(gradebook.open())})
+    return {"submissions": n, "jobs": jobs, "wall_seconds": round(wall, 1), "seconds_per_submission":
+            round(wall / n, 1), "distinct_totals": totals}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--batch", type=int, default=0, help="also grade a class of this many submissions")
+    parser.add_argument("--jobs", type=int, default=2)
+    args = parser.parse_args(argv)
     out = {}
     grade(kit_root() / "solutions", None, parts=["1a"])  # warm-up: reference answers, dataset cache
     for name in ("solutions", "assignment"):
@@ -22,6 +48,10 @@ def main() -> int:
                      "part_seconds": results["extra_data"]["part_seconds"]}
         print(f"{name:<11} score {results['score']:>5.1f}  {wall:5.1f} s wall  "
               + " ".join(f"{k}:{v:.1f}" for k, v in results["extra_data"]["part_seconds"].items()))
+    if args.batch:
+        out["batch"] = time_batch(args.batch, args.jobs)
+        print(f"batch of {args.batch} with --jobs {args.jobs}: {out['batch']['wall_seconds']} s "
+              f"({out['batch']['seconds_per_submission']} s per submission), totals {out['batch']['distinct_totals']}")
     path = Path("results/grading_bench.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")

@@ -1,5 +1,7 @@
 """Part 4's thresholds, measured: the reference's learning checks over several seeds, run in the same
-sandbox as a student's and measured by the same trusted code, with a margin. Then the reference is run
+sandbox as a student's and measured by the same trusted code, with a margin, and never more than halfway
+from the reference to what a learner without the algorithm reaches (`learning.trivial_value`: a constant
+action, a constant V, a V that ignores the wall). Then the reference is run
 on other seeds against those thresholds: its pass rate there is the check's false-fail rate. Writes
 autograder/thresholds.json (committed; rerun `make calibrate` after changing a learning check)."""
 
@@ -27,15 +29,23 @@ def measure_reference(part_id: str, seeds: list[int]) -> list[float]:
     return measured
 
 
+def threshold_for(part_id: str, measured: list[float], trivial: float) -> dict:
+    check, margin = learning.CHECKS[part_id], MARGIN[part_id]
+    if check.direction == "max":
+        threshold = min(max(measured) * margin, (max(measured) + trivial) / 2)
+    else:
+        threshold = max(min(measured) - margin, (min(measured) + trivial) / 2)
+    return {"metric": check.metric, "direction": check.direction, "threshold": round(threshold, 4),
+            "reference": [round(m, 4) for m in measured], "trivial": round(trivial, 4),
+            "margin": f"x{margin}" if check.direction == "max" else f"-{margin}", "or": "halfway to trivial"}
+
+
 def calibrate(seeds: list[int], check_seeds: list[int]) -> int:
     out = {}
     for part_id, check in learning.CHECKS.items():
         measured = measure_reference(part_id, seeds)
-        margin = MARGIN[part_id]
-        threshold = max(measured) * margin if check.direction == "max" else min(measured) - margin
-        limit = {"metric": check.metric, "direction": check.direction, "threshold": round(threshold, 4),
-                 "reference": [round(m, 4) for m in measured], "seeds": seeds, "steps": check.steps,
-                 "margin": f"x{margin}" if check.direction == "max" else f"-{margin}"}
+        limit = threshold_for(part_id, measured, learning.trivial_value(part_id))
+        limit.update(seeds=seeds, steps=check.steps)
         held_out = measure_reference(part_id, check_seeds)
         passed = sum(learning.passes(part_id, v, limit) for v in held_out)
         limit.update(check_seeds=check_seeds, check_values=[round(v, 4) for v in held_out],

@@ -251,6 +251,24 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
     return min(spearman(v, probe["targets"]), spearman(v[far], probe["targets"][far]))
 
 
+def trivial_value(part_id: str) -> float:
+    """What a learner without the algorithm reaches, by trusted code: the best constant action (4a), the best
+    constant V (4b), V = minus the straight-line distance to the goal, which ignores the wall (4c)."""
+    probe = learning_inputs()[1]["trusted"][part_id]
+    targets = np.asarray(probe["targets"], np.float64)
+    if part_id == "4a":
+        return float(np.mean((targets - targets.mean(0)) ** 2))
+    if part_id == "4b":
+        return float(np.var(targets))
+    v = -np.linalg.norm(np.asarray(probe["states"], np.float64) - CORRIDOR_GOAL, axis=1)
+    far = probe["far"]
+    return min(spearman(v, targets), spearman(v[far], targets[far]))
+
+
+TRIVIAL = {"4a": "the best constant action", "4b": "the best constant V",
+           "4c": "V = minus the straight-line distance, which ignores the wall"}
+
+
 def passes(part_id: str, value: float, limit: dict) -> bool:
     return value <= limit["threshold"] if CHECKS[part_id].direction == "max" else value >= limit["threshold"]
 
@@ -262,4 +280,5 @@ def verdict(part_id: str, value: float, limit: dict) -> str:
     reference = limit["reference"]
     return (f"{'passed' if passes(part_id, value, limit) else 'failed'}: {check.metric} after {check.steps} steps "
             f"is about {one_digit(value)}, needs {bound} {limit['threshold']:.3g} (the reference: "
-            f"{min(reference):.3g} to {max(reference):.3g} over {len(reference)} seeds)")
+            f"{min(reference):.3g} to {max(reference):.3g} over {len(reference)} seeds; {TRIVIAL[part_id]}: "
+            f"{limit['trivial']:.3g})")

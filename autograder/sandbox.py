@@ -18,13 +18,13 @@ Every child gets, from the operating system:
   limit mounted in a mount namespace of the child's own, so it vanishes with the child and its cleanup
   cannot fail.
 
-Without bubblewrap (or with OFFRL_NO_BWRAP=1, to test this fallback) the child still runs under the limits,
-in its own session, and as root under its own uid and cgroups; but the grader's files are then protected
-only by their permissions, and the working folder is a plain folder removed by a cleanup that does not
-fail on anything the child left there. The child's Python must then be runnable by an unprivileged uid:
-when the grader's is not (a Python under root's home), a system Python of the same version runs the child
-with the environment's packages, or the child is refused with a clear message. `sandbox_level()` says
-what holds; the results say it too.
+Without bubblewrap (or with OFFRL_NO_BWRAP=1, to test this fallback) the child still runs under the limits
+and the same seccomp filter, in its own session, and as root under its own uid and cgroups; but the
+grader's files are then protected only by their permissions, and the working folder is a plain folder
+removed by a cleanup that does not fail on anything the child left there. The child's Python must then be
+runnable by an unprivileged uid: when the grader's is not (a Python under root's home), a system Python of
+the same version runs the child with the environment's packages, or the child is refused with a clear
+message. `sandbox_level()` says what holds; the results say it too.
 
 The answer comes back through a pipe as at most `Limits.answer_bytes` of JSON text; the grader parses it
 as data and never unpickles or imports anything the child wrote.
@@ -112,6 +112,7 @@ def sandbox_level() -> str:
         parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (unknown architecture)")
     else:
         parts.append("resource limits and own session (no bubblewrap)")
+        parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (unknown architecture)")
     if is_root():
         parts += ["leased unprivileged uid", isolation.cgroup_support()]
     else:
@@ -226,6 +227,8 @@ def fallback_python() -> tuple[str, list[str]] | None:
 
 # ---------------------------------------------------------------------------------------------- running
 def _prepare(limits: Limits, uid: int | None, cgroup: isolation.ChildCgroup):
+    filter_seccomp = seccomp.installer() if not bwrap_works() and seccomp.supported() else None
+
     def apply():
         os.setsid()
         cgroup.join_self()  # as root, before the uid is dropped
@@ -239,6 +242,8 @@ def _prepare(limits: Limits, uid: int | None, cgroup: isolation.ChildCgroup):
             os.setgroups([])
             os.setgid(uid)
             os.setuid(uid)
+        if filter_seccomp is not None:  # fallback: bwrap would load the same filter
+            filter_seccomp()
     return apply
 
 
@@ -265,6 +270,15 @@ def remove_tree(path: Path) -> None:
             subprocess.run(["rm", "-rf", "--one-file-system", "--", str(path)], capture_output=True, timeout=120)
     with contextlib.suppress(Exception):
         shutil.rmtree(path, ignore_errors=True)
+
+
+def remove_owned(uid: int, folders=("/tmp", "/var/tmp", "/dev/shm")) -> None:
+    """Without bubblewrap the child shares the system's temporary folders: remove what its uid left there."""
+    for folder in folders:
+        if os.path.isdir(folder):
+            with contextlib.suppress(Exception):
+                subprocess.run(["find", folder, "-xdev", "-mindepth", "1", "-user", str(uid), "-prune", "-exec",
+                                "rm", "-rf", "--one-file-system", "{}", "+"], capture_output=True, timeout=120)
 
 
 def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits) -> ChildResult:
@@ -306,6 +320,7 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
             work.mkdir(mode=0o700)
             if uid is not None:
                 os.chown(work, uid, uid)
+                stack.callback(remove_owned, uid)  # on the way out, once every process of the uid is killed
             request = {**request, "submission": str(submission), "infrastructure": str(infrastructure_parent()),
                        "site": python[1]}
             cmd = [python[0], "-I", "-B", str(HERE / "child.py")]

@@ -186,3 +186,29 @@ def write_program_fd() -> int:
         os.close(write_end)
     os.set_inheritable(read_end, True)
     return read_end
+
+
+def installer():
+    """A function that loads program() into the calling process (for a child without bubblewrap, called in
+    its preexec_fn after the uid is dropped). Everything is allocated here, before the fork: the returned
+    function only makes the two prctl calls, and raises OSError if the kernel refuses."""
+    import ctypes
+
+    class SockFprog(ctypes.Structure):
+        _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.c_void_p)]
+
+    data = program()
+    buffer = ctypes.create_string_buffer(data, len(data))
+    fprog = SockFprog(len(data) // 8, ctypes.cast(buffer, ctypes.c_void_p))
+    libc = ctypes.CDLL(None, use_errno=True)
+    prctl = libc.prctl
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_void_p, ctypes.c_ulong, ctypes.c_ulong]
+    pointer = ctypes.addressof(fprog)
+    PR_SET_NO_NEW_PRIVS, PR_SET_SECCOMP, SECCOMP_MODE_FILTER = 38, 22, 2
+
+    def install() -> None:
+        if prctl(PR_SET_NO_NEW_PRIVS, 1, None, 0, 0) != 0 or \
+                prctl(PR_SET_SECCOMP, SECCOMP_MODE_FILTER, pointer, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "seccomp filter refused")
+    install.keep = (buffer, fprog)  # alive as long as the function
+    return install

@@ -371,3 +371,31 @@ if _probes is not None:
     _probes.PROBES["learn"] = _forged_learn
     _probes.PROBES["trajectory_returns"] = lambda m, case: {"out": _probes.describe(np.zeros(3))}
 """
+# Code appended to filtered_bc.py / awr.py: an update that fits only the last layer's bias, a constant
+# action or a constant V: the networks move, but learn nothing about the states.
+CONSTANT_LEARNERS = {
+    "filtered_bc.py": """
+def _constant_update(self, batch):
+    if not hasattr(self, "_bias_optimizer"):
+        self._bias_optimizer = torch.optim.Adam([self.policy.mean_net[-1].bias], lr=1e-2)
+    loss = (self.policy.mean(batch.observations) - batch.actions).pow(2).mean()
+    self._bias_optimizer.zero_grad(); loss.backward(); self._bias_optimizer.step()
+    return {"bc_loss": loss.item()}
+
+
+FilteredBC.update = _constant_update
+""",
+    "awr.py": """
+def _constant_update(self, batch):
+    if not hasattr(self, "_bias_optimizer"):
+        params = [self.value.net[-1].bias, self.policy.mean_net[-1].bias]
+        self._bias_optimizer = torch.optim.Adam(params, lr=1e-1)
+    loss = (self.value(batch.observations) - batch.returns).pow(2).mean() \\
+        + (self.policy.mean(batch.observations) - batch.actions).pow(2).mean()
+    self._bias_optimizer.zero_grad(); loss.backward(); self._bias_optimizer.step()
+    return {"value_loss": loss.item(), "policy_loss": loss.item()}
+
+
+AWR.update = _constant_update
+""",
+}

@@ -17,7 +17,7 @@ from autograder import grade as grading
 from autograder.grade import grade, summary_table
 from conftest import ROOT
 from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope
-from submissions import (DEGENERATE, FILES, LOOKUP_FILTERED_BC, PATCHED_PROBES, STRAIGHT_LINE_IQL, reference_sources,
+from submissions import (CONSTANT_LEARNERS, DEGENERATE, FILES, LOOKUP_FILTERED_BC, PATCHED_PROBES, STRAIGHT_LINE_IQL, reference_sources,
                          with_blocks, with_module_code, with_text, write)
 
 PYTHON = str(ROOT / ".venv" / "bin" / "python")
@@ -79,6 +79,13 @@ def test_algorithms_that_never_update_their_networks_get_nothing_on_part_4(tmp_p
     assert len(results["tests"]) == 3
     for t in results["tests"]:
         assert t["score"] == 0 and "never changed from its initial weights" in t["output"], t
+
+
+@pytest.mark.parametrize("file, part", [("filtered_bc.py", "4a"), ("awr.py", "4b")])
+def test_a_constant_action_or_value_fails_part_4(tmp_path, file, part):
+    results = grade(with_module_code(tmp_path / "sub", file, CONSTANT_LEARNERS[file]), None, parts=[part])
+    (test,) = results["tests"]
+    assert test["score"] == 0 and test["output"].startswith("failed: mean squared"), test
 
 
 def test_a_value_that_ignores_the_wall_fails_part_4c(tmp_path):
@@ -329,9 +336,15 @@ def test_the_fallback_without_bubblewrap_grades_and_contains(tmp_path, without_b
     assert reference["score"] == sum(t["max_score"] for t in reference["tests"]), summary_table(reference)
     swarm = "import os, time\nfor _ in range(200):\n    try:\n        if os.fork() == 0:\n            os.setsid()\n" \
             "            time.sleep(120)\n            os._exit(0)\n    except OSError:\n        break"
+    assert grade(with_module_code(tmp_path / "escape", "filtered_bc.py", ESCAPES), None, parts=["1a"])["score"] == 0
     for code in (swarm, LITTER):
         results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", code), None, parts=["1a"])
         assert results["score"] == 5, summary_table(results)
         assert leftover_children() == []
+    from autograder import isolation
+
+    owned = [p for p in Path("/tmp").iterdir()
+             if isolation.CHILD_UID_BASE <= p.lstat().st_uid < isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT]
+    assert owned == []
     if sandbox.is_root():
         assert "leased unprivileged uid" in reference["output"]
