@@ -272,10 +272,13 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
         print(traceback.format_exc(), file=sys.stderr)
         notice = "The autograder failed before every part was graded; please tell the course staff. " + notice
     tests = [t for part_id in sorted(graded) for t in graded[part_id]]
+    try:
+        level = sandbox.sandbox_level()
+    except Exception:  # noqa: BLE001 - the results are written all the same
+        level = "unknown"
     results = {"score": round(sum(t.score for t in tests), 4), "tests": [t.to_json() for t in tests],
-               "output": notice + f"Sandbox: {sandbox.sandbox_level()}.", "visibility": "visible",
-               "stdout_visibility": "hidden", "extra_data": {"part_seconds": dict(sorted(PART_SECONDS.items())),
-                                                             "sandbox": sandbox.sandbox_level()}}
+               "output": notice + f"Sandbox: {level}.", "visibility": "visible", "stdout_visibility": "hidden",
+               "extra_data": {"part_seconds": dict(sorted(PART_SECONDS.items())), "sandbox": level}}
     return _finish(results, start, out)
 
 
