@@ -304,7 +304,8 @@ def test_a_class_graded_in_batch_scores_as_each_graded_alone(tmp_path):
     write(folder / "alice", reference_sources())
     with_text(folder / "bob", "iql.py", "torch.abs(expectile - (diff < 0)", "torch.abs((1 - expectile) - (diff < 0)")
     with_module_code(folder / "mallory", "filtered_bc.py",
-                     "import os\nfor _ in range(40):\n    if os.fork() == 0:\n        while True:\n            pass")
+                     "import os, time\nfor _ in range(40):\n    if os.fork() == 0:\n        end = time.time() + 3\n"
+                     "        while time.time() < end:\n            pass\n        os._exit(0)")
     parts = ["1a", "3a", "4c"]
     gradebook = tmp_path / "gradebook.csv"
     run = subprocess.run([PYTHON, "-m", "autograder", "batch", str(folder), "--jobs", "2", "--out", str(gradebook),
