@@ -50,7 +50,8 @@ def filter_top_trajectories(data: Transitions, top_percent: float) -> Transition
         A `Transitions` with only the kept episodes' transitions (use `data.select(mask)`).
     """
     # TODO (Part 1b, HOMEWORK.md section 1): rank episodes by trajectory_returns, keep the top
-    # k = max(1, ceil(E * top_percent / 100)) (ties: the earlier episode wins; np.argsort(kind="stable")),
+    # k = max(1, ceil(E * top_percent / 100)) (ties: the earlier episode wins: sort -returns with
+    # np.argsort(kind="stable"); reversing an ascending sort would put the later episode first),
     # build a bool mask [N] over transitions of the kept episodes (offrl.data.episode_slices) and
     # return data.select(mask).
     raise NotImplementedError("Part 1b (filter_top_trajectories) is not implemented yet: see HOMEWORK.md section 1.")

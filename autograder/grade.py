@@ -31,20 +31,26 @@ HERE = Path(__file__).resolve().parent
 MAX_OUTPUT = 500
 EXCEPTION_TYPES = frozenset(name for name, obj in vars(builtins).items()
                             if isinstance(obj, type) and issubclass(obj, BaseException)) | {"AxisError", "LinAlgError"}
-PART_SECONDS: dict[str, float] = {}  # wall seconds of each part's child in the last grading (for the instructor)
 GRADER_FAILED = "the grader could not grade this part; please tell the course staff"
 
 
 @dataclass
 class TestResult:
+    number: str          # the part id ("3f"), Gradescope's `number` field
     name: str
     score: float
     max_score: float
     output: str
 
     def to_json(self) -> dict:
-        return {"name": self.name, "score": round(self.score, 4), "max_score": self.max_score,
-                "output": self.output[:MAX_OUTPUT], "visibility": "visible"}
+        return {"number": self.number, "name": self.name, "score": round(self.score, 4),
+                "max_score": self.max_score, "output": self.output[:MAX_OUTPUT], "visibility": "visible"}
+
+
+@dataclass
+class PartResult:
+    tests: list[TestResult]
+    seconds: float = 0.0  # wall seconds of the part's child (for the instructor)
 
 
 # ------------------------------------------------------------------------------------ reference
@@ -132,16 +138,16 @@ def _precondition(needed: list[str], files: dict[str, bytes], broken: dict[str, 
 
 
 def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
-                    broken: dict[str, str]) -> list[TestResult]:
+                    broken: dict[str, str]) -> PartResult:
     label = f"Part {part.id} ({part.function})"
     failure = _precondition(part.files, files, broken)
-    answers = []
+    answers, seconds = [], 0.0
     if failure is None:
         cases = [case for check in part.checks for case in check.cases]
         request = {"probe": part.probe, "files": part.files, "cases": cases}
         child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=min(limits.wall_seconds,
                                                                                        part.wall_seconds)))
-        PART_SECONDS[part.id] = round(child.wall_seconds, 2)
+        seconds = child.wall_seconds
         failure = _child_failure(child.payload, child.error, files)
         answers = child.payload.get("results", []) if failure is None else []
     expected = reference_answers()[part.id]
@@ -150,7 +156,7 @@ def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
         n = len(check.cases)
         name = f"{label}: {check.name}"
         if failure:
-            results.append(TestResult(name, 0, check.points, failure))
+            results.append(TestResult(part.id, name, 0, check.points, failure))
             offset += n
             continue
         reasons = [_case_failure(answers[i] if i < len(answers) else None, expected[i], check.compare, files)
@@ -159,10 +165,11 @@ def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
         bad = [r for r in reasons if r]
         plural = "s" if n > 1 else ""
         if bad:
-            results.append(TestResult(name, 0, check.points, f"failed on {len(bad)} of {n} case{plural}: {bad[0]}"))
+            results.append(TestResult(part.id, name, 0, check.points,
+                                      f"failed on {len(bad)} of {n} case{plural}: {bad[0]}"))
         else:
-            results.append(TestResult(name, check.points, check.points, f"passed ({n} case{plural})"))
-    return results
+            results.append(TestResult(part.id, name, check.points, check.points, f"passed ({n} case{plural})"))
+    return PartResult(results, seconds)
 
 
 def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
@@ -188,20 +195,20 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
 
 
 def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
-                        broken: dict[str, str]) -> list[TestResult]:
+                        broken: dict[str, str]) -> PartResult:
     check = learning.CHECKS[part_id]
     name = f"Part {part_id} (learning check): {check.what}"
     failure = _precondition(check.files, files, broken)
     if failure:
-        return [TestResult(name, 0, check.points, failure)]
+        return PartResult([TestResult(part_id, name, 0, check.points, failure)])
     longer = replace(limits, wall_seconds=max(limits.wall_seconds, 120), cpu_seconds=max(limits.cpu_seconds, 120))
     value, failure, child = run_learning(part_id, files, longer)
-    PART_SECONDS[part_id] = round(child.wall_seconds, 2)
     if failure:
-        return [TestResult(name, 0, check.points, failure)]
+        return PartResult([TestResult(part_id, name, 0, check.points, failure)], child.wall_seconds)
     limit = learning.thresholds()[part_id]
     ok = learning.passes(part_id, value, limit)
-    return [TestResult(name, check.points if ok else 0, check.points, learning.verdict(part_id, value, limit))]
+    verdict = learning.verdict(part_id, value, limit)
+    return PartResult([TestResult(part_id, name, check.points if ok else 0, check.points, verdict)], child.wall_seconds)
 
 
 def _planned(parts: list[str] | None) -> list[tuple[str, object]]:
@@ -215,16 +222,18 @@ def _part_id(job) -> str:
     return part if kind == "learning" else part.id
 
 
-def _failed_part(job) -> list[TestResult]:
+def _failed_part(job) -> PartResult:
     """A part the grader itself could not grade: zero, with a message, and the other parts keep theirs."""
     kind, part = job
     if kind == "learning":
         check = learning.CHECKS[part]
-        return [TestResult(f"Part {part} (learning check): {check.what}", 0, check.points, GRADER_FAILED)]
-    return [TestResult(f"Part {part.id} ({part.function}): {c.name}", 0, c.points, GRADER_FAILED) for c in part.checks]
+        return PartResult([TestResult(part, f"Part {part} (learning check): {check.what}", 0, check.points,
+                                      GRADER_FAILED)])
+    return PartResult([TestResult(part.id, f"Part {part.id} ({part.function}): {c.name}", 0, c.points, GRADER_FAILED)
+                       for c in part.checks])
 
 
-def _run_job(job, files, limits, broken) -> list[TestResult]:
+def _run_job(job, files, limits, broken) -> PartResult:
     kind, part = job
     try:
         if kind == "unit":
@@ -241,8 +250,7 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
     grader itself fails, the results still hold every part graded before."""
     start = time.monotonic()
     limits = limits or sandbox.Limits()
-    PART_SECONDS.clear()
-    graded: dict[str, list[TestResult]] = {}
+    graded: dict[str, PartResult] = {}
     notice = ""
     try:
         files = read_submission(submission)
@@ -271,14 +279,15 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
     except Exception:  # noqa: BLE001 - the grader's own failure still writes what was graded
         print(traceback.format_exc(), file=sys.stderr)
         notice = "The autograder failed before every part was graded; please tell the course staff. " + notice
-    tests = [t for part_id in sorted(graded) for t in graded[part_id]]
+    tests = [t for part_id in sorted(graded) for t in graded[part_id].tests]
+    seconds = {part_id: round(graded[part_id].seconds, 2) for part_id in sorted(graded)}
     try:
         level = sandbox.sandbox_level()
     except Exception:  # noqa: BLE001 - the results are written all the same
         level = "unknown"
     results = {"score": round(sum(t.score for t in tests), 4), "tests": [t.to_json() for t in tests],
                "output": notice + f"Sandbox: {level}.", "visibility": "visible", "stdout_visibility": "hidden",
-               "extra_data": {"part_seconds": dict(sorted(PART_SECONDS.items())), "sandbox": level}}
+               "extra_data": {"part_seconds": seconds, "sandbox": level}}
     return _finish(results, start, out)
 
 
@@ -310,9 +319,9 @@ def summary_table(results: dict) -> str:
 
 
 def part_scores(results: dict) -> dict[str, float]:
-    """Points per part (1, 2, 3, 4) from the test names."""
+    """Points per part (1, 2, 3, 4) from the tests' part ids."""
     scores: dict[str, float] = {}
     for t in results.get("tests", []):
-        part = t["name"].split()[1][0]
+        part = t["number"][0]
         scores[part] = scores.get(part, 0.0) + t["score"]
     return scores

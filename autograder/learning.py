@@ -147,7 +147,7 @@ def corridor_probe() -> tuple[np.ndarray, np.ndarray, slice]:
 def learning_inputs() -> tuple[Path, dict]:
     """The files the children read (training data only) and, per check, the trusted side's probe."""
     from offrl import impl
-    from offrl.data import Normalizer, kit_root
+    from offrl.data import Normalizer, episode_ids, kit_root
 
     folder = Path(tempfile.mkdtemp(prefix="offrl-grader-data-"))
     atexit.register(shutil.rmtree, folder, True)
@@ -167,8 +167,6 @@ def learning_inputs() -> tuple[Path, dict]:
     cutoff = np.sort(reference.filtered_bc.trajectory_returns(train.rewards, train.episode_ends))[::-1]
     cutoff = cutoff[max(1, math.ceil(len(cutoff) * 0.1)) - 1]
     held_returns = reference.filtered_bc.trajectory_returns(held.rewards, held.episode_ends)
-    from offrl.data import episode_ids
-
     top = held.select(held_returns[episode_ids(held.episode_ends)] >= cutoff)
     pick = rng.choice(len(top), min(PROBE_STATES, len(top)), replace=False)
     returns = reference.awr.discounted_returns_to_go(held.rewards, held.episode_ends, 0.99)

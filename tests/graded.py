@@ -15,7 +15,7 @@ UNIT_PARTS = ["1a", "1b", "1c", "2a", "2b", "2c", "2d", "3a", "3b", "3c", "3d", 
 def by_part(results) -> dict[str, tuple[float, float]]:
     scores = {}
     for t in results["tests"]:
-        part = t["name"].split()[1]
+        part = t["number"]
         got, top = scores.get(part, (0.0, 0.0))
         scores[part] = (got + t["score"], top + t["max_score"])
     return scores
@@ -24,7 +24,8 @@ def by_part(results) -> dict[str, tuple[float, float]]:
 def valid_gradescope(results) -> None:
     assert isinstance(results["score"], (int, float))
     for t in results["tests"]:
-        assert set(t) >= {"name", "score", "max_score", "output", "visibility"}
+        assert set(t) >= {"number", "name", "score", "max_score", "output", "visibility"}
+        assert t["name"].startswith(f"Part {t['number']} ")
         assert 0 <= t["score"] <= t["max_score"]
         assert len(t["output"]) <= 500
     assert results["score"] == pytest.approx(sum(t["score"] for t in results["tests"]))

@@ -270,7 +270,7 @@ def test_one_parts_grader_failure_costs_no_other_part(tmp_path, monkeypatch):
     assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == scores["3a"][1], summary_table(results)
     assert scores["2a"][0] == 0 and scores["4a"][0] == 0
     assert json.loads((tmp_path / "r.json").read_text()) == results
-    assert all(grading.GRADER_FAILED in t["output"] for t in results["tests"] if t["name"].split()[1] in ("2a", "4a"))
+    assert all(grading.GRADER_FAILED in t["output"] for t in results["tests"] if t["number"] in ("2a", "4a"))
 
 
 # ------------------------------------------------------------------------------- the sandbox itself
