@@ -56,6 +56,8 @@ HARNESS_DIR = "/opt/offrl-grader"          # where the child sees the harness, i
 HARNESS_FILES = ("child.py", "probes.py")  # the only grader files it sees: no expected values, no tests
 SUBMISSION_DIR = "/offrl-sandbox/submission"  # where the child sees the student's files, in the sandbox
 WORK_DIR = "/offrl-sandbox/work"              # the child's writable working folder, in the sandbox
+UNPRIVILEGED_PYTHON_MISSING = ("the grader's sandbox could not start its Python as an unprivileged user; "
+                               "please tell the course staff")
 
 
 @dataclass(frozen=True)
@@ -211,14 +213,16 @@ def _runnable_by_others(executable: Path, prefix: Path) -> bool:
 @lru_cache(maxsize=1)
 def fallback_python() -> tuple[str, list[str]] | None:
     """(an interpreter an unprivileged uid can run, site folders it must add) for a child without bubblewrap,
-    or None. The grader's own interpreter when others can run it; else a system Python of the same version,
-    given this environment's packages (which others must be able to read)."""
-    if _runnable_by_others(Path(sys.executable), Path(sys.base_prefix)):
-        return sys.executable, []
-    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    or None when there is none: the environment's packages, the kit's package and the harness must be
+    readable by others, and the interpreter runnable by them; the grader's own when it is, else a system
+    Python of the same version given this environment's packages."""
     site = sorted({sysconfig.get_paths()[k] for k in ("purelib", "platlib")})
-    if not all(_others_can(Path(s), stat.S_IROTH | stat.S_IXOTH) for s in site):
+    needed = [*map(Path, site), infrastructure_parent() / "offrl", HERE]
+    if not all(_others_can(path, stat.S_IROTH | stat.S_IXOTH) for path in needed):
         return None
+    if _runnable_by_others(Path(sys.executable), Path(sys.base_prefix)):
+        return sys.executable, site
+    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
     for candidate in (f"/usr/bin/{version}", f"/usr/local/bin/{version}"):
         if Path(candidate).is_file() and _runnable_by_others(Path(candidate), Path(candidate).parents[1]):
             return candidate, site
@@ -314,8 +318,7 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
         else:
             python = fallback_python() if uid is not None else (sys.executable, [])
             if python is None:
-                return ChildResult(None, "the grader's sandbox could not start its Python as an unprivileged "
-                                   "user; please tell the course staff", 0.0, "no Python runnable by others")
+                return ChildResult(None, UNPRIVILEGED_PYTHON_MISSING, 0.0, "no Python runnable by others")
             work = staging / "work"
             work.mkdir(mode=0o700)
             if uid is not None:

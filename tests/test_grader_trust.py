@@ -334,6 +334,11 @@ def without_bubblewrap(monkeypatch):
 def test_the_fallback_without_bubblewrap_grades_and_contains(tmp_path, without_bubblewrap):
     assert "no bubblewrap" in sandbox.sandbox_level()
     reference = grade(ROOT / "solutions", None, parts=["1a", "2c", "3e", "3f"])
+    if sandbox.is_root() and sandbox.fallback_python() is None:
+        # this checkout lies where an unprivileged uid cannot read it: every part says so, and nothing runs
+        assert reference["score"] == 0 and reference["tests"]
+        assert all(t["output"] == sandbox.UNPRIVILEGED_PYTHON_MISSING for t in reference["tests"])
+        return
     assert reference["score"] == sum(t["max_score"] for t in reference["tests"]), summary_table(reference)
     swarm = "import os, time\nfor _ in range(200):\n    try:\n        if os.fork() == 0:\n            os.setsid()\n" \
             "            time.sleep(120)\n            os._exit(0)\n    except OSError:\n        break"
