@@ -252,8 +252,9 @@ def _run_in_bwrap(prefix: list[str], inner: list[str], with_filter: bool = True)
 
 def _simple_bwrap() -> list[str]:
     user = [] if os.geteuid() == 0 else ["--unshare-user"]
+    # the checkout (and its venv) bound again over the fresh /tmp, in case it lies under /tmp
     return ["bwrap", *user, "--ro-bind", "/", "/", "--proc", "/proc", "--dev", "/dev", "--tmpfs", "/tmp",
-            "--unshare-pid", "--die-with-parent"]
+            "--ro-bind", str(ROOT), str(ROOT), "--unshare-pid", "--die-with-parent"]
 
 
 def _assert_denied(out: dict) -> None:
