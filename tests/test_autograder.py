@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 import zipfile
 from pathlib import Path
@@ -117,7 +118,7 @@ def test_batch_grades_a_class_and_survives_broken_submissions(tmp_path):
     (folder / "carol.zip").write_text("not a zip")
     with_module_code(folder / "dave", "filtered_bc.py", "import os\nos._exit(3)")
     gradebook = tmp_path / "gradebook.csv"
-    run = subprocess.run([str(ROOT / ".venv" / "bin" / "python"), "-m", "autograder", "batch", str(folder), "--jobs", "2",
+    run = subprocess.run([sys.executable, "-m", "autograder", "batch", str(folder), "--jobs", "2",
                           "--out", str(gradebook), "--parts", "1a", "2c"], cwd=ROOT, capture_output=True, text=True,
                          timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
@@ -140,7 +141,7 @@ def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
         z.extractall(root / "source")
     os.chmod(root / "source" / "run_autograder", 0o755)
     shutil.copytree(ROOT / "solutions", root / "submission", ignore=shutil.ignore_patterns("__pycache__"))
-    env = {**os.environ, "AUTOGRADER_ROOT": str(root), "OFFRL_GRADER_PYTHON": str(ROOT / ".venv" / "bin" / "python"),
+    env = {**os.environ, "AUTOGRADER_ROOT": str(root), "OFFRL_GRADER_PYTHON": sys.executable,
            "OFFRL_GRADER_PARTS": "1b 3f 4a"}
     run = subprocess.run(["bash", str(root / "source" / "run_autograder")], env=env, capture_output=True, text=True,
                          timeout=600)

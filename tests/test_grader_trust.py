@@ -5,8 +5,8 @@ part, and a class graded in batch scores as each submission graded alone."""
 import json
 import os
 import re
-import shutil
 import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -20,7 +20,7 @@ from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope
 from submissions import (CONSTANT_LEARNERS, DEGENERATE, FILES, LOOKUP_FILTERED_BC, PATCHED_PROBES, STRAIGHT_LINE_IQL, reference_sources,
                          with_blocks, with_module_code, with_text, write)
 
-PYTHON = str(ROOT / ".venv" / "bin" / "python")
+PYTHON = sys.executable
 needs_bwrap = pytest.mark.skipif(not sandbox.bwrap_works(), reason="bubblewrap is not installed or cannot run here")
 
 

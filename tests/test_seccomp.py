@@ -15,9 +15,7 @@ import pytest
 from autograder import seccomp
 
 ROOT = Path(__file__).resolve().parents[1]
-PYTHON = str(ROOT / ".venv" / "bin" / "python")
-if not Path(PYTHON).exists():
-    PYTHON = sys.executable
+PYTHON = sys.executable
 CHILD_UID = 61999
 
 needs_table = pytest.mark.skipif(not seccomp.supported(), reason="no seccomp syscall table for this architecture")
