@@ -20,6 +20,7 @@ its networks gets nothing. No metric is computed by code that ran in the child.
 from __future__ import annotations
 
 import atexit
+import copy
 import json
 import math
 import os
@@ -191,25 +192,25 @@ def thresholds() -> dict:
 
 
 # --------------------------------------------------------------------------------------- measuring
-def load_network(name: str, plain, case: dict) -> torch.nn.Module:
-    """The kit's network `name` with the child's parameters, checked key by key; AnswerError otherwise."""
-    label = NETWORK_LABELS[name]
-    hidden, layers = case["config"].get("hidden", 256), case["config"].get("layers", 2)
-    net = initial_networks(0, case["obs_dim"], case["act_dim"], hidden, layers, [name])[name]
-    expected = net.state_dict()
+def load_network(name: str, plain, start: torch.nn.Module) -> torch.nn.Module:
+    """A copy of `start` (the kit's network `name`) with the child's parameters, checked key by key;
+    AnswerError otherwise."""
+    wrong = AnswerError(f"the trained {NETWORK_LABELS[name]} is not the kit's network of the configured size")
+    expected = start.state_dict()
     if not isinstance(plain, dict) or set(plain) != set(expected):
-        raise AnswerError(f"the trained {label} is not the kit's network of the configured size")
+        raise wrong
     state = {}
     for key, like in expected.items():
         desc = plain[key]
         if not isinstance(desc, dict) or shape_of(desc) != list(like.shape):
-            raise AnswerError(f"the trained {label} is not the kit's network of the configured size")
+            raise wrong
         flat = values(desc)
         if flat.size != like.numel():
-            raise AnswerError(f"the trained {label} is not the kit's network of the configured size")
+            raise wrong
         if not np.all(np.isfinite(flat)):
-            raise AnswerError(f"the trained {label} has NaN or infinite weights")
+            raise AnswerError(f"the trained {NETWORK_LABELS[name]} has NaN or infinite weights")
         state[key] = torch.tensor(flat, dtype=torch.float32).reshape(like.shape)
+    net = copy.deepcopy(start)
     net.load_state_dict(state)
     return net
 
@@ -230,7 +231,7 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
         raise AnswerError("no trained networks came back")
     hidden, layers = check.config.get("hidden", 256), check.config.get("layers", 2)
     start = initial_networks(seed, case["obs_dim"], case["act_dim"], hidden, layers, list(check.networks))
-    nets = {name: load_network(name, networks.get(name), case) for name in check.networks}
+    nets = {name: load_network(name, networks.get(name), start[name]) for name in check.networks}
     for name in check.networks:
         if not moved(nets[name], start[name]):
             raise AnswerError(f"the {NETWORK_LABELS[name]} never changed from its initial weights: "
