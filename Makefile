@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-DATASET ?= pointmaze-medium-stitch-v0
+DATASET ?= offrl/pointmaze-medium-stitch-v0
 SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH

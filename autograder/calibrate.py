@@ -11,6 +11,7 @@ import json
 
 from autograder import learning, sandbox
 from autograder.grade import run_learning
+from offrl.impl import STUDENT_FILES
 
 MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25}  # x for "max" metrics, - for "min" metrics
 
@@ -18,7 +19,7 @@ MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25}  # x for "max" metrics, - for "min" 
 def measure_reference(part_id: str, seeds: list[int]) -> list[float]:
     from offrl.data import kit_root
 
-    files = {f"{n}.py": (kit_root() / "solutions" / f"{n}.py").read_bytes() for n in ("filtered_bc", "awr", "iql")}
+    files = {name: (kit_root() / "solutions" / name).read_bytes() for name in STUDENT_FILES}
     measured = []
     for seed in seeds:
         value, failure, child = run_learning(part_id, files, sandbox.Limits(wall_seconds=300, cpu_seconds=300), seed)
@@ -45,7 +46,7 @@ def calibrate(seeds: list[int], check_seeds: list[int]) -> int:
     for part_id, check in learning.CHECKS.items():
         measured = measure_reference(part_id, seeds)
         limit = threshold_for(part_id, measured, learning.trivial_value(part_id))
-        limit.update(seeds=seeds, steps=check.steps)
+        limit.update(seeds=seeds, steps=check.steps, config=check.config)
         held_out = measure_reference(part_id, check_seeds)
         passed = sum(learning.passes(part_id, v, limit) for v in held_out)
         limit.update(check_seeds=check_seeds, check_values=[round(v, 4) for v in held_out],

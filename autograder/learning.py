@@ -35,10 +35,10 @@ import torch
 
 from autograder.checks import one_digit, shape_of, spearman, values
 from autograder.probes import TRANSITION_FIELDS, initial_networks
+from offrl.data import DEFAULT_DATASET, load_preset
 
 HERE = Path(__file__).resolve().parent
 THRESHOLDS = HERE / "thresholds.json"
-DATASET = "pointmaze-medium-stitch-v0"
 LEARNING_SEED = 0           # the student's runs; calibration uses others
 HOLDOUT_SEED = 90_417       # which maze episodes the child never gets
 HOLDOUT_FRACTION = 0.1
@@ -71,15 +71,17 @@ class LearningCheck:
         return [self.file] + (["awr"] if self.file == "iql" else [])
 
 
+MAZE_PRESET = load_preset(DEFAULT_DATASET)  # the dataset's hyperparameters (preset.json), as the CLI uses them
 CHECKS = {
     "4a": LearningCheck("4a", "filtered BC fits the actions of the top episodes on held-out data", "filtered_bc",
-                        "FilteredBC", "FilteredBCConfig", {"hidden": 128, "top_percent": 10.0}, "maze",
-                        ("policy",), 1500, 5, "mean squared action error on held-out top episodes", "max"),
+                        "FilteredBC", "FilteredBCConfig", {**MAZE_PRESET.get("filtered_bc", {}), "top_percent": 10.0},
+                        "maze", ("policy",), 1500, 5, "mean squared action error on held-out top episodes", "max"),
     "4b": LearningCheck("4b", "AWR's value fits the Monte-Carlo returns of held-out data", "awr", "AWR", "AWRConfig",
-                        {"hidden": 128, "temperature": 0.1}, "maze", ("policy", "value"), 3000, 5,
+                        MAZE_PRESET.get("awr", {}), "maze", ("policy", "value"), 3000, 5,
                         "mean squared error of V to held-out returns", "max"),
+    # The corridor is small and its walks short: the maze's IQL settings with a faster target and step size.
     "4c": LearningCheck("4c", "IQL's value learns the distance around a wall from short random walks", "iql", "IQL",
-                        "IQLConfig", {"hidden": 128, "expectile": 0.9, "temperature": 0.1, "tau": 0.05, "lr": 1e-3},
+                        "IQLConfig", {**MAZE_PRESET.get("iql", {}), "tau": 0.05, "lr": 1e-3},
                         "corridor", ("policy", "value", "q"), 1500, 5,
                         "rank correlation of V with minus the distance along the corridor (the lower of whole "
                         "corridor and far arm)", "min"),
@@ -91,7 +93,7 @@ def maze_split():
     """The embedded maze dataset without its held-out episodes, and the held-out episodes."""
     from offrl.data import episode_ids, load_transitions
 
-    data = load_transitions(DATASET)
+    data = load_transitions(DEFAULT_DATASET)
     ids = episode_ids(data.episode_ends)
     n_episodes = int(ids[-1]) + 1
     rng = np.random.default_rng(HOLDOUT_SEED)

@@ -1,4 +1,4 @@
-"""Generate the embedded stitching dataset `pointmaze-medium-stitch-v0` in the Minari format.
+"""Generate the embedded stitching dataset `offrl/pointmaze-medium-stitch-v0` in the Minari format.
 
 A noisy waypoint controller (offrl.maze.WaypointController) drives short hops through PointMaze_Medium:
 each episode starts in a random free cell (never the goal cell), picks a target cell 1 to `max_hops`
@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from offrl.data import DEFAULT_DATASET as DATASET_ID, PRESET_FILE
 from offrl.evaluation import rollout
 from offrl.maze import MazeTask, PointMazeTask, WaypointController, bfs_distances, free_cells, make_task_env
 
-DATASET_ID = "pointmaze-medium-stitch-v0"
 
 
 def generate_episodes(episodes: int, horizon: int, max_hops: int, seed: int, noise_std: float = 0.4,
@@ -106,8 +106,10 @@ def write_minari(episodes: list[dict], out: Path, dataset_id: str, refs: dict, h
     from minari.data_collector import EpisodeBuffer
 
     target = out / dataset_id
+    preset = target / PRESET_FILE  # the dataset's hyperparameters are written by hand: kept across regenerations
+    kept = preset.read_bytes() if preset.is_file() else None
     if target.exists():
-        shutil.rmtree(target)
+        shutil.rmtree(target)  # Minari refuses to write into an existing dataset folder
     os.environ["MINARI_DATASETS_PATH"] = str(out.resolve())
     buffers = [EpisodeBuffer(id=ep["id"], observations=ep["observations"], actions=ep["actions"],
                              rewards=list(ep["rewards"]), terminations=list(ep["terminations"]),
@@ -122,6 +124,8 @@ def write_minari(episodes: list[dict], out: Path, dataset_id: str, refs: dict, h
         requirements=["gymnasium-robotics==1.4.2", "mujoco==4.0.1"],
         observation_space=task_env.observation_space, action_space=task_env.action_space)
     compact_hdf5(target / "data" / "main_data.hdf5")
+    if kept is not None:
+        preset.write_bytes(kept)
 
 
 def compact_hdf5(path: Path) -> None:

@@ -3,9 +3,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from offrl.data import DEFAULT_DATASET as DATASET
 
 ROOT = Path(__file__).resolve().parents[1]
-DATASET = "pointmaze-medium-stitch-v0"
 
 
 @pytest.fixture(scope="session")

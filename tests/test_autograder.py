@@ -135,7 +135,7 @@ def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
     with zipfile.ZipFile(archive) as z:
         names = set(z.namelist())
         assert {"setup.sh", "run_autograder", "pyproject.toml", "solutions/iql.py", "autograder/checks.py",
-                "assignment/offrl/train.py", "datasets/pointmaze-medium-stitch-v0/data/main_data.hdf5"} <= names
+                "assignment/offrl/train.py", "datasets/offrl/pointmaze-medium-stitch-v0/data/main_data.hdf5"} <= names
         assert z.getinfo("run_autograder").external_attr >> 16 & 0o111
         root = tmp_path / "autograder"
         z.extractall(root / "source")

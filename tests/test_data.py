@@ -54,7 +54,7 @@ def test_embedded_dataset_matches_its_summary(embedded):
 
 
 def test_missing_dataset_names_the_known_ones(tmp_path):
-    with pytest.raises(DatasetError, match="no dataset 'nope'.*pointmaze-medium-stitch-v0"):
+    with pytest.raises(DatasetError, match="no dataset 'nope'.*offrl/pointmaze-medium-stitch-v0"):
         load_transitions("nope")
 
 

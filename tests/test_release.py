@@ -107,7 +107,7 @@ def test_student_zip_holds_what_a_student_needs_and_nothing_else(student_zip):
     top = {n.split("/")[1] for n in names}
     assert top >= {"offrl", "tests", "datasets", "HOMEWORK.md", "pyproject.toml", "filtered_bc.py", "awr.py", "iql.py"}
     assert not top & {"solutions", "autograder", "tools", ".ci", "Makefile"}
-    assert "offrl-homework/datasets/pointmaze-medium-stitch-v0/data/main_data.hdf5" in names
+    assert "offrl-homework/datasets/offrl/pointmaze-medium-stitch-v0/data/main_data.hdf5" in names
     assert "offrl-homework/notebooks/reference_curves.json" in names
     assert {f"offrl-homework/notebooks/offrl/{n}" for n in ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb",
                                                             "03_knobs.ipynb")} <= names

@@ -2,12 +2,14 @@
 
 import csv
 import json
+import shutil
 
 import pytest
 
-from conftest import ROOT
+from conftest import DATASET, ROOT
 from offrl import impl
-from offrl.train import ALGOS, main, train
+from offrl.data import PRESET_FILE, DatasetError, dataset_path
+from offrl.train import ALGOS, main, make_config, train
 
 SHORT = dict(steps=60, eval_every=30, eval_episodes=2)
 
@@ -80,6 +82,22 @@ def test_cli_reports_a_missing_dataset_without_a_traceback(capsys):
     assert "no dataset 'no-such-dataset'" in capsys.readouterr().err
 
 
-def test_unknown_config_field_is_rejected():
+def test_unknown_config_field_is_rejected_before_anything_is_written(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     with pytest.raises(ValueError, match="no field"):
         train("iql", overrides={"expectiles": 0.9}, progress=False, **SHORT)
+    assert not (tmp_path / "results").exists()
+
+
+def test_the_datasets_preset_sets_the_config(reference, tmp_path):
+    """preset.json beside the dataset: the maze's values over the dataclass defaults, overrides over both."""
+    preset = json.loads((dataset_path(DATASET) / PRESET_FILE).read_text())["algos"]
+    config = make_config("iql", reference.iql, DATASET)
+    assert {k: getattr(config, k) for k in preset["iql"]} == preset["iql"]
+    assert make_config("iql", reference.iql, DATASET, {"expectile": 0.6}).expectile == 0.6
+    bare = tmp_path / "bare"
+    shutil.copytree(dataset_path(DATASET) / "data", bare / "data")
+    assert make_config("iql", reference.iql, bare) == reference.iql.IQLConfig()
+    (bare / PRESET_FILE).write_text('{"algos": {"iql": [1]}}')
+    with pytest.raises(DatasetError, match="preset.json"):
+        make_config("iql", reference.iql, bare)

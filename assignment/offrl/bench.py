@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     for hidden in args.hidden:
         for algo in ALGOS:
             module = getattr(implementation, ALGOS[algo][0])
-            config = make_config(algo, module, metadata, {"hidden": hidden})
+            config = make_config(algo, module, args.dataset, {"hidden": hidden})
             torch.manual_seed(0)
             agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config)
             rate = steps_per_second(agent, agent.sampler(normalized, 0), args.steps)

@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-DEFAULT_DATASET = "pointmaze-medium-stitch-v0"
+# The embedded dataset, as a Minari id (namespace/name-vN): datasets/offrl/pointmaze-medium-stitch-v0/.
+DEFAULT_DATASET = "offrl/pointmaze-medium-stitch-v0"
+PRESET_FILE = "preset.json"  # beside data/: the hyperparameters the kit uses on that dataset
 
 
 class DatasetError(ValueError):
@@ -101,7 +103,8 @@ def dataset_path(dataset: str | os.PathLike) -> Path:
     candidate = datasets_root() / str(dataset)
     if candidate.is_dir():
         return candidate
-    known = sorted(p.name for p in datasets_root().glob("*") if (p / "data").is_dir())
+    known = sorted(str(p.parent.relative_to(datasets_root())) for p in datasets_root().glob("**/data")
+                   if (p / "metadata.json").is_file())
     raise DatasetError(f"no dataset {str(dataset)!r} in {datasets_root()} (known: {', '.join(known) or 'none'}); "
                        f"`make datasets` regenerates the kit's datasets")
 
@@ -114,6 +117,20 @@ def load_metadata(dataset: str | os.PathLike) -> dict:
         raise DatasetError(f"{path} is missing: not a Minari dataset folder") from None
     except json.JSONDecodeError as err:
         raise DatasetError(f"{path} is not valid JSON: {err}") from None
+
+
+def load_preset(dataset: str | os.PathLike) -> dict[str, dict]:
+    """The dataset's hyperparameter preset, algo -> config values (`preset.json`; none: {})."""
+    path = dataset_path(dataset) / PRESET_FILE
+    if not path.is_file():
+        return {}
+    try:
+        algos = json.loads(path.read_text()).get("algos", {})
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise DatasetError(f"{path} is not a JSON object with an \"algos\" mapping: {err}") from None
+    if not isinstance(algos, dict) or not all(isinstance(v, dict) for v in algos.values()):
+        raise DatasetError(f"{path}: \"algos\" must map each algorithm to its config values")
+    return algos
 
 
 def load_transitions(dataset: str | os.PathLike) -> Transitions:

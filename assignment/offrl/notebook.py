@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from offrl import impl as impl_loader
-from offrl.data import DEFAULT_DATASET, kit_root, load_metadata
+from offrl.data import DEFAULT_DATASET, PRESET_FILE, dataset_path, kit_root, load_metadata
 from offrl.demo import read_curve
 from offrl.train import train
 
@@ -87,8 +87,9 @@ def mean_and_spread(curves: list[dict], key: str = "normalized_score"):
 
 
 def make_dataset(name: str, episodes: int, **generate) -> Path:
-    """A variant of the embedded dataset (same task and reference scores), written under runs/datasets/."""
+    """A variant of the embedded dataset (same task, reference scores and preset), written under runs/datasets/."""
     import importlib.util
+    import shutil
     import sys
 
     path = kit_root() / "datasets" / "make_pointmaze_stitch.py"
@@ -100,6 +101,7 @@ def make_dataset(name: str, episodes: int, **generate) -> Path:
     data = generator.generate_episodes(episodes, horizon=25, max_hops=3, seed=1, **generate)
     out = RUNS / "datasets"
     generator.write_minari(data, out, name, refs, 25, f"variant of {DEFAULT_DATASET}: {generate}")
+    shutil.copy(dataset_path(DEFAULT_DATASET) / PRESET_FILE, out / name)  # the same task: the same hyperparameters
     return out / name
 
 

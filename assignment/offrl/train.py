@@ -1,6 +1,6 @@
 """Train one algorithm on one offline dataset with one implementation of the student files.
 
-    python -m offrl.train --algo iql --dataset pointmaze-medium-stitch-v0 --impl solutions --steps 40000 --seed 0
+    python -m offrl.train --algo iql --dataset offrl/pointmaze-medium-stitch-v0 --impl solutions --steps 40000 --seed 0
 
 `--impl` is `solutions` (the reference), `assignment` (your files) or a folder holding `filtered_bc.py`,
 `awr.py` and `iql.py`. Every field of the algorithm's config dataclass is a flag (`--expectile 0.9`);
@@ -26,7 +26,8 @@ import torch
 from tqdm import tqdm
 
 from offrl import impl as impl_loader
-from offrl.data import DEFAULT_DATASET, DatasetError, Normalizer, dataset_path, load_metadata, load_transitions
+from offrl.data import (DEFAULT_DATASET, DatasetError, Normalizer, dataset_path, load_metadata, load_preset,
+                        load_transitions)
 from offrl.evaluation import evaluate_policy, normalized_score
 
 # algo name -> (student file, algorithm class, config class, fixed config values)
@@ -36,25 +37,14 @@ ALGOS = {
     "awr": ("awr", "AWR", "AWRConfig", {}),
     "iql": ("iql", "IQL", "IQLConfig", {}),
 }
-# The handout's maze settings (sparse -1/0 reward, long horizon): sharper expectile and temperature,
-# 2x128 networks so that a run fits a laptop CPU.
-MAZE_DEFAULTS = {
-    "bc": {"hidden": 128}, "filtered_bc": {"hidden": 128},
-    "awr": {"temperature": 0.1, "hidden": 128},
-    "iql": {"expectile": 0.9, "temperature": 0.1, "hidden": 128},
-}
 EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
 
 
-def dataset_defaults(algo: str, metadata: dict) -> dict:
-    env_id = json.loads(metadata.get("eval_env_spec") or metadata.get("env_spec") or "{}").get("id", "")
-    return dict(MAZE_DEFAULTS[algo]) if "Maze" in env_id else {}
-
-
-def make_config(algo: str, module, metadata: dict, overrides: dict | None = None):
-    file, _, config_name, fixed = ALGOS[algo]
+def make_config(algo: str, module, dataset: str | Path = DEFAULT_DATASET, overrides: dict | None = None):
+    """The algorithm's config: its dataclass defaults, then the dataset's preset, the overrides, the fixed values."""
+    _, _, config_name, fixed = ALGOS[algo]
     config_cls = getattr(module, config_name)
-    values = {**dataset_defaults(algo, metadata), **(overrides or {}), **fixed}
+    values = {**load_preset(dataset).get(algo, {}), **(overrides or {}), **fixed}
     unknown = set(values) - {f.name for f in dataclasses.fields(config_cls)}
     if unknown:
         raise ValueError(f"{config_name} has no field(s) {', '.join(sorted(unknown))}")
@@ -90,15 +80,15 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
     if algo not in ALGOS:
         raise ValueError(f"unknown algo {algo!r}: choose from {', '.join(ALGOS)}")
     t0 = time.time()
-    out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
-    out.mkdir(parents=True, exist_ok=True)
     dev = pick_device(device)
     implementation = impl_loader.load(impl)
     module = getattr(implementation, ALGOS[algo][0])
     metadata = load_metadata(dataset)
+    config = make_config(algo, module, dataset, overrides)  # a wrong override fails before anything is written
     data = load_transitions(dataset)
     normalizer = Normalizer.fit(data.observations)
-    config = make_config(algo, module, metadata, overrides)
+    out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
+    out.mkdir(parents=True, exist_ok=True)
 
     seed_everything(seed)
     agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config, dev)
@@ -182,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     config_fields = []
     try:
         module = getattr(impl_loader.load(known.impl), ALGOS[known.algo][0])
-        defaults = make_config(known.algo, module, load_metadata(known.dataset))
+        defaults = make_config(known.algo, module, known.dataset)
         group = parser.add_argument_group(f"{ALGOS[known.algo][2]} (defaults for this dataset)")
         for field in dataclasses.fields(defaults):
             if field.name in ALGOS[known.algo][3]:
