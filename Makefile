@@ -8,17 +8,27 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate
+.PHONY: notebooks notebooks-release setup demo test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate constraints lint
 
 setup: $(STAMP)
 
-# torch first, pinned, so that no dependency can pull a CUDA build; then the kit in editable mode.
-$(STAMP): pyproject.toml
+# torch first, the CPU build from PyTorch's CPU index, so that no dependency can pull a CUDA build; then the
+# kit in editable mode. constraints.txt pins every installed package (`make constraints` rewrites it).
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[dev,notebooks]"
+	$(PY) -m pip install --quiet -c constraints.txt torch==2.13.0 --extra-index-url $(TORCH_INDEX)
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev,notebooks]"
 	touch $(STAMP)
+
+# The whole installed set, pinned: run after changing a dependency in pyproject.toml (and `make setup`).
+constraints:
+	{ echo '# Every package of the kit'\''s environment, pinned (make constraints writes this file; make setup uses it).'; \
+	  $(PY) -m pip freeze --exclude-editable | sed 's/+cpu$$//'; } > constraints.txt
+
+# ruff over the kit, the reference files, the tools and the tests; the generated stubs are checked by the tests.
+lint: setup
+	$(PY) -m ruff check .
 
 demo: setup
 	$(PY) -m offrl.demo --dataset $(DATASET) --out results/demo
@@ -32,16 +42,15 @@ datasets: setup
 # The demo over seeds 0 1 2 (exits 1 unless the claim holds on every seed); its curves become the
 # reference curves that notebooks and `python -m offrl.compare` plot against.
 reference-curves: setup
-	$(PY) -m offrl.demo --dataset $(DATASET) --out results/reference --seeds $(SEEDS)
-	cp results/reference/curves.json notebooks/reference_curves.json
+	$(PY) -m offrl.demo --dataset $(DATASET) --out results/reference --seeds $(SEEDS) --save-reference
 
 # The student files in assignment/ are generated from solutions/ (the single source).
 release: setup
-	$(PY) tools/release.py release
+	$(PY) tools/release.py release --hints $(or $(HINTS),full)
 
 # Fails when the committed stubs differ from what `make release` writes or a solution line leaks.
 release-check: setup
-	$(PY) tools/release.py check
+	$(PY) tools/release.py check --hints $(or $(HINTS),full)
 
 student-zip: setup
 	$(NOTEBOOKS_ENV) $(PY) tools/release.py zip --zip dist/student-release.zip

@@ -168,11 +168,12 @@ def learning_inputs() -> tuple[Path, dict]:
                         "obs_dim": data.observations.shape[1], "act_dim": data.actions.shape[1]}
     rng = np.random.default_rng(HOLDOUT_SEED + 1)
     cutoff = np.sort(reference.filtered_bc.trajectory_returns(train.rewards, train.episode_ends))[::-1]
-    cutoff = cutoff[max(1, math.ceil(len(cutoff) * 0.1)) - 1]
+    cutoff = cutoff[max(1, math.ceil(len(cutoff) * CHECKS["4a"].config["top_percent"] / 100)) - 1]
     held_returns = reference.filtered_bc.trajectory_returns(held.rewards, held.episode_ends)
     top = held.select(held_returns[episode_ids(held.episode_ends)] >= cutoff)
     pick = rng.choice(len(top), min(PROBE_STATES, len(top)), replace=False)
-    returns = reference.awr.discounted_returns_to_go(held.rewards, held.episode_ends, 0.99)
+    gamma = reference.awr.AWRConfig(**CHECKS["4b"].config).gamma
+    returns = reference.awr.discounted_returns_to_go(held.rewards, held.episode_ends, gamma)
     pick_all = rng.choice(len(held), PROBE_STATES, replace=False)
     points, along, far = corridor_probe()
     trusted = {"4a": {"states": top.observations[pick], "targets": top.actions[pick]},

@@ -26,7 +26,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-STUDENT_FILES = ("filtered_bc.py", "awr.py", "iql.py")
+from offrl.impl import STUDENT_FILES
+
 MAX_FILE_BYTES = 512 * 1024
 MAX_FOLDER_ENTRIES = 10_000
 MAX_ZIP_ENTRIES = 1_000

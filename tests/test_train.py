@@ -57,7 +57,7 @@ def test_cli_exposes_config_fields_and_applies_them(tmp_path, capsys):
 
 def test_impl_path_runs_a_copy_of_the_student_files(tmp_path):
     for name in impl.STUDENT_FILES:
-        (tmp_path / f"{name}.py").write_text((ROOT / "solutions" / f"{name}.py").read_text())
+        (tmp_path / name).write_text((ROOT / "solutions" / name).read_text())
     loaded = impl.load(tmp_path)
     assert loaded.source == tmp_path.resolve() and loaded.iql.__file__ == str(tmp_path / "iql.py")
     final = train("filtered_bc", impl=str(tmp_path), out=tmp_path / "run", progress=False, **SHORT)
@@ -66,7 +66,7 @@ def test_impl_path_runs_a_copy_of_the_student_files(tmp_path):
 
 def test_broken_student_files_give_a_one_line_reason(tmp_path):
     for name in impl.STUDENT_FILES:
-        (tmp_path / f"{name}.py").write_text((ROOT / "solutions" / f"{name}.py").read_text())
+        (tmp_path / name).write_text((ROOT / "solutions" / name).read_text())
     (tmp_path / "awr.py").write_text("def awr_weights(:\n")
     with pytest.raises(impl.ImplementationError, match=r"awr.py does not import \(line 1\): SyntaxError"):
         impl.load(tmp_path)

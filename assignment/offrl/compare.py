@@ -1,4 +1,4 @@
-"""Plot one of your runs against the reference curves (mean and spread over 3 seeds of every baseline).
+"""Plot one of your runs against the reference curves (the mean over 3 seeds of every baseline, with its min-max band).
 
     python -m offrl.compare results/runs/pointmaze-medium-stitch-v0/iql/seed0
 
@@ -13,13 +13,9 @@ import json
 import sys
 from pathlib import Path
 
-from offrl.data import kit_root
+from offrl.data import reference_curves_path
 from offrl.demo import read_curve
 from offrl.plots import LABELS, plot_learning_curves
-
-
-def reference_path() -> Path:
-    return kit_root() / "notebooks" / "reference_curves.json"
 
 
 def main(argv=None) -> int:
@@ -27,7 +23,7 @@ def main(argv=None) -> int:
     parser.add_argument("run", type=Path, help="a run folder written by offrl.train (holds progress.csv)")
     parser.add_argument("--reference", type=Path, default=None)
     args = parser.parse_args(argv)
-    reference = args.reference or reference_path()
+    reference = args.reference or reference_curves_path()
     if not (args.run / "progress.csv").is_file():
         parser.exit(2, f"error: {args.run} holds no progress.csv: pass a folder written by offrl.train\n")
     if not reference.is_file():

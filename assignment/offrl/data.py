@@ -90,6 +90,11 @@ def kit_root() -> Path:
     return here.parents[1]
 
 
+def reference_curves_path() -> Path:
+    """The reference learning curves (`make reference-curves` writes them; plots and notebooks read them)."""
+    return kit_root() / "notebooks" / "reference_curves.json"
+
+
 def datasets_root() -> Path:
     """Where datasets are looked up: $OFFRL_DATASETS, else the kit's own datasets/ folder."""
     return Path(os.environ.get("OFFRL_DATASETS", kit_root() / "datasets"))

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from offrl.data import DEFAULT_DATASET, dataset_path, load_metadata
+from offrl.data import DEFAULT_DATASET, dataset_path, load_metadata, reference_curves_path
 
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # longest first, so the pool finishes together
 _progress_queue = None
@@ -143,6 +143,8 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="parallel worker processes")
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument("--save-reference", action="store_true",
+                        help="also write the curves as the kit's reference curves (what `make reference-curves` does)")
     args = parser.parse_args(argv)
 
     t0 = time.time()
@@ -152,13 +154,17 @@ def main(argv=None) -> int:
                      args.eval_episodes, args.out, args.jobs)
     summary = summarize(finals, args.algos, args.seeds, dataset_summary(args.dataset), time.time() - t0)
     write_curves(args, args.out / "curves.json")
+    holds = summary["claim"] is None or summary["claim"]["holds_on_every_seed"]
+    if args.save_reference and holds:
+        write_curves(args, reference_curves_path())
+        print(f"wrote the reference curves {reference_curves_path()}")
     if not args.no_plots:
         make_figures(args, summary)
     summary["wall_seconds"] = round(time.time() - t0, 1)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print_table(summary)
     print(f"wrote {args.out}/summary.json" + ("" if args.no_plots else ", learning_curves.png, trajectories.png"))
-    return 0 if summary["claim"] is None or summary["claim"]["holds_on_every_seed"] else 1
+    return 0 if holds else 1
 
 
 def git_commit() -> str | None:

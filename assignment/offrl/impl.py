@@ -9,7 +9,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
-STUDENT_FILES = ("filtered_bc", "awr", "iql")
+STUDENT_MODULES = ("filtered_bc", "awr", "iql")  # the student files, the one list of them
+STUDENT_FILES = tuple(f"{name}.py" for name in STUDENT_MODULES)
 
 
 class ImplementationError(ImportError):
@@ -38,7 +39,7 @@ def resolve(impl: str | Path) -> Path:
     else:
         path = Path(impl)
     path = path.expanduser().resolve()
-    missing = [f"{name}.py" for name in STUDENT_FILES if not (path / f"{name}.py").is_file()]
+    missing = [name for name in STUDENT_FILES if not (path / name).is_file()]
     if missing:
         raise ImplementationError(f"{path} is missing {', '.join(missing)}")
     return path
@@ -47,10 +48,10 @@ def resolve(impl: str | Path) -> Path:
 def load(impl: str | Path) -> Implementation:
     """Import the three student files from one folder, each as a fresh module."""
     path = resolve(impl)
-    return Implementation(source=path, **load_modules(path, STUDENT_FILES))
+    return Implementation(source=path, **load_modules(path, STUDENT_MODULES))
 
 
-def load_modules(path: Path, names=STUDENT_FILES) -> dict[str, ModuleType]:
+def load_modules(path: Path, names=STUDENT_MODULES) -> dict[str, ModuleType]:
     """Import some of the student files from `path`.
 
     The files import each other by plain name (`from awr import awr_weights`), so the folder goes first on
@@ -58,7 +59,7 @@ def load_modules(path: Path, names=STUDENT_FILES) -> dict[str, ModuleType]:
     """
     path = Path(path).resolve()
     modules = {}
-    for name in STUDENT_FILES:
+    for name in STUDENT_MODULES:
         sys.modules.pop(name, None)
     sys.path.insert(0, str(path))
     try:
@@ -76,6 +77,6 @@ def load_modules(path: Path, names=STUDENT_FILES) -> dict[str, ModuleType]:
                     path=str(path / f"{name}.py")) from err
     finally:
         sys.path.remove(str(path))
-        for name in STUDENT_FILES:
+        for name in STUDENT_MODULES:
             sys.modules.pop(name, None)
     return modules

@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from offrl import impl as impl_loader
-from offrl.data import DEFAULT_DATASET, PRESET_FILE, dataset_path, kit_root, load_metadata
+from offrl.data import DEFAULT_DATASET, PRESET_FILE, dataset_path, kit_root, load_metadata, reference_curves_path
 from offrl.demo import read_curve
 from offrl.train import train
 
@@ -53,7 +53,7 @@ def run(algo: str, n_steps: int, seed_list, overrides: dict | None = None, tag: 
 
 
 def reference_curves() -> dict:
-    return json.loads((kit_root() / "notebooks" / "reference_curves.json").read_text())
+    return json.loads(reference_curves_path().read_text())
 
 
 def best_trajectory_score(dataset: str = DEFAULT_DATASET) -> float | None:
@@ -81,9 +81,10 @@ def save(fig, name: str) -> Path:
     return path
 
 
-def mean_and_spread(curves: list[dict], key: str = "normalized_score"):
+def mean_and_range(curves: list[dict], key: str = "normalized_score"):
+    """steps, the mean over seeds, and the lowest and highest seed at each step (a band no run leaves)."""
     values = np.asarray([c[key] for c in curves], dtype=float)
-    return np.asarray(curves[0]["step"]), values.mean(0), values.std(0)
+    return np.asarray(curves[0]["step"]), values.mean(0), values.min(0), values.max(0)
 
 
 def make_dataset(name: str, episodes: int, **generate) -> Path:

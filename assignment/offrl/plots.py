@@ -1,4 +1,4 @@
-"""Figures: learning curves (mean and spread over seeds) and policy rollouts drawn in the maze."""
+"""Figures: learning curves (the mean over seeds with a min-max band) and policy rollouts drawn in the maze."""
 
 from __future__ import annotations
 
@@ -51,7 +51,8 @@ def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_traject
                          title: str = "") -> None:
     """curves: algo -> list over seeds of {"step": [...], "normalized_score": [...], "success_rate": [...]}.
 
-    Left: normalized score, mean over seeds with a band of one standard deviation; right: success rate.
+    Left: normalized score, the mean over seeds and a band from the lowest to the highest seed (so the band
+    never shows a value no run had); right: success rate, the same way.
     """
     fig, (ax, ax_success) = plt.subplots(1, 2, figsize=(12, 4.4), gridspec_kw={"width_ratios": [3, 2]})
     for i, (algo, runs) in enumerate(curves.items()):
@@ -60,10 +61,7 @@ def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_traject
         style = curve_style(algo, i)
         for axis, key in ((ax, "normalized_score"), (ax_success, "success_rate")):
             values = np.asarray([r[key] for r in runs], dtype=float) * (100 if key == "success_rate" else 1)
-            mean, std = values.mean(0), values.std(0)
-            low, high = mean - std, mean + std
-            if key == "success_rate":  # a rate stays within 0-100%
-                low, high = np.clip(low, 0, 100), np.clip(high, 0, 100)
+            mean, low, high = values.mean(0), values.min(0), values.max(0)  # the band: the runs' own range
             axis.plot(steps, mean, label=label, **style)
             axis.fill_between(steps, low, high, color=style["color"], alpha=0.2)
     ax.axhline(100, color="k", ls=":", lw=1, label="controller driving the whole route (= 100)")

@@ -1,0 +1,133 @@
+"""The course configuration (`course.toml` at the kit's top): which parts a course assigns and their points.
+
+The grader's maximum scores and the handout's points tables are read from here, so an instructor changes
+a part's points once. A part's points are split over its checks by the checks' weights
+(`autograder/checks.py`, `autograder/learning.py`); notebook points are the nbgrader cells' own.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+COURSE_FILE = ROOT / "course.toml"
+NOTEBOOKS = ROOT / "notebooks" / "source"
+GRADINGS = ("automatic", "by hand", "notebooks")
+# What the code needs, whatever the course: IQL's update calls the student's own awr_weights and
+# weighted_bc_loss, and the learning checks train the student's three files.
+REQUIRES = {"3": ("2",), "4": ("1", "2", "3")}
+
+
+class CourseError(ValueError):
+    """course.toml is missing or wrong; the message names the file and the entry."""
+
+
+@dataclass(frozen=True)
+class CoursePart:
+    id: str
+    file: str
+    what: str
+    grading: str
+    points: dict[str, float] = field(default_factory=dict)  # graded entry ("3f") -> points
+
+    @property
+    def total(self) -> float:
+        return sum(self.points.values())
+
+
+@dataclass(frozen=True)
+class Course:
+    name: str
+    parts: tuple[CoursePart, ...]  # the assigned ones, in the file's order
+
+    def points(self, entry: str) -> float:
+        """The points of one automatically graded entry ("1a", "4c")."""
+        for part in self.parts:
+            if entry in part.points:
+                return part.points[entry]
+        raise KeyError(entry)
+
+    @property
+    def graded(self) -> list[str]:
+        """Every automatically graded entry the course assigns, in order."""
+        return [entry for part in self.parts if part.grading == "automatic" for entry in part.points]
+
+    @property
+    def automatic_total(self) -> float:
+        return sum(part.total for part in self.parts if part.grading == "automatic")
+
+
+def notebook_points(folder: Path | None = None) -> dict[str, float]:
+    """The nbgrader points of the notebooks: {"autograded": tests' points, "by hand": answers' points}."""
+    out = {"autograded": 0.0, "by hand": 0.0}
+    for path in sorted(Path(folder or NOTEBOOKS).rglob("*.ipynb")):
+        if ".ipynb_checkpoints" in path.parts:
+            continue
+        for cell in json.loads(path.read_text())["cells"]:
+            meta = cell.get("metadata", {}).get("nbgrader", {})
+            if meta.get("grade") and meta.get("points"):
+                out["by hand" if meta.get("solution") else "autograded"] += float(meta["points"])
+    return out
+
+
+def load(path: Path | None = None, known: list[str] | None = None) -> Course:
+    """Read and check course.toml (COURSE_FILE by default). `known`: the entries the grader can grade."""
+    path = Path(path or COURSE_FILE)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise CourseError(f"{path} is missing: the course configuration (parts, points)") from None
+    except tomllib.TOMLDecodeError as err:
+        raise CourseError(f"{path} is not valid TOML: {err}") from None
+    if known is None:
+        known = graded_entries()
+    parts, seen = [], set()
+    for i, entry in enumerate(raw.get("parts", [])):
+        where = f"{path}: parts[{i}]"
+        missing = [k for k in ("id", "file", "what", "grading") if k not in entry]
+        if missing:
+            raise CourseError(f"{where} lacks {', '.join(missing)}")
+        pid, grading = str(entry["id"]), entry["grading"]
+        if grading not in GRADINGS:
+            raise CourseError(f"{where}: grading must be one of {', '.join(GRADINGS)}, not {grading!r}")
+        if pid in seen:
+            raise CourseError(f"{where}: part {pid} appears twice")
+        seen.add(pid)
+        points = entry.get("points", {})
+        if grading == "automatic":
+            if not isinstance(points, dict) or not points:
+                raise CourseError(f"{where}: an automatic part gives points to each graded entry, "
+                                  f"e.g. points = {{ \"{pid}a\" = 5 }}")
+            for name, value in points.items():
+                if name not in known:
+                    raise CourseError(f"{where}: the grader has no entry {name!r} (it grades {', '.join(known)})")
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                    raise CourseError(f"{where}: points for {name} must be a number >= 0, not {value!r}")
+        elif points:
+            raise CourseError(f"{where}: only automatic parts list points here (grading = {grading!r})")
+        parts.append(CoursePart(pid, entry["file"], entry["what"], grading,
+                                {k: float(v) for k, v in points.items()}))
+    assign = [str(a) for a in raw.get("assign", [p.id for p in parts])]
+    unknown = sorted(set(assign) - seen)
+    if unknown:
+        raise CourseError(f"{path}: assign names part(s) {', '.join(unknown)} that no [[parts]] entry defines")
+    for pid in assign:
+        lacking = [need for need in REQUIRES.get(pid, ()) if need not in assign]
+        if lacking:
+            raise CourseError(f"{path}: part {pid} needs part(s) {', '.join(lacking)} assigned too "
+                              f"(its code uses theirs)")
+    graded = [name for p in parts if p.id in assign for name in p.points]
+    if len(graded) != len(set(graded)):
+        raise CourseError(f"{path}: an entry is given points in two parts")
+    return Course(str(raw.get("name", "")), tuple(p for p in parts if p.id in assign))
+
+
+def graded_entries() -> list[str]:
+    """Every entry the grader can grade: the unit parts and the learning checks."""
+    from autograder import learning
+    from autograder.checks import unit_parts
+
+    return [p.id for p in unit_parts()] + list(learning.CHECKS)

@@ -1,0 +1,229 @@
+"""The handout as a student types it, and the numbers in it against the files that hold them.
+
+The first test unzips the student release into a fresh folder and runs every command of HOMEWORK.md as
+written, in one bash session: the set-up (a new virtual environment, the pinned install), the public tests
+(failing on the stubs, passing once the reference files stand in for a finished homework), every
+experiment and the notebooks' Jupyter server. Training commands get a short step budget appended
+(`--steps`, later flags win in argparse, so the command as typed is still the one parsed), a placeholder
+such as `<your run folder>` is filled in, and the Jupyter server is stopped once it serves.
+"""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT
+
+HOMEWORK = ROOT / "assignment" / "HOMEWORK.md"
+
+
+def tool(name: str):
+    """tools/<name>.py, the instructors' scripts (not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"{name}_tool", ROOT / "tools" / f"{name}.py")
+    module = sys.modules[f"{name}_tool"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+SHORT_RUN = " --steps 200 --eval-every 100 --eval-episodes 2"
+COMMAND_START = re.compile(r"^(?:[A-Z_]+=\S+ )*(?:python3?|pip|jupyter|source) ")
+
+
+def handout_commands(text: str) -> list[str]:
+    """Every command of a Markdown text, in order: lines of ```bash blocks and inline `python ...` spans."""
+    commands = []
+    in_block = False
+    for line in text.splitlines():
+        if line.strip().startswith("```"):
+            in_block = line.strip() == "```bash"
+            continue
+        if in_block:
+            command = re.sub(r"\s+#.*$", "", line).strip()
+            if command:
+                commands.append(command)
+            continue
+        commands += [span for span in re.findall(r"`([^`]+)`", line) if COMMAND_START.match(span)]
+    return list(dict.fromkeys(commands))
+
+
+def test_the_handout_lists_its_commands():
+    commands = handout_commands(HOMEWORK.read_text())
+    assert commands[:2] == ["python3 -m venv .venv", "source .venv/bin/activate"]
+    assert "python -m offrl.train --algo iql --impl assignment" in commands
+    assert any(c.startswith("OFFRL_QUICK=1 jupyter lab") for c in commands)
+    assert not [c for c in commands if ".venv/bin/" in c and not c.startswith("source ")], \
+        "commands run in the activated environment"
+
+
+def _session(folder: Path, env: dict):
+    """One bash session in the student's folder; run(command) -> (exit code, output)."""
+    shell = subprocess.Popen(["bash", "--noprofile", "--norc"], cwd=folder, env=env, stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    marker = "__offrl_command_done__"
+
+    def run(command: str) -> tuple[int, str]:
+        shell.stdin.write(f"{command}\necho {marker} $?\n")
+        shell.stdin.flush()
+        lines = []
+        for line in shell.stdout:
+            if line.startswith(marker):
+                return int(line.split()[1]), "".join(lines)
+            lines.append(line)
+        raise AssertionError(f"the shell ended during {command!r}:\n{''.join(lines)[-3000:]}")
+    return shell, run
+
+
+def _jupyter_serves(command: str, folder: Path, env: dict) -> str:
+    """Start the notebook server as typed and stop it once it says where it serves."""
+    extra = " --no-browser" + (" --allow-root" if os.geteuid() == 0 else "")  # root: CI, never a student
+    server = subprocess.Popen(["bash", "-c", f"source .venv/bin/activate && exec {command}{extra}"], cwd=folder,
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              start_new_session=True)
+    seen = []
+    deadline = time.time() + 120
+    try:
+        for line in server.stdout:
+            seen.append(line)
+            if re.search(r"http://(127\.0\.0\.1|localhost):\d+/lab", line) or time.time() > deadline:
+                break
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(30)
+    return "".join(seen)
+
+
+def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path):
+    release = tool("release")
+    archive = release.build_zip(tmp_path / "student.zip")
+    with zipfile.ZipFile(archive) as z:
+        z.extractall(tmp_path / "unzipped")
+    folder = tmp_path / "unzipped" / release.ZIP_ROOT
+    text = (folder / "HOMEWORK.md").read_text()
+    assert text == HOMEWORK.read_text()
+    commands = handout_commands(text)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("VIRTUAL_ENV", "PYTHON", "OFFRL_"))}
+    env["PATH"] = ":".join(p for p in env["PATH"].split(":") if not p.startswith(str(ROOT)))
+    env["PIP_RETRIES"] = "0"  # an index this machine cannot reach fails at once instead of five times
+    env["MPLBACKEND"] = "Agg"
+    shell, run = _session(folder, env)
+    try:
+        setup = [c for c in commands if c.startswith(("python3 -m venv", "source", "pip "))]
+        for command in setup:
+            code, out = run(command)
+            assert code == 0, f"{command!r} failed ({code}):\n{out[-3000:]}"
+        code, out = run("python -c 'import offrl, torch, sys; print(sys.prefix, torch.__version__)'")
+        assert code == 0 and str(folder / ".venv") in out and "+cpu" in out, out
+
+        tests = [c for c in commands if c.startswith("python -m pytest")]
+        code, out = run(tests[0])
+        assert code == 1 and "not implemented yet" in out, "the stubs fail the public tests, in one line each"
+        for name in release.STUDENT_FILES:  # the homework done: the reference files stand in for it
+            shutil.copy(ROOT / "solutions" / name, folder / name)
+        for command in tests:
+            code, out = run(command)
+            assert code == 0, f"{command!r} failed on a finished homework:\n{out[-3000:]}"
+
+        runs = [c for c in commands if c.startswith(("python -m offrl.train", "python -m offrl.demo"))]
+        assert {"python -m offrl.train --algo filtered_bc --impl assignment",
+                "python -m offrl.train --algo awr --impl assignment",
+                "python -m offrl.train --algo iql --impl assignment"} <= set(runs)
+        for command in runs:
+            code, out = run(command + SHORT_RUN)
+            demo = command.startswith("python -m offrl.demo")
+            # 200 steps are too few for the demo's claim: it exits 1 after writing everything
+            assert code in ((0, 1) if demo else (0,)), f"{command!r} failed ({code}):\n{out[-3000:]}"
+        iql_run = folder / "results" / "runs" / "pointmaze-medium-stitch-v0" / "iql" / "seed0"
+        assert json.loads((iql_run / "final.json").read_text())["steps"] == 200
+        assert (folder / "results" / "mine" / "summary.json").is_file()
+
+        for command in [c for c in commands if c.startswith("python -m offrl.compare")]:
+            code, out = run(command.replace("<your run folder>", str(iql_run.relative_to(folder))))
+            assert code == 0 and (iql_run / "comparison.png").is_file(), out[-3000:]
+
+        for command in [c for c in commands if "jupyter lab" in c]:
+            assert (folder / command.split()[-1]).is_dir(), f"{command!r}: no such folder in the release"
+            served = _jupyter_serves(command, folder, env)
+            assert re.search(r"http://(127\.0\.0\.1|localhost):\d+/lab", served), served[-3000:]
+        left = [c for c in commands if c not in setup + tests + runs and "offrl.compare" not in c
+                and "jupyter lab" not in c]
+        assert not left, f"handout commands this test does not run: {left}"
+    finally:
+        shell.stdin.close()
+        shell.wait(60)
+
+
+# ------------------------------------------------------------------------------ one home per number
+def test_the_generated_tables_match_their_sources():
+    handout = tool("handout")
+    assert handout.stale() == []
+    for path in handout.DOCUMENTS:
+        names = re.findall(r"<!-- generated: ([\w-]+) -->", path.read_text())
+        assert names and set(names) <= set(handout.BLOCKS)
+
+
+def test_thresholds_were_measured_with_the_checks_settings():
+    from autograder import learning
+
+    limits = learning.thresholds()
+    for part_id, check in learning.CHECKS.items():
+        assert limits[part_id]["config"] == check.config, f"{part_id}: run `make calibrate` (settings changed)"
+        assert limits[part_id]["steps"] == check.steps, f"{part_id}: run `make calibrate` (steps changed)"
+
+
+def test_reference_curves_were_measured_with_the_presets_settings(reference):
+    import dataclasses
+
+    from offrl.data import DEFAULT_DATASET, reference_curves_path
+    from offrl.train import ALGOS, make_config
+
+    curves = json.loads(reference_curves_path().read_text())
+    assert curves["dataset"] == DEFAULT_DATASET
+    for algo in ALGOS:
+        config = dataclasses.asdict(make_config(algo, getattr(reference, ALGOS[algo][0]), DEFAULT_DATASET))
+        assert curves["configs"][algo] == config, f"{algo}: run `make reference-curves` (settings changed)"
+
+
+def test_a_points_change_in_the_course_file_reaches_the_handout_table(tmp_path, monkeypatch):
+    from autograder import course
+
+    handout = tool("handout")
+    edited = course.COURSE_FILE.read_text().replace('"3f" = 15', '"3f" = 20')
+    assert edited != course.COURSE_FILE.read_text()
+    (tmp_path / "course.toml").write_text(edited)
+    monkeypatch.setattr(course, "COURSE_FILE", tmp_path / "course.toml")
+    table = handout.points_table()
+    assert "3f 20) | 45 |" in table and "add up to 105 points" in table
+    assert handout.stale(), "the committed handout is now stale"
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace('"1b" = 10', '"1z" = 10'), "no entry '1z'"),
+    (lambda t: t.replace('"1b" = 10', '"1b" = -1'), "must be a number >= 0"),
+    (lambda t: t.replace('assign = ["1", "2", "3", "4", "5", "6"]', 'assign = ["1", "3"]'), "part 3 needs part"),
+    (lambda t: t.replace('assign = ["1", "2", "3", "4", "5", "6"]', 'assign = ["1", "9"]'), "no \\[\\[parts\\]\\]"),
+    (lambda t: t.replace('grading = "by hand"', 'grading = "by magic"'), "grading must be one of"),
+    (lambda t: t + "\n[[parts\n", "not valid TOML"),
+])
+def test_a_wrong_course_file_is_named_clearly(tmp_path, edit, message):
+    from autograder import course
+
+    (tmp_path / "course.toml").write_text(edit(course.COURSE_FILE.read_text()))
+    with pytest.raises(course.CourseError, match=message):
+        course.load(tmp_path / "course.toml")
+
+
+def test_the_course_gives_points_to_every_graded_entry():
+    from autograder import course
+
+    loaded = course.load()
+    assert loaded.graded == course.graded_entries()
+    assert course.notebook_points()["autograded"] > 0

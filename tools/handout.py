@@ -1,0 +1,216 @@
+"""Instructor tool: the numbers in the handout and the README come from the files that hold them.
+
+    python tools/handout.py write   # rewrite the generated blocks of assignment/HOMEWORK.md and README.md
+    python tools/handout.py check   # exit 1 if a generated block differs from what `write` would put there
+
+A generated block sits between `<!-- generated: NAME -->` and `<!-- end generated: NAME -->`; everything
+outside the blocks is prose written by hand. The sources:
+
+    course.toml                            points of every part (the grader reads the same file)
+    autograder/thresholds.json             part 4's thresholds and the reference's spread (`make calibrate`)
+    notebooks/reference_curves.json        the reference learning curves (`make reference-curves`)
+    datasets/<id>/preset.json              the maze's hyperparameters (the CLI and the grader read it)
+    notebooks/source/**/*.ipynb            the notebooks' nbgrader points
+
+`make release` runs `write`, `make release-check` runs `check`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "assignment")]
+
+from autograder import course as course_config  # noqa: E402
+from autograder import learning  # noqa: E402
+from offrl.data import DEFAULT_DATASET, PRESET_FILE, dataset_path, load_preset, reference_curves_path  # noqa: E402
+
+DOCUMENTS = (ROOT / "assignment" / "HOMEWORK.md", ROOT / "README.md")
+BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end generated: (?P=name) -->)",
+                   re.DOTALL)
+ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")
+
+
+def number(x: float) -> str:
+    return f"{x:g}"
+
+
+def setting(name: str, value) -> str:
+    return f"top {number(value)}%" if name == "top_percent" else f"{name.replace('_', ' ')} {number(value)}"
+
+
+def method_label(algo: str, config: dict) -> str:
+    if algo == "iql":
+        return f"IQL (expectile {number(config['expectile'])}, temperature {number(config['temperature'])})"
+    if algo == "awr":
+        return f"AWR (Monte Carlo, temperature {number(config['temperature'])})"
+    if algo == "filtered_bc":
+        return f"filtered BC (top {number(config['top_percent'])}%)"
+    return "BC"
+
+
+# ------------------------------------------------------------------------------------------- blocks
+def points_table() -> str:
+    course = course_config.load()
+    notebooks = course_config.notebook_points()
+    rows = ["| part | file | what you write | points |", "|---|---|---|---|"]
+    for part in course.parts:
+        what, points = part.what, number(part.total)
+        if part.grading == "by hand":
+            points = "graded by hand"
+        elif part.grading == "notebooks":
+            what = (f"{what}: {number(notebooks['autograded'])} points autograded, "
+                    f"{number(notebooks['by hand'])} by hand")
+            points = number(notebooks["autograded"] + notebooks["by hand"])
+        else:
+            what = f"{what} ({', '.join(f'{k} {number(v)}' for k, v in part.points.items())})"
+        rows.append(f"| {part.id} | {part.file} | {what} | {points} |")
+    rows.append(f"\nThe autograder's parts add up to {number(course.automatic_total)} points.")
+    return "\n".join(rows)
+
+
+def preset_text() -> str:
+    preset = load_preset(DEFAULT_DATASET)
+    where = dataset_path(DEFAULT_DATASET).relative_to(ROOT) / PRESET_FILE
+    groups: dict[str, list[str]] = {}
+    for algo in ALGO_ORDER:
+        values = preset.get(algo, {})
+        settings = [setting(k, v) for k, v in values.items() if k not in ("hidden", "layers")]
+        if "hidden" in values:
+            settings.append(f"{values.get('layers', 2)}x{values['hidden']} MLPs")
+        groups.setdefault(", ".join(settings) or "the defaults", []).append(
+            {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC"}[algo])
+    parts = [f"{' and '.join(names)}: {settings}" for settings, names in groups.items()]
+    return f"On the maze (`{where}`, read by the CLI, the notebooks and the grader): " + "; ".join(parts) + "."
+
+
+def _first_full_success(curve: dict) -> int | None:
+    for step, rate in zip(curve["step"], curve["success_rate"]):
+        if rate >= 1.0:
+            return step
+    return None
+
+
+def reference_table() -> str:
+    ref = json.loads(reference_curves_path().read_text())
+    seeds, steps = ref["seeds"], ref["steps"]
+    k = f"{steps // 1000}k"
+    rows = [f"Measured with the reference files over seeds {', '.join(map(str, seeds))} (`make reference-curves`: "
+            f"one torch thread per run), {steps:,} gradient steps, {ref['eval_episodes']} deterministic evaluation "
+            f"episodes from S every {ref['eval_every']:,} steps:", "",
+            f"| method | normalized score at {k} steps: mean +- std (each seed) | success from S at {k} | "
+            f"first evaluation at 100% success |", "|---|---|---|---|"]
+    for algo in ALGO_ORDER:
+        curves = ref["curves"][algo]
+        finals = [c["normalized_score"][-1] for c in curves]
+        mean = sum(finals) / len(finals)
+        std = (sum((f - mean) ** 2 for f in finals) / len(finals)) ** 0.5
+        score = f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.1f}' for f in finals)})" if max(finals) > 0 else "0.0"
+        success = [c["success_rate"][-1] for c in curves]
+        success_text = (f"{100 * success[0]:.0f}% on every seed" if len(set(success)) == 1
+                        else ", ".join(f"{100 * s:.0f}%" for s in success))
+        firsts = [_first_full_success(c) for c in curves]
+        if all(f is None for f in firsts):
+            first = "never"
+        elif len(set(firsts)) == 1:
+            first = f"{firsts[0] // 1000}k steps on every seed"
+        else:
+            first = ", ".join("never" if f is None else f"{f // 1000}k" for f in firsts) + " steps"
+        rows.append(f"| {method_label(algo, ref['configs'][algo])} | {score} | {success_text} | {first} |")
+    return "\n".join(rows)
+
+
+def demo_table() -> str:
+    ref = json.loads(reference_curves_path().read_text())
+    rows = ["| method | normalized score | return | success |", "|---|---|---|---|"]
+    for algo in ALGO_ORDER:
+        curve = next(c for c in ref["curves"][algo] if c["seed"] == 0)
+        rows.append(f"| {method_label(algo, ref['configs'][algo])} | {curve['normalized_score'][-1]:.1f} | "
+                    f"{curve['return'][-1]:.1f} | {100 * curve['success_rate'][-1]:.0f}% |")
+    return "\n".join(rows)
+
+
+def learning_table() -> str:
+    course = course_config.load()
+    limits = learning.thresholds()
+    rows = ["| part | run (seed 0) | measured | pass if | reference, seeds "
+            f"{limits['4a']['seeds'][0]}-{limits['4a']['seeds'][-1]} | reference passes, other seeds |",
+            "|---|---|---|---|---|---|"]
+    for part_id, check in learning.CHECKS.items():
+        limit = limits[part_id]
+        settings = ", ".join(setting(k, v) for k, v in check.config.items() if k not in ("hidden", "layers"))
+        where = "the maze" if check.task == "maze" else "a small U-shaped corridor of short random walks"
+        run = (f"{method_label_for(check)} ({settings}), 2x{check.config.get('hidden', 256)} networks, "
+               f"{check.steps:,} steps on {where}")
+        bound = "at most" if check.direction == "max" else "at least"
+        reference = limit["reference"]
+        spread = (f"{min(reference):.3g} to {max(reference):.3g}" if min(reference) != max(reference)
+                  else f"{reference[0]:.3g} on every seed")
+        passed = round(limit["reference_pass_rate"] * len(limit["check_seeds"]))
+        rows.append(f"| {part_id} ({number(course.points(part_id))} pts) | {run} | {check.metric} | "
+                    f"{bound} {limit['threshold']:.3g} | {spread} ({learning.TRIVIAL[part_id]}: "
+                    f"{limit['trivial']:.3g}) | {passed} of {len(limit['check_seeds'])} |")
+    return "\n".join(rows)
+
+
+def method_label_for(check) -> str:
+    return {"filtered_bc": "filtered BC", "awr": "AWR", "iql": "IQL"}[check.file]
+
+
+BLOCKS = {"points": points_table, "maze-preset": preset_text, "reference-results": reference_table,
+          "learning-checks": learning_table, "demo-results": demo_table}
+
+
+# ------------------------------------------------------------------------------------------ write / check
+def render(text: str, where: str = "document") -> str:
+    def fill(match: re.Match) -> str:
+        name = match["name"]
+        if name not in BLOCKS:
+            raise KeyError(f"{where}: unknown generated block {name!r} (known: {', '.join(BLOCKS)})")
+        return f"{match.group(1)}{BLOCKS[name]()}\n{match.group(4)}"
+    return BLOCK.sub(fill, text)
+
+
+def stale() -> list[str]:
+    """The documents whose generated blocks differ from their sources."""
+    out = []
+    for path in DOCUMENTS:
+        text = path.read_text()
+        if render(text, str(path.relative_to(ROOT))) != text:
+            out.append(f"{path.relative_to(ROOT)}: a generated block differs from its source: run `make release`")
+    return out
+
+
+def write() -> None:
+    for path in DOCUMENTS:
+        text = path.read_text()
+        new = render(text, str(path.relative_to(ROOT)))
+        if new != text:
+            path.write_text(new)
+            print(f"wrote the generated blocks of {path.relative_to(ROOT)}")
+
+
+def main(argv=None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if args not in (["write"], ["check"]):
+        print(__doc__, file=sys.stderr)
+        return 2
+    try:
+        if args == ["write"]:
+            write()
+            return 0
+        problems = stale()
+    except (course_config.CourseError, KeyError, FileNotFoundError) as err:
+        print(f"handout: {err}", file=sys.stderr)
+        return 1
+    for problem in problems:
+        print(problem, file=sys.stderr)
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
