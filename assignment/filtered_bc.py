@@ -12,13 +12,13 @@ With top_percent = 100 it is plain BC.
 
 from __future__ import annotations
 
-import math
+import math  # noqa: F401 (for the parts you write)
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from offrl.data import Batch, BatchSampler, Transitions, episode_slices
+from offrl.data import Batch, BatchSampler, Transitions, episode_slices  # noqa: F401 (for the parts you write)
 from offrl.networks import GaussianPolicy, adam
 
 
@@ -33,8 +33,13 @@ def trajectory_returns(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndar
     Returns:
         [E] float array, one return per episode.
     """
-    # TODO (Part 1a, HOMEWORK.md section 1): sum the rewards of each episode. Episode i ends at the
-    # i-th True of episode_ends. Return a float array of shape [E], in dataset order (np.add.reduceat helps).
+    # TODO (Part 1a, HOMEWORK.md section 1): the undiscounted return R(tau_i) = sum of r_t over the
+    # transitions t of episode i, for every episode i. Episodes are stored one after another: episode i ends at
+    # the i-th True of episode_ends ([N] bool) and the next one starts right after it. rewards is [N].
+    # Return a float array of shape [E] (E = the number of episodes), in dataset order; N = 0 gives shape [0].
+    # HINT: np.add.reduceat(values, starts) sums values[starts[i]:starts[i + 1]] for every i (the last run goes
+    #   to the end). The starts are index 0 and every index just after an episode end (np.flatnonzero).
+    # HINT: np.add.reduceat fails on an empty array: handle N = 0 before calling it.
     raise NotImplementedError("Part 1a (trajectory_returns) is not implemented yet: see HOMEWORK.md section 1.")
 
 
@@ -49,11 +54,15 @@ def filter_top_trajectories(data: Transitions, top_percent: float) -> Transition
     Returns:
         A `Transitions` with only the kept episodes' transitions (use `data.select(mask)`).
     """
-    # TODO (Part 1b, HOMEWORK.md section 1): rank episodes by trajectory_returns, keep the top
-    # k = max(1, ceil(E * top_percent / 100)) (ties: the earlier episode wins: sort -returns with
-    # np.argsort(kind="stable"); reversing an ascending sort would put the later episode first),
-    # build a bool mask [N] over transitions of the kept episodes (offrl.data.episode_slices) and
-    # return data.select(mask).
+    # TODO (Part 1b, HOMEWORK.md section 1): keep the k = max(1, ceil(E * top_percent / 100)) episodes with the
+    # highest returns R(tau) (Part 1a), each one whole; of two episodes with equal returns the earlier one
+    # ranks higher. Return data.select(mask) with mask a bool array of shape [N], True on every transition of
+    # a kept episode (so the kept episodes stay in dataset order).
+    # HINT: rank the episodes by sorting -returns with np.argsort(..., kind="stable"): a stable sort keeps equal
+    #   returns in dataset order, so the earlier episode wins a tie; reversing an ascending sort would put the
+    #   later episode first. The first k indices of that order are the episodes to keep.
+    # HINT: offrl.data.episode_slices(data.episode_ends) gives one slice of transition indices per episode, in
+    #   order: set the mask on the slices of the kept episodes. math.ceil rounds up.
     raise NotImplementedError("Part 1b (filter_top_trajectories) is not implemented yet: see HOMEWORK.md section 1.")
 
 
@@ -66,7 +75,9 @@ def bc_loss(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor) -> tor
     Returns:
         A scalar tensor.
     """
-    # TODO (Part 1c, HOMEWORK.md section 1): -mean over the batch of policy.log_prob(obs, act) ([B]).
+    # TODO (Part 1c, HOMEWORK.md section 1): the BC loss L_BC = -(1/B) sum_i log pi(a_i | s_i) over the batch
+    # (obs [B, S], act [B, A]), as a scalar tensor that keeps its graph (it is backpropagated).
+    # HINT: policy.log_prob(obs, act) gives the [B] log-likelihoods; the loss is minus their mean.
     raise NotImplementedError("Part 1c (bc_loss) is not implemented yet: see HOMEWORK.md section 1.")
 
 

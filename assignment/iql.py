@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from awr import awr_weights, weighted_bc_loss
+from awr import awr_weights, weighted_bc_loss  # noqa: F401 (for the parts you write)
 from offrl.data import Batch, BatchSampler, Transitions
 from offrl.networks import GaussianPolicy, TwinQ, ValueNet, adam
 
@@ -39,8 +39,11 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
     Returns:
         The elementwise loss, same shape as diff (no reduction).
     """
-    # TODO (Part 3a, HOMEWORK.md section 3): weight each squared difference by tau where u >= 0 and by
-    # (1 - tau) where u < 0. Same shape as diff; no mean.
+    # TODO (Part 3a, HOMEWORK.md section 3): the expectile loss L_tau(u) = |tau - 1[u < 0]| u^2, elementwise,
+    # with u = diff (any shape) and tau = expectile: u^2 weighted by tau where u >= 0 and by (1 - tau) where
+    # u < 0. Return a tensor of diff's shape (no mean, no sum).
+    # HINT: (diff < 0) is a bool tensor: cast it to diff's dtype with .to(diff.dtype) before the arithmetic, or
+    #   pick the weight with torch.where(diff < 0, 1 - expectile, expectile).
     raise NotImplementedError("Part 3a (expectile_loss) is not implemented yet: see HOMEWORK.md section 3.")
 
 
@@ -52,7 +55,11 @@ def iql_value_loss(v: torch.Tensor, target_q: torch.Tensor, expectile: float) ->
     Returns:
         A scalar tensor.
     """
-    # TODO (Part 3b, HOMEWORK.md section 3): the mean of expectile_loss(u, expectile) with u = target_q - v.
+    # TODO (Part 3b, HOMEWORK.md section 3): the value loss L_V = mean over the batch of L_tau(target_q - v)
+    # (L_tau: Part 3a, tau = expectile), with v = V(s) [B] (with gradient) and target_q = min(Q1', Q2')(s, a)
+    # [B]. Return a scalar tensor.
+    # HINT: u is target minus prediction (target_q - v, not v - target_q); call your expectile_loss on it and
+    #   average with .mean().
     raise NotImplementedError("Part 3b (iql_value_loss) is not implemented yet: see HOMEWORK.md section 3.")
 
 
@@ -65,8 +72,11 @@ def iql_q_target(rewards: torch.Tensor, terminals: torch.Tensor, next_v: torch.T
     Returns:
         [B] TD targets with no gradient. A timeout is not a terminal: it still bootstraps.
     """
-    # TODO (Part 3c, HOMEWORK.md section 3): r + gamma * (1 - terminals) * next_v, with terminals cast to
-    # next_v's dtype, and detached. Shape [B].
+    # TODO (Part 3c, HOMEWORK.md section 3): the TD target y = r + gamma (1 - terminal) V(s') for each
+    # transition, from rewards, terminals (0/1 floats or bools) and next_v = V(s'), all [B]. Return [B], with
+    # no gradient. A timeout is not a terminal: it still bootstraps (HOMEWORK.md section 0, data).
+    # HINT: 1 - a bool tensor fails in torch: cast terminals with .to(next_v.dtype) first. End with .detach()
+    #   (or compute under torch.no_grad()).
     raise NotImplementedError("Part 3c (iql_q_target) is not implemented yet: see HOMEWORK.md section 3.")
 
 
@@ -78,15 +88,20 @@ def iql_q_loss(q1: torch.Tensor, q2: torch.Tensor, q_target: torch.Tensor) -> to
     Returns:
         A scalar tensor.
     """
-    # TODO (Part 3d, HOMEWORK.md section 3): the sum of the two critics' mean squared errors to q_target.
+    # TODO (Part 3d, HOMEWORK.md section 3): the critics' loss L_Q = mean_i (Q1_i - y_i)^2 + mean_i (Q2_i - y_i)^2
+    # with q1, q2 [B] the two critics at the data's (s, a) and y = q_target [B]. Return a scalar tensor.
+    # HINT: one mean squared error per critic, and their sum (not their average).
     raise NotImplementedError("Part 3d (iql_q_loss) is not implemented yet: see HOMEWORK.md section 3.")
 
 
 @torch.no_grad()
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
     """Polyak averaging in place: theta' <- (1 - tau) theta' + tau theta, for every parameter."""
-    # TODO (Part 3e, HOMEWORK.md section 3): for each pair of parameters (zip target.parameters() with
-    # source.parameters()), set theta' <- (1 - tau) theta' + tau theta in place (mul_, add_).
+    # TODO (Part 3e, HOMEWORK.md section 3): Polyak averaging, theta' <- (1 - tau) theta' + tau theta, for every
+    # parameter theta' of target and the matching parameter theta of source (same architecture, same order).
+    # In place: the target's own parameter tensors change, source stays as it is, nothing is returned.
+    # HINT: zip(target.parameters(), source.parameters()) pairs them up. The function runs under no_grad, so
+    #   in-place ops work: mul_ by (1 - tau), then add_ the source parameter with alpha=tau (or lerp_).
     raise NotImplementedError("Part 3e (soft_update) is not implemented yet: see HOMEWORK.md section 3.")
 
 
@@ -119,19 +134,24 @@ class IQL:
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One IQL step, in the official order: V, then the policy with the new V, then Q, then targets."""
-        cfg = self.config
-        s, a, r, s_next, done = (batch.observations, batch.actions, batch.rewards,
-                                 batch.next_observations, batch.terminals)
-        # TODO (Part 3f, HOMEWORK.md section 3): the four steps of one IQL update, in this order.
-        # (1) V step: target_q = min of self.q_target(s, a) (no grad); value_loss = iql_value_loss(self.value(s), ...);
-        #     zero_grad, backward, step with self.value_optimizer.
-        # (2) policy step: advantages = target_q - self.value(s) with the *updated* V (no grad);
-        #     weights = awr_weights(advantages, cfg.temperature, cfg.max_weight);
-        #     policy_loss = weighted_bc_loss(self.policy, s, a, weights); step self.policy_optimizer.
-        # (3) Q step: y = iql_q_target(r, done, self.value(s_next), cfg.gamma); q1, q2 = self.q(s, a);
-        #     q_loss = iql_q_loss(q1, q2, y); step self.q_optimizer.
-        # (4) soft_update(self.q_target, self.q, cfg.tau).
-        # Keep the names value_loss, policy_loss, q_loss, weights and target_q: the return line uses them.
+        # cfg = self.config
+        # s, a, r, s_next, done = (batch.observations, batch.actions, batch.rewards,
+        #                          batch.next_observations, batch.terminals)
+        # TODO (Part 3f, HOMEWORK.md section 3): one IQL update on the batch: the four steps of section 3, in the
+        # order of section 0, each minimizing its loss with one step of its own optimizer.
+        # (1) V: L_V (Part 3b, tau = cfg.expectile) with target_q = min(Q1', Q2')(s, a) from the target critics
+        #     self.q_target, no gradient into them; optimizer self.value_optimizer.
+        # (2) policy, with the V just updated: A = target_q - V(s), no gradient; w = the AWR weights (Part 2c,
+        #     cfg.temperature, cfg.max_weight); L_pi = weighted BC (Part 2d); optimizer self.policy_optimizer.
+        # (3) Q, with the V just updated: y = r + gamma (1 - terminal) V(s') (Part 3c, cfg.gamma) and L_Q
+        #     (Part 3d) of the critics self.q at (s, a); optimizer self.q_optimizer.
+        # (4) soft update of both target critics self.q_target toward self.q at rate cfg.tau (Part 3e).
+        # Uncomment the given lines above (they unpack the batch) and the return below (it reports value_loss,
+        # policy_loss, q_loss, the mean of the weights and the mean of target_q: define those names).
+        # HINT: one optimizer step: the optimizer's zero_grad(), the loss's backward(), the optimizer's step().
+        #   Compute target_q, the advantages and V(s') under torch.no_grad().
+        # HINT: self.q_target(s, a) and self.q(s, a) each return the pair (Q1, Q2), each [B]; torch.min of the two
+        #   is elementwise. Call self.value(s) again after the V step: the policy step needs the new V.
         raise NotImplementedError("Part 3f (IQL.update) is not implemented yet: see HOMEWORK.md section 3.")
-        return {"value_loss": value_loss.item(), "policy_loss": policy_loss.item(), "q_loss": q_loss.item(),
-                "mean_weight": weights.mean().item(), "mean_target_q": target_q.mean().item()}
+        # return {"value_loss": value_loss.item(), "policy_loss": policy_loss.item(), "q_loss": q_loss.item(),
+        #         "mean_weight": weights.mean().item(), "mean_target_q": target_q.mean().item()}

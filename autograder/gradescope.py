@@ -13,7 +13,8 @@ HERE = Path(__file__).resolve().parent
 def members() -> dict[str, Path]:
     out = {"setup.sh": HERE / "gradescope_files" / "setup.sh",
            "run_autograder": HERE / "gradescope_files" / "run_autograder",
-           "pyproject.toml": ROOT / "pyproject.toml", "README.md": ROOT / "README.md"}
+           "pyproject.toml": ROOT / "pyproject.toml", "README.md": ROOT / "README.md",
+           "constraints.txt": ROOT / "constraints.txt", "course.toml": ROOT / "course.toml"}
     trees = [(ROOT / "assignment" / "offrl", "assignment/offrl"), (ROOT / "autograder", "autograder"),
              (ROOT / "solutions", "solutions"), (ROOT / "datasets", "datasets")]
     for folder, prefix in trees:

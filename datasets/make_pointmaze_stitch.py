@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from offrl.data import DEFAULT_DATASET as DATASET_ID, PRESET_FILE
+from offrl.data import DEFAULT_DATASET as DATASET_ID
+from offrl.data import PRESET_FILE
 from offrl.evaluation import rollout
 from offrl.maze import MazeTask, PointMazeTask, WaypointController, bfs_distances, free_cells, make_task_env
-
 
 
 def generate_episodes(episodes: int, horizon: int, max_hops: int, seed: int, noise_std: float = 0.4,

@@ -34,9 +34,12 @@ def discounted_returns_to_go(rewards: np.ndarray, episode_ends: np.ndarray, gamm
         [N] float array. No bootstrap at truncations: the sum stops at the episode's last reward.
     """
     # BEGIN SOLUTION
-    # TASK (Part 2a, HOMEWORK.md section 2): sweep t from N-1 down to 0 with R_t = r_t + gamma * R_{t+1},
-    # restarting from 0 wherever episode_ends[t] is True (R_{t+1} belongs to another episode there).
-    # Return a float array of shape [N].
+    # TASK (Part 2a, HOMEWORK.md section 2): for every t, R_t = sum_{k=t}^{T} gamma^(k-t) r_k, where T is the
+    # last transition of t's episode (the first index >= t at which episode_ends is True): the sum never
+    # crosses an episode's end and nothing is bootstrapped. rewards and episode_ends are [N]; return a float
+    # array of shape [N].
+    # HINT: sweep t from N-1 down to 0 with the recursion R_t = r_t + gamma * R_{t+1}, restarting the running
+    #   sum from 0 wherever episode_ends[t] is True (R_{t+1} belongs to the next episode there).
     returns = np.zeros(len(rewards), dtype=np.float64)
     running = 0.0
     for t in reversed(range(len(rewards))):
@@ -58,7 +61,10 @@ def value_mse_loss(value: torch.nn.Module, obs: torch.Tensor, returns: torch.Ten
         A scalar tensor.
     """
     # BEGIN SOLUTION
-    # TASK (Part 2b, HOMEWORK.md section 2): mean over the batch of (value(obs) - returns)^2; value(obs) is [B].
+    # TASK (Part 2b, HOMEWORK.md section 2): the value loss L_V = (1/B) sum_i (V(s_i) - R_i)^2 with V(s) =
+    # value(obs) ([B]) and R = returns ([B]), as a scalar tensor with its gradient to the value network.
+    # HINT: square the difference elementwise and average it (torch.nn.functional.mse_loss does the same);
+    #   value(obs) is already [B], so nothing needs a squeeze.
     return (value(obs) - returns).pow(2).mean()
     # END SOLUTION
 
@@ -76,8 +82,10 @@ def awr_weights(advantages: torch.Tensor, temperature: float, max_weight: float 
         [B] weights that carry no gradient.
     """
     # BEGIN SOLUTION
-    # TASK (Part 2c, HOMEWORK.md section 2): exp(A / temperature), clipped above at max_weight, computed
-    # on a detached copy of A so that no gradient flows through the weights. Shape [B].
+    # TASK (Part 2c, HOMEWORK.md section 2): the advantage weights w = min(exp(A / alpha), w_max), elementwise,
+    # with A = advantages ([B]), alpha = temperature and w_max = max_weight; shape [B]. The weights carry no
+    # gradient (HOMEWORK.md section 0, conventions): through w, a change of A must not reach the loss.
+    # HINT: start from advantages.detach(), divide by the temperature, torch.exp, then .clamp(max=max_weight).
     return torch.exp(advantages.detach() / temperature).clamp(max=max_weight)
     # END SOLUTION
 
@@ -93,7 +101,9 @@ def weighted_bc_loss(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tenso
         A scalar tensor.
     """
     # BEGIN SOLUTION
-    # TASK (Part 2d, HOMEWORK.md section 2): -mean over the batch of weights * policy.log_prob(obs, act).
+    # TASK (Part 2d, HOMEWORK.md section 2): the weighted BC loss L_pi = -(1/B) sum_i w_i log pi(a_i | s_i)
+    # (obs [B, S], act [B, A], weights w [B], given without gradient), as a scalar tensor.
+    # HINT: multiply policy.log_prob(obs, act) ([B]) elementwise by weights, then take minus the mean.
     return -(weights * policy.log_prob(obs, act)).mean()
     # END SOLUTION
 

@@ -3,6 +3,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from offrl.data import DEFAULT_DATASET as DATASET
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,8 +8,15 @@ import pytest
 import torch
 
 from conftest import DATASET, make_transitions
-from offrl.data import (BatchSampler, DatasetError, Normalizer, Transitions, episode_ids, episode_slices,
-                        load_transitions)
+from offrl.data import (
+    BatchSampler,
+    DatasetError,
+    Normalizer,
+    Transitions,
+    episode_ids,
+    episode_slices,
+    load_transitions,
+)
 
 
 def test_episode_slices_and_ids_follow_terminals_and_timeouts():

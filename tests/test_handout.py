@@ -85,7 +85,7 @@ def _session(folder: Path, env: dict):
 def _jupyter_serves(command: str, folder: Path, env: dict) -> str:
     """Start the notebook server as typed and stop it once it says where it serves."""
     extra = " --no-browser" + (" --allow-root" if os.geteuid() == 0 else "")  # root: CI, never a student
-    server = subprocess.Popen(["bash", "-c", f"source .venv/bin/activate && exec {command}{extra}"], cwd=folder,
+    server = subprocess.Popen(["bash", "-c", f"source .venv/bin/activate && {command}{extra}"], cwd=folder,
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               start_new_session=True)
     seen = []
@@ -227,3 +227,32 @@ def test_the_course_gives_points_to_every_graded_entry():
     loaded = course.load()
     assert loaded.graded == course.graded_entries()
     assert course.notebook_points()["autograded"] > 0
+
+
+def test_the_readmes_training_commands_work_as_typed(tmp_path):
+    """README's "Going further" block, from the checkout after `make setup` (short runs, out of the tree)."""
+    commands = [c for c in handout_commands((ROOT / "README.md").read_text()) if c.startswith(".venv/bin/python -m")]
+    assert len(commands) == 4 and all("-m offrl.train" in c for c in commands)
+    python = ROOT / ".venv" / "bin" / "python"
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    for name in ("filtered_bc.py", "awr.py", "iql.py"):
+        shutil.copy(ROOT / "solutions" / name, folder / name)
+    for i, command in enumerate(commands):
+        if python.is_file():  # `make setup` made it; a suite run by another interpreter uses that one
+            argv = command.split()
+        else:
+            argv = [sys.executable] + command.split()[1:]
+        argv = [str(folder) if a == "path/to/folder" else a for a in argv]
+        if "--help" not in argv:
+            argv += SHORT_RUN.split() + ["--out", str(tmp_path / f"run{i}"), "--no-progress"]
+        done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        if "assignment" in argv:  # the checkout's student files are the stubs: one clear line, no traceback
+            assert done.returncode == 2 and "is not implemented yet" in done.stderr, done.stderr[-3000:]
+            assert "Traceback" not in done.stderr
+            continue
+        assert done.returncode == 0, f"{command!r}:\n{done.stderr[-3000:]}"
+        if "--help" in argv:
+            assert "--expectile" in done.stdout
+        else:
+            assert json.loads((tmp_path / f"run{i}" / "final.json").read_text())["steps"] == 200

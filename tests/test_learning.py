@@ -1,7 +1,8 @@
 """A short seeded learning check of the reference IQL on the embedded stitching dataset.
 
 The full claim (IQL beats BC, filtered BC and the data's best trajectory on every seed) is checked
-outside the test suite by `make check-seeds`; here one seed must learn to reach the goal.
+outside the test suite by `make reference-curves` (seeds 0, 1 and 2); here one seed must learn to reach
+the goal.
 """
 
 from offrl.train import train

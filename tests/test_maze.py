@@ -42,7 +42,7 @@ def test_controller_reaches_the_goal_with_reward_zero_and_a_terminal():
     env = make_task_env()
     obs, _ = env.reset(seed=1)
     controller = WaypointController(env.unwrapped, (6, 1), np.random.default_rng(0))
-    for t in range(120):
+    for t in range(120):  # noqa: B007 (t is the step count after the loop)
         obs, reward, terminated, truncated, info = env.step(controller(obs))
         if terminated:
             break
@@ -50,7 +50,8 @@ def test_controller_reaches_the_goal_with_reward_zero_and_a_terminal():
 
 
 def _generator():
-    spec = importlib.util.spec_from_file_location("make_pointmaze_stitch", ROOT / "datasets" / "make_pointmaze_stitch.py")
+    path = ROOT / "datasets" / "make_pointmaze_stitch.py"
+    spec = importlib.util.spec_from_file_location("make_pointmaze_stitch", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

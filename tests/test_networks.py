@@ -68,5 +68,7 @@ def test_adam_steps_downhill():
     first = ((net(x) - y) ** 2).mean().item()
     for _ in range(200):
         loss = ((net(x) - y) ** 2).mean()
-        opt.zero_grad(); loss.backward(); opt.step()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
     assert loss.item() < first

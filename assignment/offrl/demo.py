@@ -5,8 +5,9 @@
 
 Runs go in parallel worker processes (one torch thread each: on a 2-core laptop two single-thread
 processes beat one process with two threads). Writes to --out: learning_curves.png, trajectories.png,
-summary.json, curves.json (every evaluation curve as data) and runs/<algo>/seed<k>/ with each run's logs. Exits 1 if the claim fails on any seed:
-IQL must beat BC, filtered BC and the dataset's best trajectory from the task's start.
+summary.json, curves.json (every evaluation curve as data) and runs/<algo>/seed<k>/ with each run's logs.
+Exits 1 if the claim fails on any seed: IQL must beat BC, filtered BC and the dataset's best trajectory
+from the task's start.
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def summarize(finals: list[dict], algos, seeds, data_summary: dict, wall: float)
     methods = {}
     for algo in algos:
         runs = sorted((f for f in finals if f["algo"] == algo), key=lambda f: f["seed"])
-        pick = lambda key: np.array([r[key] for r in runs], dtype=float)
+        pick = lambda key, runs=runs: np.array([r[key] for r in runs], dtype=float)
         methods[algo] = {
             "normalized_score_mean": float(pick("normalized_score").mean()),
             "normalized_score_std": float(pick("normalized_score").std()),
@@ -114,7 +115,8 @@ def summarize(finals: list[dict], algos, seeds, data_summary: dict, wall: float)
 
 
 def print_table(summary: dict) -> None:
-    print(f"\n{'method':<14}{'normalized score':>20}{'return':>10}{'success':>9}{'steps':>8}{'steps/s':>9}{'wall s':>8}")
+    print(f"\n{'method':<14}{'normalized score':>20}{'return':>10}{'success':>9}{'steps':>8}{'steps/s':>9}"
+          f"{'wall s':>8}")
     for algo, m in summary["methods"].items():
         print(f"{algo:<14}{m['normalized_score_mean']:>12.1f} +- {m['normalized_score_std']:<5.1f}"
               f"{m['return_mean']:>10.1f}{100 * m['success_rate_mean']:>8.0f}%{m['steps']:>8}"

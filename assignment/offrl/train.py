@@ -26,8 +26,15 @@ import torch
 from tqdm import tqdm
 
 from offrl import impl as impl_loader
-from offrl.data import (DEFAULT_DATASET, DatasetError, Normalizer, dataset_path, load_metadata, load_preset,
-                        load_transitions)
+from offrl.data import (
+    DEFAULT_DATASET,
+    DatasetError,
+    Normalizer,
+    dataset_path,
+    load_metadata,
+    load_preset,
+    load_transitions,
+)
 from offrl.evaluation import evaluate_policy, normalized_score
 
 # algo name -> (student file, algorithm class, config class, fixed config values)

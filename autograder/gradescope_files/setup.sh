@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Gradescope runs this once, as root, when the autograder image is built (the zip is in /autograder/source).
-# Set TORCH_INDEX_URL to PyTorch's CPU wheel index to install the small CPU build instead of PyPI's default.
+# torch comes from PyTorch's CPU wheel index (PyPI's default Linux wheel is a multi-GB CUDA build); every
+# package is pinned by constraints.txt, the versions the thresholds were measured with.
 set -euo pipefail
 export DEBIAN_FRONTEND=noninteractive
 apt-get update
@@ -9,6 +10,5 @@ apt-get install -y --no-install-recommends bubblewrap util-linux python3.11 pyth
 cd /autograder/source
 PYTHON=$(command -v python3.11 || command -v python3)
 "$PYTHON" -m venv .venv
-.venv/bin/pip install --upgrade pip
-.venv/bin/pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.13.0
-.venv/bin/pip install .
+.venv/bin/pip install -c constraints.txt torch==2.13.0 --extra-index-url "${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}"
+.venv/bin/pip install -c constraints.txt .
