@@ -122,6 +122,9 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
             assert code == 0, f"{command!r} failed ({code}):\n{out[-3000:]}"
         code, out = run("python -c 'import offrl, torch, sys; print(sys.prefix, torch.__version__)'")
         assert code == 0 and str(folder / ".venv") in out and "+cpu" in out, out
+        for script in ("offrl-train", "offrl-demo", "offrl-compare"):  # the console entry points
+            code, out = run(f"{script} --help")
+            assert code == 0 and "usage:" in out, out[-2000:]
 
         tests = [c for c in commands if c.startswith("python -m pytest")]
         code, out = run(tests[0])

@@ -46,6 +46,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "assignment"))  # the kit's package, installed or not
+from offrl.data import reference_curves_path  # noqa: E402
 from offrl.impl import STUDENT_FILES  # noqa: E402
 
 BEGIN, END = "# BEGIN SOLUTION", "# END SOLUTION"
@@ -358,9 +359,9 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
     for path in sorted((ROOT / "datasets").rglob("*")):
         if path.is_file() and "__pycache__" not in path.parts:
             members[str(path.relative_to(ROOT))] = path
-    curves = ROOT / "notebooks" / "reference_curves.json"
+    curves = reference_curves_path()
     if curves.is_file():
-        members["notebooks/reference_curves.json"] = curves
+        members[str(curves.relative_to(ROOT))] = curves
     members.update({f"notebooks/{name}": text for name, text in released_notebooks().items()})
     return members
 
