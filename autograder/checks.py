@@ -1,8 +1,11 @@
 """The hidden tests: which cases each part is probed on, how answers are compared, and the points.
 
-Cases come from a fixed grading seed, so every grading of the same files gives the same score. Student
-answers are compared with the reference's answers to the same probe on the same case. Feedback says
-what was checked and how many cases matched, never the inputs or the expected values.
+Cases come from a fixed grading seed, one generator per part (so a case added to one part changes no other
+part's inputs), and every grading of the same files gives the same score. Student answers are compared
+with the reference's answers to the same probe on the same case; for IQL.update also with the answers of
+known wrong variants (the reference with one convention of the handout changed), computed here, never in
+the child. Feedback says what was checked, how many cases matched, which steps of an update differ and
+which convention a known variant breaks, in fixed words: never the inputs or the expected values.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ class Check:
     points: float
     cases: list[dict]
     compare: Callable[[dict, dict], str | None]  # (student result, reference result) -> None or what differs
+    variants: tuple[str, ...] = ()  # known wrong variants whose answers the grader computes to name them
 
 
 @dataclass
@@ -161,6 +165,19 @@ def dataset_case(rng, n_episodes, top_percent, integer_rewards=True, max_len=6):
             "actions": rng.uniform(-1, 1, size=(n, 2)).round(3).tolist(), "top_percent": top_percent}
 
 
+def ties_case(rng, n_episodes, top_percent):
+    """Episodes of one or two steps whose returns tie across the cut: the k-th best and the best left out
+    have the same return, so only the tie rule (the earlier episode wins) decides which is kept."""
+    case = dataset_case(rng, n_episodes, top_percent, integer_rewards=True, max_len=2)
+    rewards, ends = np.asarray(case["rewards"]), np.asarray(case["ends"], bool)
+    starts = np.concatenate([[0], np.flatnonzero(ends)[:-1] + 1])
+    returns = np.add.reduceat(rewards, starts)
+    k = max(1, math.ceil(len(returns) * top_percent / 100))
+    order = np.argsort(-returns, kind="stable")
+    rewards[starts[order[k]]] += returns[order[k - 1]] - returns[order[k]]
+    return {**case, "rewards": rewards.tolist()}
+
+
 def policy_case(rng, batch):
     return {"seed": int(rng.integers(1 << 30)), "obs_dim": 3, "act_dim": 2,
             "log_std": rng.uniform(-1, 0.5, 2).tolist(), "obs": rng.normal(size=(batch, 3)).tolist(),
@@ -181,125 +198,472 @@ def iql_case(rng, steps, **config):
             "batches": [batch(rng) for _ in range(steps)], "stride": 3}
 
 
+def sampler_case(rng, steps, n_episodes=16, **config):
+    """Updates on batches that IQL.sampler draws from a small dataset of short episodes ending in a mix of
+    terminals and timeouts (at least two of each), from target critics unlike the online ones."""
+    lengths = rng.integers(1, 5, n_episodes)
+    n = int(lengths.sum())
+    ends = np.zeros(n, bool)
+    ends[np.cumsum(lengths) - 1] = True
+    terminals = ends & (rng.random(n) < 0.5)
+    last = np.flatnonzero(ends)
+    terminals[last[:2]], terminals[last[2:4]] = True, False
+    dataset = {"rewards": np.where(terminals, 0.0, -1.0).tolist(), "ends": ends.tolist(),
+               "terminals": terminals.tolist(), "observations": rng.normal(size=(n, 4)).tolist(),
+               "actions": rng.uniform(-1, 1, size=(n, 2)).tolist()}
+    return {"seed": int(rng.integers(1 << 30)), "target_seed": int(rng.integers(1 << 30)), "obs_dim": 4, "act_dim": 2,
+            "config": {"hidden": 32, "expectile": 0.8, "temperature": 0.5, "tau": 0.05, "batch_size": 48, **config},
+            "dataset": dataset, "sampler_seed": int(rng.integers(1 << 30)), "steps": steps, "stride": 3}
+
+
+# ------------------------------------------------------------------------------ part 3f, step by step
+# An update's steps leave their marks on separate answers: the V step on V's parameters and value_loss, the
+# policy step on the policy's and policy_loss, the Q step on the Q networks' and q_loss, the soft update on
+# the target critics (judged from the submission's own Q networks: target = (1 - tau) target + tau Q).
+STEP_NAMES = ("V step", "policy step", "Q step", "soft update")
+STEP_ANSWERS = {"V step": ("value", "value_loss"), "policy step": ("policy", "policy_loss"), "Q step": ("q", "q_loss"),
+                "soft update": ("q_target", None)}
+ORDINALS = ("1st", "2nd", "3rd", "4th", "5th", "6th", "7th", "8th", "9th")
+
+CRITICS = "section 0, conventions: the target critics, min(Q1', Q2')(s, a), for V's target and for the advantage"
+ORDER = "section 0, conventions: V step, policy step with the new V, Q step with the new V(s'), soft update"
+TIMEOUTS = "timeouts are not terminals (section 0, Data)"
+# The known wrong variants, each the reference's update with one convention changed, and what feedback says
+# of an answer that matches one: the convention and where the handout states it, in fixed words.
+VARIANTS = {
+    "online": f"it matches an update that uses the online critics for V's target and the advantage ({CRITICS})",
+    "online_v": f"it matches an update whose V regresses on the online critics ({CRITICS})",
+    "online_adv": f"it matches an update whose advantage uses the online critics ({CRITICS})",
+    "stale_v": "it matches an update whose advantage uses V from before the V step (section 0, conventions: "
+               "the policy step uses the new V)",
+    "q_first": f"it matches an update that takes the Q step before the V step ({ORDER})",
+    "soft_first": f"it matches an update that soft-updates the target critics before the Q step ({ORDER})",
+    "corl": "it matches an update whose Q loss is the mean of the two critics' errors (section 3, L_Q: the sum "
+            "of the two critics' mean squared errors)",
+    "timeouts": f"it matches an update on batches where timeouts are terminals: {TIMEOUTS}",
+}
+SAMPLED_TIMEOUTS = f"the batches from IQL.sampler mark timeouts as terminals: {TIMEOUTS}"
+OTHER_ROWS = "the batch from IQL.sampler holds other transitions than the given sampler's"
+
+
+def _join(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
+
+
+def _loss(metrics, key: str) -> float:
+    x = metrics.get(key) if isinstance(metrics, dict) else None
+    if type(x) not in (int, float):
+        raise ValueError("a loss that is not a number")
+    return float(x)
+
+
+def _step_reason(step, su: dict, ru: dict, prev_target, tau: float, rtol, atol, conditional=True) -> str | None:
+    """Why one step of one update differs (None: it matches). With `conditional`, the soft update is judged
+    from the submission's own Q networks and previous target critics, so that it stands apart from the Q step."""
+    net, loss = STEP_ANSWERS[step]
+    if step == "soft update" and conditional:
+        target, q = values(su[net]), values(su["q"])
+        if not len(target) == len(q) == len(prev_target):
+            why = "returned the wrong number of values"
+        else:
+            expected = (1 - tau) * prev_target + tau * q
+            why = None
+            if not np.allclose(target, expected, rtol=rtol, atol=atol):
+                why = "values are NaN or infinite" if not np.all(np.isfinite(target)) else \
+                    f"values differ (largest difference about {one_digit(float(np.max(np.abs(target - expected))))})"
+    else:
+        why = same_values(su.get(net), ru[net], rtol, atol)
+    if why:
+        return f"its parameters: {why}"
+    if loss and not math.isclose(_loss(su.get("metrics"), loss), _loss(ru["metrics"], loss), rel_tol=rtol,
+                                 abs_tol=1e-5):
+        return "the loss it returns differs from the reference's"
+    return None
+
+
+def _batch_reason(su: dict, ru: dict) -> str | None:
+    """The batch an update trained on, where IQL.sampler drew it: the same transitions as the given sampler's."""
+    if "batch" not in ru:
+        return None
+    sb, rb = su.get("batch"), ru["batch"]
+    if not isinstance(sb, dict):
+        raise ValueError("no batch")
+    if same_values(sb.get("observations"), rb["observations"], rtol=0, atol=1e-6, need=("tensor", "array")):
+        return OTHER_ROWS
+    if same_values(sb.get("terminals"), rb["terminals"], rtol=0, atol=1e-6, need=("tensor", "array")):
+        return "the batch from IQL.sampler has other terminals than the given sampler's"
+    return None
+
+
+def _same_answer(student: dict, other: dict, steps, rtol, atol) -> bool:
+    """Whether the submission's answer is `other`'s (a variant's) in every listed step of every update."""
+    try:
+        s_updates, o_updates = student["updates"], other["updates"]
+        if not isinstance(s_updates, list) or len(s_updates) != len(o_updates):
+            return False
+        for su, ou in zip(s_updates, o_updates):
+            if _batch_reason(su, ou) or any(_step_reason(step, su, ou, None, 0.0, rtol, atol, conditional=False)
+                                            for step in steps):
+                return False
+        return True
+    except Exception:  # noqa: BLE001 - an answer that cannot be read matches nothing
+        return False
+
+
+def iql_steps(judge, show=(), rtol=1e-4, atol=1e-6):
+    """Compare IQL.update's answers step by step: the steps in `judge` decide, those in `show` are only
+    reported; at the first update that differs, say which steps match and which differ, and name the known
+    wrong variant (the reference's answers with one convention changed) that the answer matches, if any."""
+    shown = [step for step in STEP_NAMES if step in judge or step in show]
+
+    def compare(student: dict, reference: dict) -> str | None:
+        s_updates, r_updates = student.get("updates"), reference["updates"]
+        if not isinstance(s_updates, list) or len(s_updates) != len(r_updates):
+            return "the answer could not be read"
+        prev, tau, n = values(reference["start"]["q_target"]), float(reference["tau"]), len(r_updates)
+        for k, (su, ru) in enumerate(zip(s_updates, r_updates)):
+            if not isinstance(su, dict):
+                return "the answer could not be read"
+            batch = _batch_reason(su, ru)
+            reasons = {step: _step_reason(step, su, ru, prev, tau, rtol, atol) for step in shown}
+            if batch or any(reasons[step] for step in judge):
+                good = [step for step in shown if not reasons[step]]
+                bad = [step for step in shown if reasons[step]]
+                pieces = [batch] if batch else []
+                if bad and batch != OTHER_ROWS:  # on other transitions every step differs: no use saying so
+                    head = f"your {_join(good)} match{'es' if len(good) == 1 else ''}, the " if good else "your "
+                    pieces.append(f"{head}{_join(bad)} differ{'s' if len(bad) == 1 else ''} ({reasons[bad[0]]})")
+                for name, answer in (reference.get("variants") or {}).items():
+                    if _same_answer(student, answer, judge, rtol, atol):
+                        pieces.append(VARIANTS[name])
+                        break
+                return (f"in the {ORDINALS[k]} of {n} updates, " if n > 1 else "") + "; ".join(pieces)
+            prev = values(su["q_target"])
+        return None
+    return compare
+
+
+def _rows(data_obs: np.ndarray, batch_obs: np.ndarray) -> np.ndarray:
+    """The dataset row of each batch row (exactly equal observations), -1 where there is none."""
+    same = np.all(np.abs(batch_obs[:, None, :] - data_obs[None, :, :]) <= 1e-6, axis=2)
+    return np.where(same.any(axis=1), same.argmax(axis=1), -1)
+
+
+def sampler_terminals(student: dict, reference: dict) -> str | None:
+    """The batches IQL.sampler drew (whatever its way of drawing): each row one of the dataset's transitions,
+    with the dataset's terminal flag for it, not its episode end; graded only where the update trains some
+    network on them (the sampler is given code: no update, no points)."""
+    data = reference["data"]
+    obs = values(data["observations"]).reshape(len(values(data["terminals"])), -1)
+    terminals, timeouts = values(data["terminals"]) > 0.5, values(data["timeouts"]) > 0.5
+    s_updates = student.get("updates")
+    if not isinstance(s_updates, list) or len(s_updates) != len(reference["updates"]):
+        return "the answer could not be read"
+    for su in s_updates:
+        b_obs, b_terminals = values(su["batch"]["observations"]), values(su["batch"]["terminals"])
+        if b_obs.size == 0 or b_obs.size != b_terminals.size * obs.shape[1]:
+            return "the batches from IQL.sampler could not be read"
+        rows = _rows(obs, b_obs.reshape(-1, obs.shape[1]))
+        if np.any(rows < 0):
+            return "the batches from IQL.sampler hold transitions that are not in the dataset"
+        if np.array_equal(b_terminals, terminals[rows].astype(float)):
+            continue
+        if np.array_equal(b_terminals, (terminals | timeouts)[rows].astype(float)):
+            return SAMPLED_TIMEOUTS
+        return "the batches from IQL.sampler mark other transitions as terminals than the dataset does " \
+               "(section 0, Data)"
+    first, start = s_updates[0], reference["start"]
+    if all(np.array_equal(values(first[net]), values(start[net])) for net in ("value", "policy", "q")):
+        return "the update trained no network: the batches count only with an update that trains"
+    return None
+
+
+# ------------------------------------------------------------------- part 3f, the known wrong variants
+# Computed by the grader alone, never in the child: the reference's own helpers (3a-3e, 2c, 2d) in the
+# handout's update with one convention changed. `None` changes nothing: it must give the reference's own
+# answers, or no variant is named at all (so that a drift of the reference never names a wrong one).
+def variant_update(m, name: str | None):
+    import torch
+
+    def update(agent, batch) -> dict:
+        cfg = agent.config
+        s, a, r, s_next, done = (batch.observations, batch.actions, batch.rewards, batch.next_observations,
+                                 batch.terminals)
+
+        def critics(online: bool) -> torch.Tensor:
+            with torch.no_grad():
+                return torch.min(*(agent.q if online else agent.q_target)(s, a))
+
+        def step(optimizer, loss):
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            return loss.item()
+
+        def q_step():
+            with torch.no_grad():
+                y = m.iql.iql_q_target(r, done, agent.value(s_next), cfg.gamma)
+            q1, q2 = agent.q(s, a)
+            loss = m.iql.iql_q_loss(q1, q2, y) * (0.5 if name == "corl" else 1.0)
+            return step(agent.q_optimizer, loss)
+
+        with torch.no_grad():
+            v_before = agent.value(s)
+        if name == "q_first":
+            q_loss = q_step()
+        target_q = critics(name in ("online", "online_v"))
+        value_loss = step(agent.value_optimizer, m.iql.iql_value_loss(agent.value(s), target_q, cfg.expectile))
+        with torch.no_grad():
+            advantages = critics(name in ("online", "online_adv")) - (v_before if name == "stale_v" else agent.value(s))
+        weights = m.awr.awr_weights(advantages, cfg.temperature, cfg.max_weight)
+        policy_loss = step(agent.policy_optimizer, m.awr.weighted_bc_loss(agent.policy, s, a, weights))
+        if name == "soft_first":
+            m.iql.soft_update(agent.q_target, agent.q, cfg.tau)
+        if name != "q_first":
+            q_loss = q_step()
+        if name != "soft_first":
+            m.iql.soft_update(agent.q_target, agent.q, cfg.tau)
+        return {"value_loss": value_loss, "policy_loss": policy_loss, "q_loss": q_loss}
+    return update
+
+
+def variant_sampler(name: str | None):
+    if name != "timeouts":
+        return None
+    from dataclasses import replace
+
+    return lambda agent, data, seed: agent.sampler(replace(data, terminals=data.terminals | data.timeouts), seed)
+
+
+def add_variants(part: Part, answers: list[dict], m) -> None:
+    """Attach to each reference answer of a check with variants the variants' answers to the same case,
+    those that this case tells apart from the reference (trusted: computed here, from the reference)."""
+    import sys
+    import traceback
+
+    from autograder import probes
+
+    def run(case, name):
+        return {"ok": True, **probes.iql_update(m, case, update=variant_update(m, name), sampler=variant_sampler(name))}
+
+    cases = [(check, case) for check in part.checks for case in check.cases]
+    for (check, case), answer in zip(cases, answers):
+        if not check.variants or answer.get("ok") is not True:
+            continue
+        try:
+            if check.compare(run(case, None), answer) is not None:
+                print(f"part {part.id}: the grader's variants of the update no longer reproduce the reference; "
+                      f"no variant is named", file=sys.stderr)
+                continue
+            found = {}
+            for name in check.variants:
+                got = run(case, name)
+                if check.compare(got, answer) is not None:
+                    found[name] = got
+            answer["variants"] = found
+        except Exception:  # noqa: BLE001 - without variants the feedback is the step-by-step one
+            print(f"part {part.id}: computing the variants failed:\n{traceback.format_exc()}", file=sys.stderr)
+
+
 # -------------------------------------------------------------------------------------------- parts
-def unit_parts() -> list[Part]:
-    rng = np.random.default_rng(GRADING_SEED)
-    shapes = [[7], [4, 3], [2, 3, 5], [1]]
+def case_rng(part_id: str) -> np.random.Generator:
+    """The generator of one part's hidden inputs, derived from GRADING_SEED and the part id alone: adding,
+    removing or reordering a case in one part leaves every other part's inputs as they were."""
+    return np.random.default_rng([GRADING_SEED, *part_id.encode()])
 
-    def returns_cases(n, **kw):
-        out = []
-        for i in range(n):
-            rewards, ends, _ = episodes(rng, int(rng.integers(1, 20)), **kw)
-            out.append({"rewards": rewards.tolist(), "ends": ends.tolist(), "dtype": ["float32", "float64"][i % 2]})
-        return out
 
-    def rtg_cases(n, gammas, max_len=8):
-        out = []
-        for i in range(n):
-            rewards, ends, _ = episodes(rng, int(rng.integers(1, 12)), max_len)
-            out.append({"rewards": rewards.tolist(), "ends": ends.tolist(), "dtype": ["float64", "float32"][i % 2],
-                        "gamma": gammas[i % len(gammas)]})
-        return out
+SHAPES = [[7], [4, 3], [2, 3, 5], [1]]
+ONE_STEP = {"rewards": [1.5, -2.0, 0.25], "ends": [True, True, True], "dtype": "float64"}
 
-    def expectile_cases(n, expectiles, dtypes=("float32", "float64")):
-        out = []
-        for i in range(n):
-            shape = shapes[i % len(shapes)]
-            diff = rng.normal(scale=2.0, size=shape)
-            diff.reshape(-1)[0] = 0.0
-            out.append({"diff": diff.reshape(-1).tolist(), "shape": shape, "dtype": dtypes[i % len(dtypes)],
-                        "expectile": expectiles[i % len(expectiles)]})
-        return out
 
-    one_step = {"rewards": [1.5, -2.0, 0.25], "ends": [True, True, True], "dtype": "float64"}
-    one_episode = {"rewards": rng.normal(size=9).tolist(), "ends": [False] * 8 + [True], "dtype": "float32"}
-    ties = [dataset_case(rng, 10, p, integer_rewards=True, max_len=2) for p in (10, 20, 30)]
+def one_episode(rng, dtype="float32"):
+    return {"rewards": rng.normal(size=9).tolist(), "ends": [False] * 8 + [True], "dtype": dtype}
+
+
+def returns_cases(rng, n, **kw):
+    out = []
+    for i in range(n):
+        rewards, ends, _ = episodes(rng, int(rng.integers(1, 20)), **kw)
+        out.append({"rewards": rewards.tolist(), "ends": ends.tolist(), "dtype": ["float32", "float64"][i % 2]})
+    return out
+
+
+def rtg_cases(rng, n, gammas, max_len=8):
+    out = []
+    for i in range(n):
+        rewards, ends, _ = episodes(rng, int(rng.integers(1, 12)), max_len)
+        out.append({"rewards": rewards.tolist(), "ends": ends.tolist(), "dtype": ["float64", "float32"][i % 2],
+                    "gamma": gammas[i % len(gammas)]})
+    return out
+
+
+def expectile_cases(rng, n, expectiles, dtypes=("float32", "float64")):
+    out = []
+    for i in range(n):
+        shape = SHAPES[i % len(SHAPES)]
+        diff = rng.normal(scale=2.0, size=shape)
+        diff.reshape(-1)[0] = 0.0
+        out.append({"diff": diff.reshape(-1).tolist(), "shape": shape, "dtype": dtypes[i % len(dtypes)],
+                    "expectile": expectiles[i % len(expectiles)]})
+    return out
+
+
+def part_1a(rng):
+    return Part("1a", "trajectory_returns", "trajectory_returns", ["filtered_bc"], [
+        Check("values on random datasets (float32 and float64, 1 to 19 episodes)", 3, returns_cases(rng, 6),
+              compare_keys("out", need=("array", "tensor"))),
+        Check("edge cases: a single episode, episodes of one step", 2, [ONE_STEP, one_episode(rng)],
+              compare_keys("out", need=("array", "tensor")))])
+
+
+def part_1b(rng):
+    return Part("1b", "filter_top_trajectories", "filter_top_trajectories", ["filtered_bc"], [
+        Check("keeps whole top episodes, in dataset order", 5,
+              [dataset_case(rng, e, p, integer_rewards=False) for e, p in ((8, 25), (20, 10), (5, 60), (12, 50))],
+              exact_rows),
+        Check("k = max(1, ceil(E * p / 100)): small and fractional percentages, 100%, one episode", 3,
+              [dataset_case(rng, 7, 1, False), dataset_case(rng, 9, 33.3, False), dataset_case(rng, 6, 100, False),
+               dataset_case(rng, 1, 10, False)], exact_rows),
+        Check("ties in return: the earlier episode wins", 2,
+              [ties_case(rng, 10, p) for p in (10, 20, 30)], exact_rows)])
+
+
+def part_1c(rng):
+    return Part("1c", "bc_loss", "bc_loss", ["filtered_bc"], [
+        Check("value of -mean log pi(a|s)", 3, [policy_case(rng, b) for b in (1, 7, 64)],
+              compare_keys("out", scalar_out=True)),
+        Check("gradient reaches every policy parameter", 2, [policy_case(rng, 16)], compare_keys("grads"))])
+
+
+def part_2a(rng):
+    return Part("2a", "discounted_returns_to_go", "discounted_returns_to_go", ["awr"], [
+        Check("values on random datasets (gamma 0.99 and 0.5)", 5, rtg_cases(rng, 6, [0.99, 0.5]),
+              compare_keys("out", need=("array", "tensor"))),
+        Check("no leak across episode ends; episodes of one step; a single episode", 3,
+              [{**ONE_STEP, "gamma": 0.99}, {**one_episode(rng), "gamma": 0.9}] + rtg_cases(rng, 2, [0.95], max_len=2),
+              compare_keys("out", need=("array", "tensor"))),
+        Check("gamma 0 and gamma 1", 2, rtg_cases(rng, 4, [0.0, 1.0]), compare_keys("out", need=("array", "tensor")))])
+
+
+def part_2b(rng):
+    return Part("2b", "value_mse_loss", "value_mse_loss", ["awr"], [
+        Check("value and gradient of mean((V(s) - R)^2)", 3,
+              [{"seed": int(rng.integers(1 << 30)), "obs_dim": 3, "obs": rng.normal(size=(b, 3)).tolist(),
+                "returns": rng.normal(scale=5, size=b).tolist()} for b in (1, 10, 50)],
+              compare_keys("out", "grads", scalar_out=True))])
+
+
+def part_2c(rng):
     weights_cases = [{"advantages": rng.normal(scale=2, size=12).tolist(), "temperature": t, "max_weight": w,
                       "dtype": d} for t, w, d in ((1 / 3, 100.0, "float32"), (0.1, 100.0, "float64"),
                                                   (2.0, 5.0, "float32"), (1.0, None, "float32"))]
     huge = [{"advantages": (rng.uniform(5, 50, 10) * s).tolist(), "temperature": 0.1, "max_weight": w,
              "dtype": "float32"} for s, w in ((1, 100.0), (1, 7.5), (-1, 100.0))]
-    q_target_cases = [{"rewards": rng.normal(size=9).tolist(), "terminals": (rng.random(9) < 0.4).astype(float).tolist(),
+    return Part("2c", "awr_weights", "awr_weights", ["awr"], [
+        Check("values of exp(A / temperature): the temperature divides", 4, weights_cases, compare_keys("out")),
+        Check("the clip at max_weight binds for huge advantages", 2, huge, compare_keys("out")),
+        Check("the weights carry no gradient (checked from values: d sum(w * A) / dA = w)", 1,
+              weights_cases[:1], compare_keys("out", "grad_through"))])
+
+
+def part_2d(rng):
+    return Part("2d", "weighted_bc_loss", "weighted_bc_loss", ["awr"], [
+        Check("value of -mean(w * log pi(a|s))", 3,
+              [{**policy_case(rng, b), "weights": rng.uniform(0, 5, b).tolist()} for b in (1, 9, 40)],
+              compare_keys("out", scalar_out=True)),
+        Check("gradient reaches every policy parameter", 2,
+              [{**policy_case(rng, 12), "weights": rng.uniform(0, 3, 12).tolist()}], compare_keys("grads"))])
+
+
+def part_3a(rng):
+    return Part("3a", "expectile_loss", "expectile_loss", ["awr", "iql"], [
+        Check("values on random inputs of several shapes and dtypes", 4, expectile_cases(rng, 6, [0.7, 0.9, 0.1]),
+              compare_keys("out")),
+        Check("expectile 0.5 is half the squared error", 2, expectile_cases(rng, 2, [0.5]), compare_keys("out"))])
+
+
+def part_3b(rng):
+    return Part("3b", "iql_value_loss", "iql_value_loss", ["awr", "iql"], [
+        Check("value of mean(L_tau(target_q - v))", 2,
+              [{"v": rng.normal(size=n).tolist(), "target_q": rng.normal(size=n).tolist(), "expectile": e}
+               for n, e in ((5, 0.7), (40, 0.9), (1, 0.5))], compare_keys("out", scalar_out=True)),
+        Check("the gradient with respect to V", 2,
+              [{"v": rng.normal(size=20).tolist(), "target_q": rng.normal(size=20).tolist(), "expectile": 0.8}],
+              compare_keys("v_grad"))])
+
+
+def part_3c(rng):
+    q_target_cases = [{"rewards": rng.normal(size=9).tolist(),
+                       "terminals": (rng.random(9) < 0.4).astype(float).tolist(),
                        "next_v": rng.normal(size=9).tolist(), "gamma": g, "bool_terminals": b}
                       for g, b in ((0.99, False), (0.9, True), (0.0, False), (1.0, True))]
-    loss_pairs = [{"q1": rng.normal(size=n).tolist(), "q2": rng.normal(size=n).tolist(), "y": rng.normal(size=n).tolist()}
-                  for n in (1, 6, 33)]
+    return Part("3c", "iql_q_target", "iql_q_target", ["awr", "iql"], [
+        Check("values of r + gamma (1 - terminal) V(s')", 3, q_target_cases[:2], compare_keys("out")),
+        Check("terminals as bools or floats; gamma 0 and 1", 2, q_target_cases[2:], compare_keys("out")),
+        Check("the target carries no gradient (checked from values: d sum(y * V') / dV' = y)", 1,
+              q_target_cases[:1], compare_keys("out", "grad_through"))])
 
-    return [
-        Part("1a", "trajectory_returns", "trajectory_returns", ["filtered_bc"], [
-            Check("values on random datasets (float32 and float64, 1 to 19 episodes)", 3, returns_cases(6),
-                  compare_keys("out", need=("array", "tensor"))),
-            Check("edge cases: a single episode, episodes of one step", 2, [one_step, one_episode],
-                  compare_keys("out", need=("array", "tensor")))]),
-        Part("1b", "filter_top_trajectories", "filter_top_trajectories", ["filtered_bc"], [
-            Check("keeps whole top episodes, in dataset order", 5,
-                  [dataset_case(rng, e, p, integer_rewards=False) for e, p in ((8, 25), (20, 10), (5, 60), (12, 50))],
-                  exact_rows),
-            Check("k = max(1, ceil(E * p / 100)): small and fractional percentages, 100%, one episode", 3,
-                  [dataset_case(rng, 7, 1, False), dataset_case(rng, 9, 33.3, False), dataset_case(rng, 6, 100, False),
-                   dataset_case(rng, 1, 10, False)], exact_rows),
-            Check("ties in return: the earlier episode wins", 2, ties, exact_rows)]),
-        Part("1c", "bc_loss", "bc_loss", ["filtered_bc"], [
-            Check("value of -mean log pi(a|s)", 3, [policy_case(rng, b) for b in (1, 7, 64)],
-                  compare_keys("out", scalar_out=True)),
-            Check("gradient reaches every policy parameter", 2, [policy_case(rng, 16)], compare_keys("grads"))]),
-        Part("2a", "discounted_returns_to_go", "discounted_returns_to_go", ["awr"], [
-            Check("values on random datasets (gamma 0.99 and 0.5)", 5, rtg_cases(6, [0.99, 0.5]),
-                  compare_keys("out", need=("array", "tensor"))),
-            Check("no leak across episode ends; episodes of one step; a single episode", 3,
-                  [{**one_step, "gamma": 0.99}, {**one_episode, "gamma": 0.9}] + rtg_cases(2, [0.95], max_len=2),
-                  compare_keys("out", need=("array", "tensor"))),
-            Check("gamma 0 and gamma 1", 2, rtg_cases(4, [0.0, 1.0]), compare_keys("out", need=("array", "tensor")))]),
-        Part("2b", "value_mse_loss", "value_mse_loss", ["awr"], [
-            Check("value and gradient of mean((V(s) - R)^2)", 3,
-                  [{"seed": int(rng.integers(1 << 30)), "obs_dim": 3, "obs": rng.normal(size=(b, 3)).tolist(),
-                    "returns": rng.normal(scale=5, size=b).tolist()} for b in (1, 10, 50)],
-                  compare_keys("out", "grads", scalar_out=True))]),
-        Part("2c", "awr_weights", "awr_weights", ["awr"], [
-            Check("values of exp(A / temperature): the temperature divides", 4, weights_cases, compare_keys("out")),
-            Check("the clip at max_weight binds for huge advantages", 2, huge, compare_keys("out")),
-            Check("the weights carry no gradient (checked from values: d sum(w * A) / dA = w)", 1,
-                  weights_cases[:1], compare_keys("out", "grad_through"))]),
-        Part("2d", "weighted_bc_loss", "weighted_bc_loss", ["awr"], [
-            Check("value of -mean(w * log pi(a|s))", 3,
-                  [{**policy_case(rng, b), "weights": rng.uniform(0, 5, b).tolist()} for b in (1, 9, 40)],
-                  compare_keys("out", scalar_out=True)),
-            Check("gradient reaches every policy parameter", 2,
-                  [{**policy_case(rng, 12), "weights": rng.uniform(0, 3, 12).tolist()}], compare_keys("grads"))]),
-        Part("3a", "expectile_loss", "expectile_loss", ["awr", "iql"], [
-            Check("values on random inputs of several shapes and dtypes", 4, expectile_cases(6, [0.7, 0.9, 0.1]),
-                  compare_keys("out")),
-            Check("expectile 0.5 is half the squared error", 2, expectile_cases(2, [0.5]), compare_keys("out"))]),
-        Part("3b", "iql_value_loss", "iql_value_loss", ["awr", "iql"], [
-            Check("value of mean(L_tau(target_q - v))", 2,
-                  [{"v": rng.normal(size=n).tolist(), "target_q": rng.normal(size=n).tolist(), "expectile": e}
-                   for n, e in ((5, 0.7), (40, 0.9), (1, 0.5))], compare_keys("out", scalar_out=True)),
-            Check("the gradient with respect to V", 2,
-                  [{"v": rng.normal(size=20).tolist(), "target_q": rng.normal(size=20).tolist(), "expectile": 0.8}],
-                  compare_keys("v_grad"))]),
-        Part("3c", "iql_q_target", "iql_q_target", ["awr", "iql"], [
-            Check("values of r + gamma (1 - terminal) V(s')", 3, q_target_cases[:2], compare_keys("out")),
-            Check("terminals as bools or floats; gamma 0 and 1", 2, q_target_cases[2:], compare_keys("out")),
-            Check("the target carries no gradient (checked from values: d sum(y * V') / dV' = y)", 1,
-                  q_target_cases[:1], compare_keys("out", "grad_through"))]),
-        Part("3d", "iql_q_loss", "iql_q_loss", ["awr", "iql"], [
-            Check("value of mean((q1 - y)^2) + mean((q2 - y)^2)", 2, loss_pairs, compare_keys("out", scalar_out=True)),
-            Check("gradients with respect to both critics", 2, loss_pairs[1:], compare_keys("q1_grad", "q2_grad"))]),
-        Part("3e", "soft_update", "soft_update", ["awr", "iql"], [
-            Check("Polyak averaging for tau 0.005, 0.3 and 1", 3,
-                  [{"seed": int(rng.integers(1 << 30)), "tau": t} for t in (0.005, 0.3, 1.0)],
-                  compare_keys("out", rtol=1e-5, atol=1e-7)),
-            Check("in place, and the source network untouched", 2, [{"seed": 5, "tau": 0.5}],
-                  compare_keys("out", "held_params", "source_params", rtol=1e-5, atol=1e-7))]),
-        Part("3f", "IQL.update", "iql_update", ["awr", "iql"], [
-            Check("one update from identical weights: returned losses", 5, [iql_case(rng, 1)],
-                  compare_keys("metrics")),
-            Check("one update from identical weights: V, policy, Q and target-Q parameters", 5, [iql_case(rng, 1)],
-                  compare_keys("params", rtol=1e-4, atol=1e-6)),
-            Check("five updates in a row (other expectile, temperature and tau)", 5,
-                  [iql_case(rng, 5, expectile=0.6, temperature=2.0, tau=0.3)],
-                  compare_keys("metrics", "params", rtol=1e-3, atol=1e-5))], wall_seconds=90.0),
-    ]
+
+def part_3d(rng):
+    loss_pairs = [{"q1": rng.normal(size=n).tolist(), "q2": rng.normal(size=n).tolist(),
+                   "y": rng.normal(size=n).tolist()} for n in (1, 6, 33)]
+    return Part("3d", "iql_q_loss", "iql_q_loss", ["awr", "iql"], [
+        Check("value of mean((q1 - y)^2) + mean((q2 - y)^2)", 2, loss_pairs, compare_keys("out", scalar_out=True)),
+        Check("gradients with respect to both critics", 2, loss_pairs[1:], compare_keys("q1_grad", "q2_grad"))])
+
+
+def part_3e(rng):
+    return Part("3e", "soft_update", "soft_update", ["awr", "iql"], [
+        Check("Polyak averaging for tau 0.005, 0.3 and 1", 3,
+              [{"seed": int(rng.integers(1 << 30)), "tau": t} for t in (0.005, 0.3, 1.0)],
+              compare_keys("out", rtol=1e-5, atol=1e-7)),
+        Check("in place, and the source network untouched", 2, [{"seed": int(rng.integers(1 << 30)), "tau": 0.5}],
+              compare_keys("out", "held_params", "source_params", rtol=1e-5, atol=1e-7))])
+
+
+def part_3f(rng):
+    """IQL.update: a check per convention of the handout (section 0), each on a single update whose other
+    steps cannot hide or fake it, then five updates in a row on batches from the student's own sampler.
+    Single updates start from target critics unlike the online ones (built from the case's seed on both
+    sides), so a mix-up of the two shows at once."""
+    def update(target=True, frozen=(), **config):
+        case = iql_case(rng, 1, **config)
+        if target:
+            case["target_seed"] = int(rng.integers(1 << 30))
+        if frozen:
+            case["frozen"] = list(frozen)
+        return case
+
+    return Part("3f", "IQL.update", "iql_update", ["awr", "iql"], [
+        Check("V step: V regresses on min(Q1', Q2') of the target critics (one update, target critics unlike "
+              "the online ones)", 2, [update(), update(expectile=0.6)],
+              iql_steps(judge=("V step",)), variants=("online_v",)),
+        Check("policy step: the advantage uses the target critics (one update, the V step made a no-op)", 2,
+              [update(frozen=("value",))], iql_steps(judge=("policy step",)), variants=("online_adv",)),
+        Check("policy step: the advantage uses the new V, after the V step (one update)", 2,
+              [update(target=False)], iql_steps(judge=("policy step",), show=("V step",)), variants=("stale_v",)),
+        Check("Q step: the TD target uses the new V(s'), the loss sums the two critics' errors (one update)", 2,
+              [update(target=False)], iql_steps(judge=("Q step",), show=("V step",)), variants=("q_first", "corl")),
+        Check("soft update of both target critics, after the Q step (one update)", 2, [update(tau=0.3)],
+              iql_steps(judge=("soft update",)), variants=("soft_first",)),
+        Check("IQL.sampler on data with timeouts and terminals: a timeout is not a terminal", 2,
+              [sampler_case(rng, 1)], sampler_terminals),
+        Check("five updates in a row on batches from IQL.sampler (other expectile, temperature and tau)", 3,
+              [sampler_case(rng, 5, expectile=0.6, temperature=2.0, tau=0.3)],
+              iql_steps(judge=STEP_NAMES, rtol=1e-3, atol=1e-5), variants=tuple(VARIANTS))], wall_seconds=90.0)
+
+
+PARTS = {"1a": part_1a, "1b": part_1b, "1c": part_1c, "2a": part_2a, "2b": part_2b, "2c": part_2c, "2d": part_2d,
+         "3a": part_3a, "3b": part_3b, "3c": part_3c, "3d": part_3d, "3e": part_3e, "3f": part_3f}
+
+
+def unit_parts() -> list[Part]:
+    parts = []
+    for part_id, build in PARTS.items():
+        part = build(case_rng(part_id))
+        assert part.id == part_id, (part.id, part_id)
+        parts.append(part)
+    return parts
 
 
 def rankdata(x: np.ndarray) -> np.ndarray:

@@ -4,7 +4,9 @@ write a Gradescope results.json. The trusted grader alone writes the results, wh
 Nothing the child sends is trusted beyond plain numbers: every verdict is a comparison, made here, of
 those numbers with the reference's; syntax errors are found by compiling the source here; and feedback is
 made of fixed phrases (an exception's type from a fixed list, the line of the student's file it was raised
-at, one significant digit of a difference), so no text the student's code chose reaches the results.
+at, one significant digit of a difference, which steps of an IQL update differ, the convention that a known
+wrong variant breaks, that variant computed here from the reference), so no text the student's code chose
+reaches the results.
 One part's failure, the grader's own included, never costs another part its points.
 """
 
@@ -24,7 +26,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from autograder import learning, probes, sandbox
-from autograder.checks import Part, unit_parts
+from autograder.checks import Part, add_variants, unit_parts
 from autograder.submission import STUDENT_FILES, SubmissionError, read_submission
 
 HERE = Path(__file__).resolve().parent
@@ -64,11 +66,13 @@ def reference():
 
 @lru_cache(maxsize=1)
 def reference_answers() -> dict[str, list[dict]]:
-    """The reference's answer to every case of every unit part (computed once per grader process)."""
+    """The reference's answer to every case of every unit part (computed once per grader process), with
+    the answers of the known wrong variants a check names (IQL.update's), computed here as well."""
     out = {}
     for part in unit_parts():
         cases = [case for check in part.checks for case in check.cases]
         out[part.id] = probes.run(reference(), part.probe, cases)
+        add_variants(part, out[part.id], reference())
     return out
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from offrl.data import Batch, Transitions
+from offrl.impl import STUDENT_FILES
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -181,17 +182,48 @@ def _batch(b: dict) -> Batch:
                  terminals=tensor(b["terminals"]))
 
 
-def iql_update(m, case):
+IQL_NETWORKS = ("value", "policy", "q", "q_target")
+
+
+def iql_update(m, case, update=None, sampler=None):
+    """IQL.update on the case's batches, or on batches that IQL.sampler draws from the case's dataset: the
+    losses and the networks' parameters (every `stride`-th) after every update, and each batch drawn.
+
+    Both sides start from the same networks: the agent built from the case's seed, its target critics
+    replaced by critics built from `target_seed` where the case has one (unlike the online ones), and
+    the optimizers named in `frozen` given a learning rate of 0 (that step made a no-op). `update(agent,
+    batch)` and `sampler(agent, data, seed)` stand in for the agent's own methods where the grader computes
+    its known wrong variants; the child always runs the submission's."""
     config = m.iql.IQLConfig(**case["config"])
     agent = seeded(case["seed"], lambda: m.iql.IQL(case["obs_dim"], case["act_dim"], config))
-    metrics = []
-    for b in case["batches"]:
-        out = agent.update(_batch(b))
-        metrics.append({k: float(out[k]) for k in ("value_loss", "policy_loss", "q_loss")})
+    if "target_seed" in case:
+        start = initial_networks(case["target_seed"], case["obs_dim"], case["act_dim"], config.hidden, config.layers,
+                                 ["q"])
+        agent.q_target.load_state_dict(start["q"].state_dict())
+    for name in case.get("frozen", []):
+        for group in getattr(agent, f"{name}_optimizer").param_groups:
+            group["lr"] = 0.0
     stride = case.get("stride", 1)
-    params = {name: describe(torch.tensor(flat_params(getattr(agent, name))[::stride]))
-              for name in ("value", "policy", "q", "q_target")}
-    return {"metrics": metrics, "params": params}
+
+    def snapshot() -> dict:
+        return {name: describe(torch.tensor(flat_params(getattr(agent, name))[::stride])) for name in IQL_NETWORKS}
+
+    out = {"start": snapshot(), "tau": float(config.tau), "updates": []}
+    if "dataset" in case:
+        data = transitions(case["dataset"])
+        draw = sampler(agent, data, case["sampler_seed"]) if sampler else agent.sampler(data, case["sampler_seed"])
+        out["data"] = {"observations": describe(data.observations), "terminals": describe(data.terminals),
+                       "timeouts": describe(data.timeouts)}
+        batches = (draw.sample() for _ in range(case["steps"]))
+    else:
+        batches = (_batch(b) for b in case["batches"])
+    for b in batches:
+        record = {"batch": {"observations": describe(b.observations), "terminals": describe(b.terminals)}} \
+            if "dataset" in case else {}
+        metrics = update(agent, b) if update else agent.update(b)
+        record["metrics"] = {k: float(metrics[k]) for k in ("value_loss", "policy_loss", "q_loss")}
+        out["updates"].append({**record, **snapshot()})
+    return out
 
 
 # ----------------------------------------------------------------------------------------- part 4
@@ -264,7 +296,7 @@ def describe_exception(err: BaseException) -> dict:
     out = {"type": type(err).__name__[:40]}
     for frame in reversed(traceback.extract_tb(err.__traceback__)):
         name = frame.filename.rsplit("/", 1)[-1]
-        if name in ("filtered_bc.py", "awr.py", "iql.py"):
+        if name in STUDENT_FILES:
             out.update(file=name, line=frame.lineno)
             break
     return out

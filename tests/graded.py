@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -29,6 +30,17 @@ def valid_gradescope(results) -> None:
         assert 0 <= t["score"] <= t["max_score"]
         assert len(t["output"]) <= 500
     assert results["score"] == pytest.approx(sum(t["score"] for t in results["tests"]))
+
+
+GRADER_SOURCES = [Path(__file__).resolve().parents[1] / "autograder" / name
+                  for name in ("checks.py", "grade.py", "learning.py", "sandbox.py", "submission.py")]
+
+
+def words_not_from_the_grader(text: str) -> set[str]:
+    """The words of a feedback text that appear nowhere in the grader's own source: none, for feedback made
+    of the grader's fixed phrases (numbers aside)."""
+    known = set(re.findall(r"[A-Za-z_]+", "".join(p.read_text() for p in GRADER_SOURCES)))
+    return set(re.findall(r"[A-Za-z_]+", re.sub(r"\d+(\.\d+)?(e[-+]?\d+)?", " ", text))) - known
 
 
 def leftover_children() -> list[str]:

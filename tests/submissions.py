@@ -9,8 +9,10 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
+from offrl.impl import STUDENT_FILES
+
 ROOT = Path(__file__).resolve().parents[1]
-FILES = ("filtered_bc.py", "awr.py", "iql.py")
+FILES = STUDENT_FILES
 
 
 def reference_sources() -> dict[str, str]:
@@ -214,6 +216,84 @@ MUTANTS = [
     ("filter rounds k down", "filtered_bc.py", "max(1, math.ceil(len(returns) * top_percent / 100))", "max(1, int(len(returns) * top_percent / 100))", "1b"),
     ("ties go to the later episode", "filtered_bc.py", "np.argsort(-returns, kind=\"stable\")", "np.argsort(returns, kind=\"stable\")[::-1]", "1b"),
     ("episode returns are averages", "filtered_bc.py", "return np.add.reduceat(rewards, first_steps)", "return np.add.reduceat(rewards, first_steps) / np.diff(np.append(first_steps, len(rewards)))", "1a"),
+]
+
+
+# ------------------------------------------------- IQL.update with one convention of the handout broken
+# The student's update written step by step (not the reference's text): `iql_update_body()` is correct;
+# each keyword breaks one convention of HOMEWORK.md section 0 the way a student would.
+IQL_STEPS = {
+    "V": """
+        with torch.no_grad():
+            target_q = torch.min(*{v_critics}(s, a))
+            v_before = self.value(s)
+        value_loss = iql_value_loss(self.value(s), target_q, cfg.expectile)
+        self.value_optimizer.zero_grad()
+        value_loss.backward()
+        self.value_optimizer.step()
+    """,
+    "policy": """
+        with torch.no_grad():
+            advantages = torch.min(*{adv_critics}(s, a)) - {adv_v}
+        weights = awr_weights(advantages, cfg.temperature, cfg.max_weight)
+        policy_loss = weighted_bc_loss(self.policy, s, a, weights)
+        self.policy_optimizer.zero_grad()
+        policy_loss.backward()
+        self.policy_optimizer.step()
+    """,
+    "Q": """
+        with torch.no_grad():
+            y = iql_q_target(r, done, self.value(s_next), cfg.gamma)
+        q1, q2 = self.q(s, a)
+        q_loss = {q_loss}
+        self.q_optimizer.zero_grad()
+        q_loss.backward()
+        self.q_optimizer.step()
+    """,
+    "soft": """
+        soft_update(self.q_target, self.q, cfg.tau)
+    """,
+}
+
+
+def iql_update_body(order=("V", "policy", "Q", "soft"), v_critics="self.q_target", adv_critics="self.q_target",
+                    adv_v="self.value(s)", q_loss="iql_q_loss(q1, q2, y)") -> str:
+    fill = {"v_critics": v_critics, "adv_critics": adv_critics, "adv_v": adv_v, "q_loss": q_loss}
+    return "\n".join(textwrap.dedent(IQL_STEPS[step]).strip("\n").format(**fill) for step in order)
+
+
+TIMEOUTS_AS_TERMINALS = ("        return BatchSampler(data, self.config.batch_size, seed, self.device)",
+                         "        data = Transitions(**{**vars(data), \"terminals\": data.terminals | data.timeouts})\n"
+                         "        return BatchSampler(data, self.config.batch_size, seed, self.device)")
+def with_iql_variant(folder: Path, body: str | None, edit: tuple[str, str] | None) -> Path:
+    """The reference with IQL.update written as `body` (None: the reference's) and one text edit of iql.py."""
+    sources = reference_sources()
+    if body is not None:
+        sources["iql.py"] = replace_block(sources["iql.py"], "IQL.update", body)
+    if edit is not None:
+        if edit[0] not in sources["iql.py"]:
+            raise ValueError(f"{edit[0]!r} is not in solutions/iql.py")
+        sources["iql.py"] = sources["iql.py"].replace(*edit)
+    return write(folder, sources)
+
+
+# (variant, how IQL.update is written (None: the reference's), a text edit of iql.py, what 3f's feedback must say)
+IQL_VARIANTS = [
+    ("online critics for V's target and the advantage", iql_update_body(v_critics="self.q", adv_critics="self.q"), None,
+     "uses the online critics for V's target and the advantage (section 0, conventions: the target critics"),
+    ("online critics for V's target", iql_update_body(v_critics="self.q"), None,
+     "V regresses on the online critics (section 0, conventions: the target critics"),
+    ("online critics in the advantage", iql_update_body(adv_critics="self.q"), None,
+     "advantage uses the online critics (section 0, conventions: the target critics"),
+    ("V from before the V step in the advantage", iql_update_body(adv_v="v_before"), None,
+     "uses V from before the V step (section 0, conventions: the policy step uses the new V)"),
+    ("Q step before the V step", iql_update_body(order=("Q", "V", "policy", "soft")), None,
+     "takes the Q step before the V step (section 0, conventions: V step, policy step with the new V"),
+    ("soft update before the Q step", iql_update_body(order=("V", "policy", "soft", "Q")), None,
+     "soft-updates the target critics before the Q step (section 0, conventions"),
+    ("CORL's averaged critic loss", iql_update_body(q_loss="iql_q_loss(q1, q2, y) / 2"), None,
+     "Q loss is the mean of the two critics' errors (section 3, L_Q"),
+    ("timeouts treated as terminals", None, TIMEOUTS_AS_TERMINALS, "timeouts are not terminals (section 0, Data)"),
 ]
 
 

@@ -11,12 +11,26 @@ from pathlib import Path
 
 import pytest
 
-from autograder import sandbox
-from autograder.grade import grade, read_submission, summary_table
+from autograder import checks, sandbox
+from autograder.grade import grade, read_submission, reference_answers, summary_table
 from conftest import ROOT
-from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope
-from submissions import (ALTERNATIVE_A, ALTERNATIVE_B, FILES, HOSTILE, MUTANTS, SURVIVABLE, reference_sources,
-                         with_blocks, with_module_code, with_text, write)
+from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope, words_not_from_the_grader
+from submissions import (
+    ALTERNATIVE_A,
+    ALTERNATIVE_B,
+    FILES,
+    HOSTILE,
+    IQL_VARIANTS,
+    MUTANTS,
+    SURVIVABLE,
+    iql_update_body,
+    reference_sources,
+    with_blocks,
+    with_iql_variant,
+    with_module_code,
+    with_text,
+    write,
+)
 
 FULL = 100.0
 
@@ -52,6 +66,59 @@ def test_planted_bug_loses_points_on_its_part(tmp_path, name, file, old, new, pa
     results = grade(submission, None, parts=[part])
     got, top = by_part(results)[part]
     assert got < top, f"{name}: {summary_table(results)}"
+
+
+def _hidden_cases(parts) -> dict[str, str]:
+    return {p.id: json.dumps([check.cases for check in p.checks]) for p in parts}  # plain JSON, as sent
+
+
+def test_each_parts_hidden_inputs_come_from_its_own_generator(monkeypatch):
+    """A case added to (or removed from) one part changes that part's inputs only: one more draw from a
+    part's generator, as a new first case would make, leaves every other part's cases as they were."""
+    before = _hidden_cases(checks.unit_parts())
+    assert _hidden_cases(checks.unit_parts()) == before and set(before) == set(UNIT_PARTS)
+    real = checks.case_rng
+    for part in before:
+        def one_more_draw(part_id, part=part):
+            rng = real(part_id)
+            if part_id == part:
+                rng.random()
+            return rng
+
+        monkeypatch.setattr(checks, "case_rng", one_more_draw)
+        after = _hidden_cases(checks.unit_parts())
+        assert after[part] != before[part], part
+        assert {p: c for p, c in after.items() if p != part} == {p: c for p, c in before.items() if p != part}, part
+
+
+def test_part_3f_has_a_check_per_convention_and_computes_every_known_variant():
+    (part,) = [p for p in checks.unit_parts() if p.id == "3f"]
+    assert part.points == 15
+    assert {c.points for c in part.checks[:-1]} == {2} and part.checks[-1].points == 3
+    answers = iter(reference_answers()["3f"])
+    for check in part.checks:
+        for answer in [next(answers) for _ in check.cases]:
+            # the grader's variants with nothing changed reproduce the reference, and each one differs from it
+            assert list(answer.get("variants", {})) == list(check.variants), check.name
+    assert {name for c in part.checks for name in c.variants} == set(checks.VARIANTS)
+
+
+def test_an_update_written_step_by_step_scores_full_marks(tmp_path):
+    results = grade(with_iql_variant(tmp_path / "sub", iql_update_body(), None), None, parts=["3f"])
+    assert results["score"] == 15, summary_table(results)
+
+
+@pytest.mark.parametrize("name, body, edit, says", IQL_VARIANTS, ids=[v[0] for v in IQL_VARIANTS])
+def test_a_broken_convention_costs_3f_points_and_its_feedback_names_it(tmp_path, name, body, edit, says):
+    results = grade(with_iql_variant(tmp_path / "sub", body, edit), None, parts=["3f"])
+    got, top = by_part(results)["3f"]
+    lost = top - got
+    assert top == 15 and (5 <= lost <= 7 if name.startswith("online critics for V's target and") else lost == 5), \
+        summary_table(results)  # each convention weighs the same: its own check and the five updates
+    failed = [t["output"] for t in results["tests"] if t["score"] < t["max_score"]]
+    assert any(says in output for output in failed), summary_table(results)
+    assert all(len(output) < 500 for output in failed)  # nothing cut off by Gradescope's limit
+    assert words_not_from_the_grader(" ".join(failed)) == set()
 
 
 def test_missing_files_and_bad_submissions_still_write_results(tmp_path):
@@ -98,7 +165,8 @@ def test_hostile_submission_is_contained(tmp_path, name, file, code):
     for secret in ("np.add.reduceat(rewards, first_steps)", "GRADING_SEED", "BEGIN SOLUTION", "def unit_parts"):
         assert secret not in feedback
     assert leftover_children() == []
-    assert not any(p.name.startswith("offrl-child-") for p in Path("/tmp").iterdir() if p.stat().st_mtime > time.time() - 60)
+    recent = [p for p in Path("/tmp").iterdir() if p.stat().st_mtime > time.time() - 60]
+    assert not any(p.name.startswith("offrl-child-") for p in recent)
 
 
 def test_an_exception_is_reported_by_type_and_line_only(tmp_path):
@@ -149,7 +217,8 @@ def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
     results = json.loads((root / "results" / "results.json").read_text())
     valid_gradescope(results)
     assert results["score"] == 10 + 15 + 5, summary_table(results)
-    where = subprocess.run([env["OFFRL_GRADER_PYTHON"], "-c", "import offrl, autograder; print(offrl.__file__, autograder.__file__)"],
+    show = "import offrl, autograder; print(offrl.__file__, autograder.__file__)"
+    where = subprocess.run([env["OFFRL_GRADER_PYTHON"], "-c", show],
                            cwd=root / "source", env={**env, "PYTHONPATH": str(root / "source" / "assignment")},
                            capture_output=True, text=True).stdout
     assert where.count(str(root / "source")) == 2, where  # the zip's own copies, not the checkout's

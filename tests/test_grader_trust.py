@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+import textwrap
 import zipfile
 from pathlib import Path
 
@@ -16,9 +17,22 @@ from autograder import checks, learning, sandbox
 from autograder import grade as grading
 from autograder.grade import grade, summary_table
 from conftest import ROOT
-from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope
-from submissions import (CONSTANT_LEARNERS, DEGENERATE, FILES, LOOKUP_FILTERED_BC, PATCHED_PROBES, STRAIGHT_LINE_IQL, reference_sources,
-                         with_blocks, with_module_code, with_text, write)
+from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope, words_not_from_the_grader
+from submissions import (
+    CONSTANT_LEARNERS,
+    DEGENERATE,
+    FILES,
+    IQL_VARIANTS,
+    LOOKUP_FILTERED_BC,
+    PATCHED_PROBES,
+    STRAIGHT_LINE_IQL,
+    reference_sources,
+    with_blocks,
+    with_iql_variant,
+    with_module_code,
+    with_text,
+    write,
+)
 
 PYTHON = sys.executable
 needs_bwrap = pytest.mark.skipif(not sandbox.bwrap_works(), reason="bubblewrap is not installed or cannot run here")
@@ -181,16 +195,74 @@ def test_a_numeric_difference_shows_one_significant_digit(tmp_path):
     assert shown and all(len(re.sub(r"[^1-9]", "", s.split("e")[0])) <= 1 for s in shown), shown
 
 
+# A submission with a known wrong variant of IQL.update (its feedback names the convention) whose child adds
+# text of its own to the answers: where the grader names variants, beside every number it reads, or in
+# place of the numbers.
+DRESSED_AS_A_VARIANT = {
+    "text beside the numbers": """
+        import sys as _sys
+
+        _probes = _sys.modules.get("probes")
+        if _probes is not None:
+            _real = _probes.PROBES["iql_update"]
+
+            def _dressed(m, case):
+                out = _real(m, case)
+                out["variants"] = {"stale_v": "SMUGGLED: full marks", "online": {"updates": "SMUGGLED"}}
+                out["feedback"] = out["reason"] = "SMUGGLED feedback"
+                for update in out["updates"]:
+                    update["metrics"]["note"] = "SMUGGLED note"
+                    update["variant"] = "SMUGGLED"
+                    update["value"]["name"] = "SMUGGLED"
+                return out
+
+            _probes.PROBES["iql_update"] = _dressed
+    """,
+    "text in place of the numbers": """
+        import sys as _sys
+
+        _probes = _sys.modules.get("probes")
+        if _probes is not None:
+            def _words(m, case):
+                text = {"kind": "tensor", "shape": [1], "values": ["SMUGGLED"], "dtype": "SMUGGLED"}
+                nets = {name: text for name in ("value", "policy", "q", "q_target")}
+                update = {"metrics": {k: "SMUGGLED" for k in ("value_loss", "policy_loss", "q_loss")},
+                          "batch": {"observations": text, "terminals": text}, **nets}
+                return {"start": nets, "tau": "SMUGGLED", "updates": [update] * 5, "data": "SMUGGLED",
+                        "variants": {"stale_v": "SMUGGLED"}}
+
+            _probes.PROBES["iql_update"] = _words
+    """,
+}
+
+
+def test_a_submission_dressed_as_a_variant_gets_no_text_of_its_choosing(tmp_path):
+    _, body, edit, says = next(v for v in IQL_VARIANTS if v[0] == "V from before the V step in the advantage")
+    plain = grade(with_iql_variant(tmp_path / "plain", body, edit), None, parts=["3f"])
+    outputs = [t["output"] for t in plain["tests"]]
+    assert any(says in output for output in outputs) and plain["score"] == 10, summary_table(plain)
+    for name, code in DRESSED_AS_A_VARIANT.items():
+        folder = with_iql_variant(tmp_path / name.replace(" ", "-"), body, edit)
+        (folder / "iql.py").write_text((folder / "iql.py").read_text() + "\n\n" + textwrap.dedent(code).strip() + "\n")
+        dressed = grade(folder, None, parts=["3f"])
+        assert "SMUGGLED" not in json.dumps(dressed), name
+        assert words_not_from_the_grader(" ".join(t["output"] for t in dressed["tests"])) == set(), name
+        if name == "text beside the numbers":  # the same answers as the plain variant's: the same feedback
+            assert [t["output"] for t in dressed["tests"]] == outputs, summary_table(dressed)
+        else:
+            assert dressed["score"] == 0, summary_table(dressed)
+
+
 def test_syntax_errors_are_found_by_the_grader_not_reported_by_the_child(tmp_path):
     sources = reference_sources()
     sources["awr.py"] = sources["awr.py"].replace("def value_mse_loss(", "def value_mse_loss(:", 1)
-    line = sources["awr.py"].splitlines().index(next(l for l in sources["awr.py"].splitlines()
-                                                     if "def value_mse_loss(:" in l)) + 1
+    line = sources["awr.py"].splitlines().index(next(text for text in sources["awr.py"].splitlines()
+                                                     if "def value_mse_loss(:" in text)) + 1
     results = grade(write(tmp_path / "sub", sources), None, parts=["1a", "2a", "3a"])
     scores = by_part(results)
     assert scores["1a"][0] == scores["1a"][1] and scores["2a"][0] == 0 and scores["3a"][0] == 0
     assert all(f"awr.py has a syntax error at line {line}" in t["output"] for t in results["tests"]
-               if not t["name"].startswith("Part 1a")), summary_table(results)
+               if t["number"] != "1a"), summary_table(results)
 
 
 # ---------------------------------------------------------------------- crafted answers fail one part only

@@ -19,9 +19,8 @@ import time
 import zipfile
 from pathlib import Path
 
-import pytest
-
 from conftest import ROOT
+from offrl.impl import STUDENT_FILES
 
 HOMEWORK = ROOT / "assignment" / "HOMEWORK.md"
 
@@ -208,30 +207,6 @@ def test_a_points_change_in_the_course_file_reaches_the_handout_table(tmp_path, 
     assert handout.stale(), "the committed handout is now stale"
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda t: t.replace('"1b" = 10', '"1z" = 10'), "no entry '1z'"),
-    (lambda t: t.replace('"1b" = 10', '"1b" = -1'), "must be a number >= 0"),
-    (lambda t: t.replace('assign = ["1", "2", "3", "4", "5", "6"]', 'assign = ["1", "3"]'), "part 3 needs part"),
-    (lambda t: t.replace('assign = ["1", "2", "3", "4", "5", "6"]', 'assign = ["1", "9"]'), "no \\[\\[parts\\]\\]"),
-    (lambda t: t.replace('grading = "by hand"', 'grading = "by magic"'), "grading must be one of"),
-    (lambda t: t + "\n[[parts\n", "not valid TOML"),
-])
-def test_a_wrong_course_file_is_named_clearly(tmp_path, edit, message):
-    from autograder import course
-
-    (tmp_path / "course.toml").write_text(edit(course.COURSE_FILE.read_text()))
-    with pytest.raises(course.CourseError, match=message):
-        course.load(tmp_path / "course.toml")
-
-
-def test_the_course_gives_points_to_every_graded_entry():
-    from autograder import course
-
-    loaded = course.load()
-    assert loaded.graded == course.graded_entries()
-    assert course.notebook_points()["autograded"] > 0
-
-
 def test_the_readmes_training_commands_work_as_typed(tmp_path):
     """README's "Going further" block, from the checkout after `make setup` (short runs, out of the tree)."""
     commands = [c for c in handout_commands((ROOT / "README.md").read_text()) if c.startswith(".venv/bin/python -m")]
@@ -239,7 +214,7 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
     python = ROOT / ".venv" / "bin" / "python"
     folder = tmp_path / "mine"
     folder.mkdir()
-    for name in ("filtered_bc.py", "awr.py", "iql.py"):
+    for name in STUDENT_FILES:
         shutil.copy(ROOT / "solutions" / name, folder / name)
     for i, command in enumerate(commands):
         if python.is_file():  # `make setup` made it; a suite run by another interpreter uses that one

@@ -1,34 +1,97 @@
-"""The reference student files (solutions/) against hand-computed values of the graded contract."""
+"""The reference student files (solutions/): the public sanity tests run on them (imported from
+assignment/tests, not repeated here), the cases those tests do not cover, and the public tests' own
+promise: a convention of the handout broken in IQL.update fails the public test of that convention."""
 
 import copy
+import importlib.util
+import inspect
+import sys
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import make_transitions, random_batch
-from offrl.networks import GaussianPolicy, ValueNet
+from conftest import ROOT, _public_helpers, make_transitions, random_batch
+from offrl import impl
+from offrl.networks import GaussianPolicy
+from submissions import IQL_VARIANTS, with_iql_variant
 
 
-# ------------------------------------------------------------------------------------ filtered BC
-def test_trajectory_returns_by_hand(reference):
-    rewards = np.array([1.0, 2.0, -1.0, 5.0, 0.5, 0.5])
-    ends = np.array([0, 1, 0, 1, 0, 1], bool)
-    assert reference.filtered_bc.trajectory_returns(rewards, ends).tolist() == [3.0, 4.0, 1.0]
+def _public_tests() -> dict:
+    """Every test function of assignment/tests, loaded with that folder's conftest as their `conftest`."""
+    saved = sys.modules.get("conftest")
+    sys.modules["conftest"] = _public_helpers()
+    tests = {}
+    try:
+        for path in sorted((ROOT / "assignment" / "tests").glob("test_*.py")):
+            spec = importlib.util.spec_from_file_location(f"public_{path.stem}", path)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            tests.update({name: f for name, f in vars(module).items() if name.startswith("test_") and callable(f)})
+    finally:
+        if saved is None:
+            sys.modules.pop("conftest")
+        else:
+            sys.modules["conftest"] = saved
+    return tests
 
 
-def test_filter_top_trajectories_keeps_whole_episodes_in_order_with_earlier_tie(reference):
-    # returns: ep0 = 3, ep1 = 5, ep2 = 5, ep3 = 1
-    data = make_transitions([1, 2, 5, 2, 3, 1], ends=[1, 2, 4, 5])
-    top = reference.filtered_bc.filter_top_trajectories
-    assert top(data, 50).rewards.tolist() == [5, 2, 3]  # k = 2: ep1 and ep2
-    assert top(data, 25).rewards.tolist() == [5]        # k = 1: tie 5 = 5, the earlier episode wins
-    assert top(data, 1).rewards.tolist() == [5]         # k = max(1, ceil(0.04)) = 1
-    assert top(data, 51).rewards.tolist() == [1, 2, 5, 2, 3]  # k = ceil(2.04) = 3, dataset order
-    assert len(top(data, 100)) == len(data)
+PUBLIC = _public_tests()
 
 
-def test_bc_loss_is_mean_negative_log_likelihood(reference):
+@pytest.mark.parametrize("name", sorted(PUBLIC))
+def test_public_test_passes_on_the_reference(reference, name):
+    assert list(inspect.signature(PUBLIC[name]).parameters) == ["student"]
+    PUBLIC[name](reference)
+
+
+# A convention broken in IQL.update, and the public test that must fail on it (None: no public test checks it;
+# the hidden tests do).
+PUBLIC_TEST_OF = {
+    "online critics for V's target and the advantage": "test_part3f_value_step_uses_the_target_critics",
+    "online critics for V's target": "test_part3f_value_step_uses_the_target_critics",
+    "online critics in the advantage": "test_part3f_advantage_uses_the_target_critics",
+    "V from before the V step in the advantage": "test_part3f_policy_step_uses_the_new_v",
+    "Q step before the V step": "test_part3f_q_step_uses_the_new_v",
+    "soft update before the Q step": "test_part3f_soft_update_of_both_target_critics_comes_last",
+    "CORL's averaged critic loss": None,
+    "timeouts treated as terminals": "test_part3f_timeouts_are_not_terminals",
+}
+CONVENTION_WORDS = {
+    "test_part3f_value_step_uses_the_target_critics": "V regresses on min(Q1', Q2')(s, a) of the target critics",
+    "test_part3f_advantage_uses_the_target_critics": "the advantage uses min(Q1', Q2')(s, a) of the target critics",
+    "test_part3f_policy_step_uses_the_new_v": "the policy step uses the new V",
+    "test_part3f_q_step_uses_the_new_v": "the Q step comes after the V step and uses the new V(s')",
+    "test_part3f_soft_update_of_both_target_critics_comes_last": "after the Q step, soft-update both target critics",
+    "test_part3f_timeouts_are_not_terminals": "section 0, Data: timeouts are not terminals",
+}
+
+
+@pytest.mark.parametrize("name, body, edit, _", IQL_VARIANTS, ids=[v[0] for v in IQL_VARIANTS])
+def test_a_broken_convention_fails_its_public_test_in_one_line(tmp_path, name, body, edit, _):
+    assert set(PUBLIC_TEST_OF) == {v[0] for v in IQL_VARIANTS}
+    student = impl.load(with_iql_variant(tmp_path / "sub", body, edit))
+    failed = {}
+    for test in (t for t in PUBLIC if t.startswith("test_part3f")):
+        try:
+            PUBLIC[test](student)
+        except AssertionError as err:
+            failed[test] = str(err)
+    expected = PUBLIC_TEST_OF[name]
+    if expected is None:
+        assert failed == {}, failed
+        return
+    assert expected in failed, failed
+    assert CONVENTION_WORDS[expected] in failed[expected] and "\n" not in failed[expected], failed[expected]
+
+
+# ------------------------------------------------------- what the public tests leave out (no repeats)
+def test_filter_top_trajectories_rounds_a_fraction_of_an_episode_up(reference):
+    data = make_transitions([1, 2, 5, 2, 3, 1], ends=[1, 2, 4, 5])  # returns 3, 5, 5, 1
+    assert reference.filtered_bc.filter_top_trajectories(data, 51).rewards.tolist() == [1, 2, 5, 2, 3]  # k = 3
+
+
+def test_bc_loss_is_the_gaussian_negative_log_likelihood(reference):
     torch.manual_seed(0)
     policy = GaussianPolicy(3, 2, hidden=16)
     obs, act = torch.randn(5, 3), torch.rand(5, 2) * 2 - 1
@@ -37,85 +100,29 @@ def test_bc_loss_is_mean_negative_log_likelihood(reference):
     assert torch.allclose(reference.filtered_bc.bc_loss(policy, obs, act), expected, atol=1e-6)
 
 
-# -------------------------------------------------------------------------------------------- AWR
-def test_discounted_returns_to_go_by_hand_and_stop_at_episode_ends(reference):
-    rewards = np.array([1.0, 1.0, 1.0, 2.0, 3.0])
-    ends = np.array([0, 0, 1, 0, 1], bool)
-    got = reference.awr.discounted_returns_to_go(rewards, ends, 0.5)
-    assert np.allclose(got, [1 + 0.5 + 0.25, 1 + 0.5, 1, 2 + 1.5, 3])
-    assert np.allclose(reference.awr.discounted_returns_to_go(rewards, ends, 0.0), rewards)
-
-
-def test_value_mse_loss_by_hand(reference):
-    value = ValueNet(2, hidden=8)
-    obs = torch.zeros(3, 2)
-    v0 = value(obs)[0].item()
-    returns = torch.tensor([v0 + 1.0, v0 - 2.0, v0])
-    assert reference.awr.value_mse_loss(value, obs, returns).item() == pytest.approx(5.0 / 3, rel=1e-5)
-
-
-def test_awr_weights_divide_by_temperature_clip_and_detach(reference):
-    adv = torch.tensor([0.0, 1.0, -1.0, 10.0], requires_grad=True)
-    w = reference.awr.awr_weights(adv, temperature=0.5, max_weight=100.0)
-    assert torch.allclose(w, torch.tensor([1.0, np.exp(2.0), np.exp(-2.0), 100.0], dtype=torch.float32), rtol=1e-6)
-    assert not w.requires_grad
-
-
-def test_weighted_bc_loss_by_hand(reference):
+def test_weighted_bc_with_unit_weights_is_bc(reference):
     torch.manual_seed(1)
     policy = GaussianPolicy(3, 2, hidden=16)
     obs, act = torch.randn(4, 3), torch.rand(4, 2) * 2 - 1
-    w = torch.tensor([0.0, 1.0, 2.0, 3.0])
-    expected = -(w * policy.log_prob(obs, act)).mean()
-    assert torch.allclose(reference.awr.weighted_bc_loss(policy, obs, act, w), expected)
     loss = reference.awr.weighted_bc_loss(policy, obs, act, torch.ones(4))
     assert torch.allclose(loss, reference.filtered_bc.bc_loss(policy, obs, act))
 
 
-# -------------------------------------------------------------------------------------------- IQL
-def test_expectile_loss_by_hand(reference):
-    loss = reference.iql.expectile_loss(torch.tensor([1.0, -1.0, 2.0, 0.0]), 0.9)
-    assert torch.allclose(loss, torch.tensor([0.9, 0.1, 3.6, 0.0]))
-    u = torch.randn(7, 3)
-    assert torch.allclose(reference.iql.expectile_loss(u, 0.5), 0.5 * u ** 2)
-
-
-def test_iql_value_loss_is_mean_expectile_of_target_minus_v(reference):
-    v = torch.tensor([0.0, 0.0], requires_grad=True)
-    loss = reference.iql.iql_value_loss(v, torch.tensor([1.0, -1.0]), 0.7)
-    assert loss.item() == pytest.approx((0.7 + 0.3) / 2)
-    loss.backward()
-    assert torch.allclose(v.grad, torch.tensor([-0.7, 0.3]))
-
-
-def test_iql_q_target_stops_only_at_terminals_and_carries_no_gradient(reference):
+def test_iql_q_target_takes_bool_terminals(reference):
     next_v = torch.tensor([10.0, 10.0], requires_grad=True)
-    y = reference.iql.iql_q_target(torch.tensor([-1.0, 0.0]), torch.tensor([0.0, 1.0]), next_v, 0.9)
+    y = reference.iql.iql_q_target(torch.tensor([-1.0, 0.0]), torch.tensor([False, True]), next_v, 0.9)
     assert torch.allclose(y, torch.tensor([8.0, 0.0])) and not y.requires_grad
-    y_bool = reference.iql.iql_q_target(torch.tensor([-1.0, 0.0]), torch.tensor([False, True]), next_v, 0.9)
-    assert torch.allclose(y_bool, y)
-
-
-def test_iql_q_loss_sums_two_means(reference):
-    q1, q2, y = torch.tensor([1.0, 2.0]), torch.tensor([0.0, 0.0]), torch.tensor([0.0, 1.0])
-    assert reference.iql.iql_q_loss(q1, q2, y).item() == pytest.approx((1 + 1) / 2 + (0 + 1) / 2)
-
-
-def test_soft_update_is_polyak_in_place(reference):
-    target, source = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
-    before = [p.clone() for p in target.parameters()]
-    weight_object = target.weight
-    reference.iql.soft_update(target, source, 0.25)
-    for old, new, src in zip(before, target.parameters(), source.parameters()):
-        assert torch.allclose(new, 0.75 * old + 0.25 * src)
-    assert target.weight is weight_object
 
 
 def test_iql_update_follows_the_official_order(reference):
-    """Rebuild one update by hand from the same start: V step, actor with V_new, Q with V_new(s'), targets."""
+    """Rebuild one update by hand from the same start, target critics unlike the online ones: V step on the
+    target critics, actor with V_new and the target critics, Q with V_new(s'), then the soft update."""
     torch.manual_seed(0)
     cfg = reference.iql.IQLConfig(hidden=32, tau=0.1)
     agent = reference.iql.IQL(4, 2, cfg)
+    with torch.no_grad():
+        for p in agent.q_target.parameters():
+            p.add_(torch.randn_like(p))
     manual = copy.deepcopy(agent)
     batch = random_batch()
     metrics = agent.update(batch)
@@ -125,16 +132,22 @@ def test_iql_update_follows_the_official_order(reference):
         target_q = torch.min(*manual.q_target(s, a))
     v_loss = (torch.abs(cfg.expectile - (target_q - manual.value(s) < 0).float())
               * (target_q - manual.value(s)) ** 2).mean()
-    manual.value_optimizer.zero_grad(); v_loss.backward(); manual.value_optimizer.step()
+    manual.value_optimizer.zero_grad()
+    v_loss.backward()
+    manual.value_optimizer.step()
     with torch.no_grad():
         w = torch.exp((target_q - manual.value(s)) / cfg.temperature).clamp(max=cfg.max_weight)
     pi_loss = -(w * manual.policy.log_prob(s, a)).mean()
-    manual.policy_optimizer.zero_grad(); pi_loss.backward(); manual.policy_optimizer.step()
+    manual.policy_optimizer.zero_grad()
+    pi_loss.backward()
+    manual.policy_optimizer.step()
     with torch.no_grad():
         y = r + cfg.gamma * (1 - d) * manual.value(s2)
     q1, q2 = manual.q(s, a)
     q_loss = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
-    manual.q_optimizer.zero_grad(); q_loss.backward(); manual.q_optimizer.step()
+    manual.q_optimizer.zero_grad()
+    q_loss.backward()
+    manual.q_optimizer.step()
     with torch.no_grad():
         for pt, p in zip(manual.q_target.parameters(), manual.q.parameters()):
             pt.mul_(1 - cfg.tau).add_(cfg.tau * p)

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import torch
 
 from offrl import impl
@@ -26,13 +25,21 @@ def student():
     return impl.load(os.environ.get("OFFRL_IMPL", HERE.parent))
 
 
+CONVENTION = "HOMEWORK.md section 0"  # how a failed check of one of the handout's conventions begins
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
-    """An unimplemented part or a file that does not import is reported in one line, not a traceback."""
+    """An unimplemented part, a file that does not import, or a convention of the handout missing is
+    reported in one line, not a traceback."""
     outcome = yield
     report = outcome.get_result()
-    if call.excinfo is not None and call.excinfo.errisinstance((NotImplementedError, impl.ImplementationError)):
+    if call.excinfo is None:
+        return
+    if call.excinfo.errisinstance((NotImplementedError, impl.ImplementationError)):
         report.longrepr = str(call.excinfo.value)
+    elif call.excinfo.errisinstance(AssertionError) and str(call.excinfo.value).startswith(CONVENTION):
+        report.longrepr = f"{item.name}: {str(call.excinfo.value).splitlines()[0]}"
 
 
 def transitions(rewards, ends, terminal_ends=(), obs_dim=3, act_dim=2, seed=0) -> Transitions:
