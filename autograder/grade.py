@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
+from autograder import course as course_config
 from autograder import learning, probes, sandbox
 from autograder.checks import Part, add_variants, unit_parts
 from autograder.submission import STUDENT_FILES, SubmissionError, read_submission
@@ -199,50 +200,64 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
 
 
 def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
-                        broken: dict[str, str]) -> PartResult:
+                        broken: dict[str, str], points: float) -> PartResult:
     check = learning.CHECKS[part_id]
     name = f"Part {part_id} (learning check): {check.what}"
     failure = _precondition(check.files, files, broken)
     if failure:
-        return PartResult([TestResult(part_id, name, 0, check.points, failure)])
+        return PartResult([TestResult(part_id, name, 0, points, failure)])
     longer = replace(limits, wall_seconds=max(limits.wall_seconds, 120), cpu_seconds=max(limits.cpu_seconds, 120))
     value, failure, child = run_learning(part_id, files, longer)
     if failure:
-        return PartResult([TestResult(part_id, name, 0, check.points, failure)], child.wall_seconds)
+        return PartResult([TestResult(part_id, name, 0, points, failure)], child.wall_seconds)
     limit = learning.thresholds()[part_id]
     ok = learning.passes(part_id, value, limit)
     verdict = learning.verdict(part_id, value, limit)
-    return PartResult([TestResult(part_id, name, check.points if ok else 0, check.points, verdict)], child.wall_seconds)
+    return PartResult([TestResult(part_id, name, points if ok else 0, points, verdict)], child.wall_seconds)
 
 
-def _planned(parts: list[str] | None) -> list[tuple[str, object]]:
-    unit = [("unit", p) for p in unit_parts() if parts is None or p.id in parts]
-    learn = [("learning", p) for p in learning.CHECKS if parts is None or p in parts]
+def with_points(part: Part, points: float) -> Part:
+    """The part with `points` split over its checks by their weights (the checks' own points)."""
+    weights = part.points
+    shares = [round(points * c.points / weights, 4) if weights else 0.0 for c in part.checks]
+    if shares:
+        shares[-1] = round(points - sum(shares[:-1]), 4)  # the checks add up to the course's points exactly
+    return replace(part, checks=[replace(c, points=share) for c, share in zip(part.checks, shares)])
+
+
+def _planned(parts: list[str] | None, course: course_config.Course) -> list[tuple[str, object, float]]:
+    """(kind, part, points) for each part to grade: the course's parts, or `parts` (an entry the course
+    does not assign keeps its checks' own weights as points)."""
+    wanted = course.graded if parts is None else parts
+    points = {entry: course.points(entry) for entry in course.graded}
+    unit = [("unit", with_points(p, points.get(p.id, p.points)), points.get(p.id, p.points))
+            for p in unit_parts() if p.id in wanted]
+    learn = [("learning", p, points.get(p, learning.CHECKS[p].points)) for p in learning.CHECKS if p in wanted]
     return learn + unit  # the long ones first
 
 
 def _part_id(job) -> str:
-    kind, part = job
+    kind, part, _ = job
     return part if kind == "learning" else part.id
 
 
 def _failed_part(job) -> PartResult:
     """A part the grader itself could not grade: zero, with a message, and the other parts keep theirs."""
-    kind, part = job
+    kind, part, points = job
     if kind == "learning":
         check = learning.CHECKS[part]
-        return PartResult([TestResult(part, f"Part {part} (learning check): {check.what}", 0, check.points,
+        return PartResult([TestResult(part, f"Part {part} (learning check): {check.what}", 0, points,
                                       GRADER_FAILED)])
     return PartResult([TestResult(part.id, f"Part {part.id} ({part.function}): {c.name}", 0, c.points, GRADER_FAILED)
                        for c in part.checks])
 
 
 def _run_job(job, files, limits, broken) -> PartResult:
-    kind, part = job
+    kind, part, points = job
     try:
         if kind == "unit":
             return grade_unit_part(part, files, limits, broken)
-        return grade_learning_part(part, files, limits, broken)
+        return grade_learning_part(part, files, limits, broken, points)
     except Exception:  # noqa: BLE001 - the grader's own bug in one part: that part only
         print(f"grading part {_part_id(job)} failed:\n{traceback.format_exc()}", file=sys.stderr)
         return _failed_part(job)
@@ -250,12 +265,19 @@ def _run_job(job, files, limits, broken) -> PartResult:
 
 def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[str] | None = None,
           limits: sandbox.Limits | None = None) -> dict:
-    """Grade and write `out` (Gradescope format). Never raises for anything the submission does; if the
-    grader itself fails, the results still hold every part graded before."""
+    """Grade and write `out` (Gradescope format): the parts course.toml assigns (or `parts`), each worth
+    its points there. Never raises for anything the submission does; if the grader itself fails, the
+    results still hold every part graded before."""
     start = time.monotonic()
     limits = limits or sandbox.Limits()
     graded: dict[str, PartResult] = {}
     notice = ""
+    try:
+        course = course_config.load()
+    except course_config.CourseError as err:  # the instructor's file, so its message is trusted text
+        print(f"course configuration: {err}", file=sys.stderr)
+        return _finish({"score": 0, "tests": [], "output": "The autograder's course configuration is invalid; "
+                        "please tell the course staff."}, start, out)
     try:
         files = read_submission(submission)
         if not files:
@@ -263,7 +285,7 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
         broken = syntax_errors(files)
         planned = []
         for kind, prepare in (("learning", learning.learning_inputs), ("unit", reference_answers)):
-            jobs_of_kind = [job for job in _planned(parts) if job[0] == kind]
+            jobs_of_kind = [job for job in _planned(parts, course) if job[0] == kind]
             try:
                 if jobs_of_kind:
                     prepare()
@@ -291,7 +313,8 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
         level = "unknown"
     results = {"score": round(sum(t.score for t in tests), 4), "tests": [t.to_json() for t in tests],
                "output": notice + f"Sandbox: {level}.", "visibility": "visible", "stdout_visibility": "hidden",
-               "extra_data": {"part_seconds": seconds, "sandbox": level}}
+               "extra_data": {"part_seconds": seconds, "sandbox": level, "course": course.name,
+                              "max_score": round(sum(t.max_score for t in tests), 4)}}
     return _finish(results, start, out)
 
 

@@ -3,6 +3,8 @@
 import pytest
 
 from autograder import course
+from autograder.grade import grade
+from conftest import ROOT
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -23,3 +25,29 @@ def test_the_course_gives_points_to_every_graded_entry():
     loaded = course.load()
     assert loaded.graded == course.graded_entries()
     assert course.notebook_points()["autograded"] > 0
+
+
+def test_the_grader_grades_what_the_course_assigns_at_its_points(tmp_path, monkeypatch):
+    text = course.COURSE_FILE.read_text()
+    edited = (text.replace('assign = ["1", "2", "3", "4", "5", "6"]', 'assign = ["1", "2", "3", "5"]')
+              .replace('"1b" = 10', '"1b" = 7').replace('"3f" = 15', '"3f" = 20'))
+    (tmp_path / "course.toml").write_text(edited)
+    monkeypatch.setattr(course, "COURSE_FILE", tmp_path / "course.toml")
+    results = grade(ROOT / "solutions", tmp_path / "results.json")
+    by_entry = {}
+    for test in results["tests"]:
+        by_entry[test["number"]] = by_entry.get(test["number"], 0) + test["max_score"]
+    assigned = course.load()
+    assert list(by_entry) == assigned.graded and not any(e.startswith("4") for e in by_entry)
+    assert by_entry == {e: pytest.approx(assigned.points(e)) for e in assigned.graded}
+    assert by_entry["1b"] == pytest.approx(7) and by_entry["3f"] == pytest.approx(20)
+    assert results["score"] == pytest.approx(100 - 15 - 3 + 5)  # no part 4, 1b 3 less, 3f 5 more: full marks
+    assert results["extra_data"]["max_score"] == pytest.approx(results["score"])
+
+
+def test_an_invalid_course_file_gives_results_that_say_so(tmp_path, monkeypatch):
+    (tmp_path / "course.toml").write_text("assign = [")
+    monkeypatch.setattr(course, "COURSE_FILE", tmp_path / "course.toml")
+    results = grade(ROOT / "solutions", tmp_path / "results.json")
+    assert results["score"] == 0 and "course configuration is invalid" in results["output"]
+    assert (tmp_path / "results.json").is_file()
