@@ -53,7 +53,7 @@ release-check: setup
 	$(PY) tools/release.py check --hints $(or $(HINTS),full)
 
 student-zip: setup
-	$(NOTEBOOKS_ENV) $(PY) tools/release.py zip --zip dist/student-release.zip
+	$(NOTEBOOKS_ENV) $(PY) tools/release.py zip --hints $(or $(HINTS),full) --zip dist/student-release.zip
 
 # Grading. SUBMISSION is a folder or zip holding filtered_bc.py, awr.py and iql.py.
 SUBMISSION ?= solutions

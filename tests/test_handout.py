@@ -127,7 +127,8 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
 
         tests = [c for c in commands if c.startswith("python -m pytest")]
         code, out = run(tests[0])
-        assert code == 1 and "not implemented yet" in out, "the stubs fail the public tests, in one line each"
+        assert code == 1 and "Part 3a (expectile_loss) is not implemented yet" in out and "Traceback" not in out, \
+            "the stubs fail the public tests, in one line each"
         for name in release.STUDENT_FILES:  # the homework done: the reference files stand in for it
             shutil.copy(ROOT / "solutions" / name, folder / name)
         for command in tests:

@@ -339,39 +339,3 @@ def test_student_zip_holds_what_a_student_needs_and_nothing_else(student_zip):
     assert not any("__pycache__" in n for n in names)
     assert stub == (ROOT / "assignment" / "iql.py").read_text()
     assert release.check(student_zip) == []
-
-
-def test_student_zip_installs_and_runs_its_public_tests(student_zip, tmp_path):
-    """Unzip into an empty folder, install as the handout says, run the public tests: stubs fail cleanly,
-    the reference copied in passes."""
-    with zipfile.ZipFile(student_zip) as z:
-        z.extractall(tmp_path)
-    kit = tmp_path / "offrl-homework"
-    venv = kit / ".venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet"]
-    subprocess.run(pip + ["torch==2.13.0"], check=True, timeout=900)
-    subprocess.run(pip + ["-e", ".[dev]"], cwd=kit, check=True, timeout=900)
-    python = str(venv / "bin" / "python")
-    env = {k: v for k, v in os.environ.items() if k not in ("OFFRL_IMPL", "OFFRL_DATASETS", "PYTHONPATH")}
-
-    def run():
-        return subprocess.run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"], cwd=kit, env=env,
-                              capture_output=True, text=True, timeout=600)
-
-    stubs = run()
-    assert stubs.returncode == 1 and "Traceback" not in stubs.stdout
-    assert "Part 3a (expectile_loss) is not implemented yet" in stubs.stdout
-    for name in release.STUDENT_FILES:
-        shutil.copy(ROOT / "solutions" / name, kit / name)
-    solved = run()
-    assert solved.returncode == 0, solved.stdout[-3000:]
-    train = subprocess.run([python, "-m", "offrl.train", "--algo", "iql", "--impl", "assignment", "--steps", "20",
-                            "--eval-every", "20", "--eval-episodes", "1", "--no-progress", "--out", "run"],
-                           cwd=kit, env=env, capture_output=True, text=True, timeout=600)
-    assert train.returncode == 0, train.stderr[-3000:]
-    assert (kit / "run" / "final.json").is_file()
-    compare = subprocess.run([python, "-m", "offrl.compare", "run"], cwd=kit, env=env, capture_output=True, text=True,
-                             timeout=300)
-    assert compare.returncode == 0, compare.stderr[-3000:]
-    assert (kit / "run" / "comparison.png").is_file()
