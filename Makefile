@@ -12,12 +12,13 @@ NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
 setup: $(STAMP)
 
-# torch first, the CPU build from PyTorch's CPU index, so that no dependency can pull a CUDA build; then the
-# kit in editable mode. constraints.txt pins every installed package (`make constraints` rewrites it).
+# torch first, the CPU build from PyTorch's CPU index, so that no dependency can pull a CUDA build (alone:
+# its dependencies come with the kit's, from the default index); then the kit in editable mode.
+# constraints.txt pins every installed package (`make constraints` rewrites it).
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet -c constraints.txt torch==2.13.0 --extra-index-url $(TORCH_INDEX)
+	$(PY) -m pip install --quiet -c constraints.txt --no-deps torch==2.13.0 --extra-index-url $(TORCH_INDEX)
 	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev,notebooks]"
 	touch $(STAMP)
 

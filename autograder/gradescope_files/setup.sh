@@ -10,5 +10,5 @@ apt-get install -y --no-install-recommends bubblewrap util-linux python3.11 pyth
 cd /autograder/source
 PYTHON=$(command -v python3.11 || command -v python3)
 "$PYTHON" -m venv .venv
-.venv/bin/pip install -c constraints.txt torch==2.13.0 --extra-index-url "${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}"
+.venv/bin/pip install -c constraints.txt --no-deps torch==2.13.0 --extra-index-url "${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}"
 .venv/bin/pip install -c constraints.txt .
