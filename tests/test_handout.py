@@ -55,7 +55,11 @@ def handout_commands(text: str) -> list[str]:
 
 
 def test_the_handout_lists_its_commands():
-    commands = handout_commands(HOMEWORK.read_text())
+    text = HOMEWORK.read_text()
+    prose = re.sub(r"```.*?```", "", text, flags=re.DOTALL)
+    broken = [line for line in prose.splitlines() if line.count("`") % 2]
+    assert not broken, f"an inline command split over two lines is not found (nor easy to copy): {broken}"
+    commands = handout_commands(text)
     assert commands[:2] == ["python3 -m venv .venv", "source .venv/bin/activate"]
     assert "python -m offrl.train --algo iql --impl assignment" in commands
     assert any(c.startswith("OFFRL_QUICK=1 jupyter lab") for c in commands)
