@@ -101,3 +101,18 @@ def test_the_datasets_preset_sets_the_config(reference, tmp_path):
     (bare / PRESET_FILE).write_text('{"algos": {"iql": [1]}}')
     with pytest.raises(DatasetError, match="preset.json"):
         make_config("iql", reference.iql, bare)
+
+
+def test_a_run_uses_one_torch_thread_by_default_and_restores_the_setting(tmp_path):
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        train("bc", out=tmp_path / "one", progress=False, **SHORT)
+        assert json.loads((tmp_path / "one" / "config.json").read_text())["torch_threads"] == 1
+        assert torch.get_num_threads() == 2
+        train("bc", out=tmp_path / "two", progress=False, threads=None, **SHORT)
+        assert json.loads((tmp_path / "two" / "config.json").read_text())["torch_threads"] == 2
+    finally:
+        torch.set_num_threads(before)

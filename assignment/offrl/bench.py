@@ -1,15 +1,20 @@
 """Throughput benchmark: gradient steps per second of each algorithm, and the cost of one evaluation.
 
-    python -m offrl.bench [--steps 1000] [--threads 1] [--hidden 128 256]    (`make bench`)
+    python -m offrl.bench [--steps 1000] [--threads 1 2] [--hidden 128 256] [--load 0 2]    (`make bench`)
 
-Writes results/bench.json and prints a table. Timing targets live here, not in the tests.
+Every algorithm at every network size and torch thread count, on an idle machine (`--load 0`) and while
+`--load N` other processes keep N cores busy (a laptop with a browser or a second notebook running):
+torch's threads wait on each other, so under load more threads can be much slower than one. Writes
+results/bench.json and prints a table. Timing targets live here, not in the tests.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -20,13 +25,39 @@ from offrl.evaluation import evaluate_policy
 from offrl.train import ALGOS, make_config, make_eval_env
 
 
-def steps_per_second(agent, sampler, steps: int, warmup: int = 50) -> float:
+def steps_per_second(agent, sampler, steps: int, warmup: int = 20, max_seconds: float = 10.0) -> float:
+    """Updates per second over `steps` updates, or fewer if they take longer than `max_seconds`."""
     for _ in range(warmup):
         agent.update(sampler.sample())
     start = time.perf_counter()
-    for _ in range(steps):
+    done = 0
+    while done < steps and (done == 0 or time.perf_counter() - start < max_seconds):
         agent.update(sampler.sample())
-    return steps / (time.perf_counter() - start)
+        done += 1
+    return done / (time.perf_counter() - start)
+
+
+def _burn(stop) -> None:
+    """A competing job: one core busy until `stop` is set."""
+    x = 0
+    while not stop.is_set():
+        for _ in range(100_000):
+            x += 1
+
+
+@contextmanager
+def competing_load(processes: int):
+    """`processes` busy processes for the duration (none for 0)."""
+    stop = mp.Event()
+    workers = [mp.Process(target=_burn, args=(stop,), daemon=True) for _ in range(processes)]
+    for w in workers:
+        w.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        for w in workers:
+            w.join(10)
 
 
 def main(argv=None) -> int:
@@ -34,27 +65,34 @@ def main(argv=None) -> int:
     parser.add_argument("--dataset", default=DEFAULT_DATASET)
     parser.add_argument("--impl", default="solutions")
     parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch CPU thread counts")
     parser.add_argument("--hidden", type=int, nargs="+", default=[128, 256])
+    parser.add_argument("--load", type=int, nargs="+", default=[0, 2], help="competing busy processes")
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
     parser.add_argument("--out", type=Path, default=Path("results/bench.json"))
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
     implementation = impl_loader.load(args.impl)
     metadata, data = load_metadata(args.dataset), load_transitions(args.dataset)
     normalizer = Normalizer.fit(data.observations)
     normalized = normalizer.apply(data)
     rows = []
-    for hidden in args.hidden:
-        for algo in ALGOS:
-            module = getattr(implementation, ALGOS[algo][0])
-            config = make_config(algo, module, args.dataset, {"hidden": hidden})
-            torch.manual_seed(0)
-            agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config)
-            rate = steps_per_second(agent, agent.sampler(normalized, 0), args.steps)
-            rows.append({"algo": algo, "hidden": hidden, "threads": args.threads, "steps_per_second": round(rate, 1),
-                         "seconds_per_1k_steps": round(1000 / rate, 2)})
-            print(f"{algo:<12} 2x{hidden:<4} {args.threads} thread(s): {rate:7.0f} steps/s "
-                  f"({1000 / rate:.2f} s per 1k steps)")
+    for load in args.load:
+        with competing_load(load):
+            for hidden in args.hidden:
+                for threads in args.threads:
+                    torch.set_num_threads(threads)
+                    for algo in args.algos:
+                        module = getattr(implementation, ALGOS[algo][0])
+                        config = make_config(algo, module, args.dataset, {"hidden": hidden})
+                        torch.manual_seed(0)
+                        agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1],
+                                                                config)
+                        rate = steps_per_second(agent, agent.sampler(normalized, 0), args.steps)
+                        rows.append({"algo": algo, "hidden": hidden, "threads": threads, "load": load,
+                                     "steps_per_second": round(rate, 1), "seconds_per_1k_steps": round(1000 / rate, 2)})
+                        print(f"{algo:<12} 2x{hidden:<4} {threads} thread(s), {load} busy core(s): {rate:7.0f} "
+                              f"steps/s ({1000 / rate:.2f} s per 1k steps)", flush=True)
+    torch.set_num_threads(1)
     env = make_eval_env(metadata)
     start = time.perf_counter()
     evaluate_policy(agent.policy, env, normalizer, 20, 0)

@@ -18,6 +18,7 @@ import json
 import random
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -44,6 +45,10 @@ ALGOS = {
     "awr": ("awr", "AWR", "AWRConfig", {}),
     "iql": ("iql", "IQL", "IQLConfig", {}),
 }
+# One torch thread by default: idle, a second thread gains little at the kit's sizes, and when another job
+# keeps the cores busy (a laptop with a browser open) two threads wait on each other and run 10x or more
+# slower than one (`make bench` measures both).
+DEFAULT_THREADS = 1
 EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
 
 
@@ -73,6 +78,18 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+@contextmanager
+def torch_threads(threads: int | None):
+    """torch's CPU thread count set for a block and restored after it (None: unchanged)."""
+    previous = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def pick_device(device: str = "auto") -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -82,64 +99,68 @@ def pick_device(device: str = "auto") -> torch.device:
 def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", steps: int = 40_000, seed: int = 0,
           eval_every: int = 5_000, eval_episodes: int = 20, out: str | Path | None = None,
           overrides: dict | None = None, device: str = "auto", progress: bool = True,
-          on_progress: Callable[[int], None] | None = None) -> dict:
-    """Train and evaluate; returns the final evaluation (also written to `out`/final.json)."""
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algo {algo!r}: choose from {', '.join(ALGOS)}")
-    t0 = time.time()
-    dev = pick_device(device)
-    implementation = impl_loader.load(impl)
-    module = getattr(implementation, ALGOS[algo][0])
-    metadata = load_metadata(dataset)
-    config = make_config(algo, module, dataset, overrides)  # a wrong override fails before anything is written
-    data = load_transitions(dataset)
-    normalizer = Normalizer.fit(data.observations)
-    out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
-    out.mkdir(parents=True, exist_ok=True)
+          on_progress: Callable[[int], None] | None = None, threads: int | None = DEFAULT_THREADS) -> dict:
+    """Train and evaluate; returns the final evaluation (also written to `out`/final.json).
 
-    seed_everything(seed)
-    agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config, dev)
-    sampler = agent.sampler(normalizer.apply(data), seed)
-    env = make_eval_env(metadata)
-    ref_min, ref_max = metadata["ref_min_score"], metadata["ref_max_score"]
-    (out / "config.json").write_text(json.dumps(
-        {"algo": algo, "dataset": str(dataset), "impl": str(implementation.source), "steps": steps, "seed": seed,
-         "eval_every": eval_every, "eval_episodes": eval_episodes, "device": str(dev),
-         "torch_threads": torch.get_num_threads(), "config": dataclasses.asdict(config),
-         "normalizer": normalizer.to_json()}, indent=2) + "\n")
+    `threads`: torch's CPU threads during the run (None: leave torch's setting), restored afterwards.
+    """
+    with torch_threads(threads):
+        if algo not in ALGOS:
+            raise ValueError(f"unknown algo {algo!r}: choose from {', '.join(ALGOS)}")
+        t0 = time.time()
+        dev = pick_device(device)
+        implementation = impl_loader.load(impl)
+        module = getattr(implementation, ALGOS[algo][0])
+        metadata = load_metadata(dataset)
+        config = make_config(algo, module, dataset, overrides)  # a wrong override fails before anything is written
+        data = load_transitions(dataset)
+        normalizer = Normalizer.fit(data.observations)
+        out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
+        out.mkdir(parents=True, exist_ok=True)
 
-    rows, train_seconds = [], 0.0
+        seed_everything(seed)
+        agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config, dev)
+        sampler = agent.sampler(normalizer.apply(data), seed)
+        env = make_eval_env(metadata)
+        ref_min, ref_max = metadata["ref_min_score"], metadata["ref_max_score"]
+        (out / "config.json").write_text(json.dumps(
+            {"algo": algo, "dataset": str(dataset), "impl": str(implementation.source), "steps": steps, "seed": seed,
+             "eval_every": eval_every, "eval_episodes": eval_episodes, "device": str(dev),
+             "torch_threads": torch.get_num_threads(), "config": dataclasses.asdict(config),
+             "normalizer": normalizer.to_json()}, indent=2) + "\n")
 
-    def evaluate(step: int, metrics: dict):
-        result = evaluate_policy(agent.policy, env, normalizer, eval_episodes, EVAL_SEED, dev)
-        rows.append({"step": step, "normalized_score": normalized_score(result.mean_return, ref_min, ref_max),
-                     "return": result.mean_return, "success_rate": result.success_rate,
-                     "train_seconds": round(train_seconds, 2), "wall_seconds": round(time.time() - t0, 2),
-                     **{k: round(v, 6) for k, v in metrics.items()}})
-        write_progress(out / "progress.csv", rows)
-        return result
+        rows, train_seconds = [], 0.0
 
-    result = evaluate(0, {})
-    bar = tqdm(total=steps, desc=f"{algo} seed {seed}", disable=not progress, dynamic_ncols=True, file=sys.stdout)
-    for step in range(1, steps + 1):
-        tick = time.perf_counter()
-        metrics = agent.update(sampler.sample())
-        train_seconds += time.perf_counter() - tick
-        if step % eval_every == 0 or step == steps:
-            result = evaluate(step, metrics)
-            bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
-        bar.update(1)
-        if on_progress and step % 500 == 0:
-            on_progress(500)
-    bar.close()
-    torch.save(agent.policy.state_dict(), out / "policy.pt")
-    np.savez_compressed(out / "rollouts.npz", *result.paths, successes=result.successes)
-    final = {"algo": algo, "seed": seed, "steps": steps, "normalized_score": rows[-1]["normalized_score"],
-             "return": rows[-1]["return"], "success_rate": rows[-1]["success_rate"],
-             "steps_per_second": steps / max(train_seconds, 1e-9), "wall_seconds": round(time.time() - t0, 2),
-             "out": str(out)}
-    (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
-    return final
+        def evaluate(step: int, metrics: dict):
+            result = evaluate_policy(agent.policy, env, normalizer, eval_episodes, EVAL_SEED, dev)
+            rows.append({"step": step, "normalized_score": normalized_score(result.mean_return, ref_min, ref_max),
+                         "return": result.mean_return, "success_rate": result.success_rate,
+                         "train_seconds": round(train_seconds, 2), "wall_seconds": round(time.time() - t0, 2),
+                         **{k: round(v, 6) for k, v in metrics.items()}})
+            write_progress(out / "progress.csv", rows)
+            return result
+
+        result = evaluate(0, {})
+        bar = tqdm(total=steps, desc=f"{algo} seed {seed}", disable=not progress, dynamic_ncols=True, file=sys.stdout)
+        for step in range(1, steps + 1):
+            tick = time.perf_counter()
+            metrics = agent.update(sampler.sample())
+            train_seconds += time.perf_counter() - tick
+            if step % eval_every == 0 or step == steps:
+                result = evaluate(step, metrics)
+                bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
+            bar.update(1)
+            if on_progress and step % 500 == 0:
+                on_progress(500)
+        bar.close()
+        torch.save(agent.policy.state_dict(), out / "policy.pt")
+        np.savez_compressed(out / "rollouts.npz", *result.paths, successes=result.successes)
+        final = {"algo": algo, "seed": seed, "steps": steps, "normalized_score": rows[-1]["normalized_score"],
+                 "return": rows[-1]["return"], "success_rate": rows[-1]["success_rate"],
+                 "steps_per_second": steps / max(train_seconds, 1e-9), "wall_seconds": round(time.time() - t0, 2),
+                 "out": str(out)}
+        (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
+        return final
 
 
 def write_progress(path: Path, rows: list[dict]) -> None:
@@ -174,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+                        help="torch CPU threads (default 1: more are barely faster idle and much slower on a busy "
+                             "machine; see `make bench`)")
     parser.add_argument("--no-progress", action="store_true")
     config_fields = []
     try:
@@ -195,14 +218,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if load_error is not None:
         parser.exit(2, f"error: {load_error}\n")
-    if args.threads:
-        torch.set_num_threads(args.threads)
     overrides = {name: parse_value(getattr(args, name), getattr(defaults, name))
                  for name in config_fields if getattr(args, name) is not None}
     try:
         dataset_path(args.dataset)
         final = train(args.algo, args.dataset, args.impl, args.steps, args.seed, args.eval_every,
-                      args.eval_episodes, args.out, overrides, args.device, progress=not args.no_progress)
+                      args.eval_episodes, args.out, overrides, args.device, progress=not args.no_progress,
+                      threads=args.threads)
     except (NotImplementedError, impl_loader.ImplementationError, DatasetError) as err:
         parser.exit(2, f"error: {err}\n")
     print(json.dumps(final, indent=2))
