@@ -198,9 +198,10 @@ def iql_case(rng, steps, **config):
             "batches": [batch(rng) for _ in range(steps)], "stride": 3}
 
 
-def sampler_case(rng, steps, n_episodes=16, **config):
+def sampler_case(rng, steps, n_episodes=16, unlike_targets=True, **config):
     """Updates on batches that IQL.sampler draws from a small dataset of short episodes ending in a mix of
-    terminals and timeouts (at least two of each), from target critics unlike the online ones."""
+    terminals and timeouts (at least two of each), from target critics unlike the online ones (or, without
+    `unlike_targets`, equal to them)."""
     lengths = rng.integers(1, 5, n_episodes)
     n = int(lengths.sum())
     ends = np.zeros(n, bool)
@@ -211,7 +212,8 @@ def sampler_case(rng, steps, n_episodes=16, **config):
     dataset = {"rewards": np.where(terminals, 0.0, -1.0).tolist(), "ends": ends.tolist(),
                "terminals": terminals.tolist(), "observations": rng.normal(size=(n, 4)).tolist(),
                "actions": rng.uniform(-1, 1, size=(n, 2)).tolist()}
-    return {"seed": int(rng.integers(1 << 30)), "target_seed": int(rng.integers(1 << 30)), "obs_dim": 4, "act_dim": 2,
+    seed, target_seed = int(rng.integers(1 << 30)), int(rng.integers(1 << 30))
+    return {"seed": seed, **({"target_seed": target_seed} if unlike_targets else {}), "obs_dim": 4, "act_dim": 2,
             "config": {"hidden": 32, "expectile": 0.8, "temperature": 0.5, "tau": 0.05, "batch_size": 48, **config},
             "dataset": dataset, "sampler_seed": int(rng.integers(1 << 30)), "steps": steps, "stride": 3}
 
@@ -351,8 +353,9 @@ def _rows(data_obs: np.ndarray, batch_obs: np.ndarray) -> np.ndarray:
 
 def sampler_terminals(student: dict, reference: dict) -> str | None:
     """The batches IQL.sampler drew (whatever its way of drawing): each row one of the dataset's transitions,
-    with the dataset's terminal flag for it, not its episode end; graded only where the update trains some
-    network on them (the sampler is given code: no update, no points)."""
+    with the dataset's terminal flag for it, not its episode end; graded only where the student's V step on
+    them is the reference's (the sampler is given code: without correct code of the student's, no points;
+    V's step does not read the terminals, so a sampler that marks timeouts is still told as such)."""
     data = reference["data"]
     obs = values(data["observations"]).reshape(len(values(data["terminals"])), -1)
     terminals, timeouts = values(data["terminals"]) > 0.5, values(data["timeouts"]) > 0.5
@@ -375,6 +378,11 @@ def sampler_terminals(student: dict, reference: dict) -> str | None:
     first, start = s_updates[0], reference["start"]
     if all(np.array_equal(values(first[net]), values(start[net])) for net in ("value", "policy", "q")):
         return "the update trained no network: the batches count only with an update that trains"
+    # V's step does not read the terminals, nor, from target critics equal to the online ones, tell any named
+    # variant apart; its parameters and loss must be the reference's (Adam's first step moves each parameter
+    # by about lr * sign(gradient), so the parameters alone would not tell)
+    if _step_reason("V step", first, reference["updates"][0], None, reference["tau"], 1e-4, 1e-6):
+        return "your V step on these batches differs: the batches count only with an update whose V step is right"
     return None
 
 
@@ -647,7 +655,7 @@ def part_3f(rng):
         Check("soft update of both target critics, after the Q step (one update)", 2, [update(tau=0.3)],
               iql_steps(judge=("soft update",)), variants=("soft_first",)),
         Check("IQL.sampler on data with timeouts and terminals: a timeout is not a terminal", 2,
-              [sampler_case(rng, 1)], sampler_terminals),
+              [sampler_case(rng, 1, unlike_targets=False)], sampler_terminals),  # (no critics' bug fails V here)
         Check("five updates in a row on batches from IQL.sampler (other expectile, temperature and tau)", 3,
               [sampler_case(rng, 5, expectile=0.6, temperature=2.0, tau=0.3)],
               iql_steps(judge=STEP_NAMES, rtol=1e-3, atol=1e-5), variants=tuple(VARIANTS))], wall_seconds=90.0)

@@ -86,6 +86,24 @@ def test_functions_that_compute_nothing_earn_nothing(tmp_path, kind):
     assert [t["name"] for t in results["tests"] if t["score"] > 0] == [], summary_table(results)
 
 
+def test_an_update_that_trains_on_nothing_right_earns_nothing_in_3f(tmp_path):
+    """The sampler is given code: an update that steps every optimizer on a loss with no IQL in it must
+    not collect the sampler check's points (nor any other 3f check's)."""
+    busy = """
+        value_loss = self.value(s).pow(2).mean() + self.policy.log_prob(s, a).mean() + self.q(s, a)[0].mean()
+        for optimizer in (self.value_optimizer, self.policy_optimizer, self.q_optimizer):
+            optimizer.zero_grad()
+        value_loss.backward()
+        for optimizer in (self.value_optimizer, self.policy_optimizer, self.q_optimizer):
+            optimizer.step()
+        policy_loss = q_loss = weights = target_q = value_loss
+    """
+    results = grade(with_blocks(tmp_path / "busy", {("iql.py", "IQL.update"): busy}), None, parts=["3f"])
+    assert [t["name"] for t in results["tests"] if t["score"] > 0] == [], summary_table(results)
+    sampler = [t for t in results["tests"] if "IQL.sampler on data" in t["name"]]
+    assert len(sampler) == 1 and "V step" in sampler[0]["output"], sampler
+
+
 # ------------------------------------------------------------------------------ no algorithm, no part 4
 def test_algorithms_that_never_update_their_networks_get_nothing_on_part_4(tmp_path):
     idle = {name: re.sub(r"self\.\w+_optimizer\.step\(\)", "pass", text) for name, text in reference_sources().items()}
