@@ -33,6 +33,7 @@ DOCUMENTS = (ROOT / "assignment" / "HOMEWORK.md", ROOT / "README.md")
 BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end generated: (?P=name) -->)",
                    re.DOTALL)
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")
+NAMES = {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC"}
 
 
 def number(x: float) -> str:
@@ -83,7 +84,7 @@ def preset_text() -> str:
         if "hidden" in values:
             settings.append(f"{values.get('layers', 2)}x{values['hidden']} MLPs")
         groups.setdefault(", ".join(settings) or "the defaults", []).append(
-            {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC"}[algo])
+            NAMES[algo])
     parts = [f"{' and '.join(names)}: {settings}" for settings, names in groups.items()]
     return f"On the maze (`{where}`, read by the CLI, the notebooks and the grader): " + "; ".join(parts) + "."
 
@@ -144,7 +145,7 @@ def learning_table() -> str:
         limit = limits[part_id]
         settings = ", ".join(setting(k, v) for k, v in check.config.items() if k not in ("hidden", "layers"))
         where = "the maze" if check.task == "maze" else "a small U-shaped corridor of short random walks"
-        run = (f"{method_label_for(check)} ({settings}), 2x{check.config.get('hidden', 256)} networks, "
+        run = (f"{NAMES[check.file]} ({settings}), 2x{check.config.get('hidden', 256)} networks, "
                f"{check.steps:,} steps on {where}")
         bound = "at most" if check.direction == "max" else "at least"
         reference = limit["reference"]
@@ -155,10 +156,6 @@ def learning_table() -> str:
                     f"{bound} {limit['threshold']:.3g} | {spread} ({learning.TRIVIAL[part_id]}: "
                     f"{limit['trivial']:.3g}) | {passed} of {len(limit['check_seeds'])} |")
     return "\n".join(rows)
-
-
-def method_label_for(check) -> str:
-    return {"filtered_bc": "filtered BC", "awr": "AWR", "iql": "IQL"}[check.file]
 
 
 BLOCKS = {"points": points_table, "maze-preset": preset_text, "reference-results": reference_table,

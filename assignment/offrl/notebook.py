@@ -57,8 +57,6 @@ def reference_curves() -> dict:
 
 
 def best_trajectory_score(dataset: str = DEFAULT_DATASET) -> float | None:
-    from offrl.data import dataset_path
-
     summary = dataset_path(dataset) / "summary.json"
     return json.loads(summary.read_text()).get("best_trajectory_normalized_score") if summary.is_file() else None
 

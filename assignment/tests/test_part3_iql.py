@@ -115,23 +115,24 @@ def test_part3f_advantage_uses_the_target_critics(student):
         " online ones"
 
 
-def test_part3f_policy_step_uses_the_new_v(student):
-    """A V step that changes nothing must change policy_loss: the advantage uses V after the V step."""
+def _moved_by_the_v_step(student, loss: str) -> bool:
+    """Whether `loss` changes when the V step changes nothing (so the step that returns it uses the new V)."""
     agent = _agent(student, lr=1e-2)
     frozen = _without_v_step(agent)
     batch = random_batch()
     a, b = agent.update(batch), frozen.update(batch)
-    assert abs(a["policy_loss"] - b["policy_loss"]) > 1e-3 * abs(b["policy_loss"]), \
+    return abs(a[loss] - b[loss]) > 1e-3 * abs(b[loss])
+
+
+def test_part3f_policy_step_uses_the_new_v(student):
+    """A V step that changes nothing must change policy_loss: the advantage uses V after the V step."""
+    assert _moved_by_the_v_step(student, "policy_loss"), \
         "HOMEWORK.md section 0, conventions: the policy step uses the new V, after the V step"
 
 
 def test_part3f_q_step_uses_the_new_v(student):
     """A V step that changes nothing must change q_loss: the TD target uses V(s') after the V step."""
-    agent = _agent(student, lr=1e-2)
-    frozen = _without_v_step(agent)
-    batch = random_batch()
-    a, b = agent.update(batch), frozen.update(batch)
-    assert abs(a["q_loss"] - b["q_loss"]) > 1e-3 * abs(b["q_loss"]), \
+    assert _moved_by_the_v_step(student, "q_loss"), \
         "HOMEWORK.md section 0, conventions: the Q step comes after the V step and uses the new V(s')"
 
 
