@@ -112,6 +112,18 @@ def test_sampler_shapes_dtypes_and_seeded_repeatability():
     assert c.returns is None and not torch.equal(a.rewards, c.rewards)
 
 
+def test_sampler_draws_the_rows_of_torch_randint_on_its_own_generator():
+    """A batch is rows torch.randint(N, (B,)) of a generator seeded with the sampler's seed, every field from
+    the same rows: runs made before the sampler gathered one packed tensor reproduce."""
+    data = make_transitions(np.arange(30), ends=[9, 19, 29], terminal_ends=[29], obs_dim=3, act_dim=2)
+    sampler, generator = BatchSampler(data, 16, seed=7), torch.Generator().manual_seed(7)
+    for _ in range(3):
+        batch, idx = sampler.sample(), torch.randint(len(data), (16,), generator=generator).numpy()
+        for name in ("observations", "actions", "rewards", "next_observations", "terminals"):
+            expected = torch.as_tensor(getattr(data, name)[idx].astype(np.float32))
+            assert torch.equal(getattr(batch, name), expected), name
+
+
 def test_sampler_rejects_misaligned_returns():
     data = make_transitions([0, 0, 0], ends=[2])
     with pytest.raises(DatasetError, match="returns"):

@@ -49,6 +49,24 @@ def test_controller_reaches_the_goal_with_reward_zero_and_a_terminal():
     assert terminated and reward == 0.0 and info["success"] and t < 60
 
 
+def test_step_is_gymnasium_robotics_point_maze_step():
+    """The task's step calls MuJoCo directly; the physics is that of PointMazeEnv.step, held for the repeat."""
+    ours, theirs = PointMazeTask(), PointMazeTask()
+    rng = np.random.default_rng(0)
+    obs, _ = ours.reset(seed=4)
+    assert np.array_equal(obs, theirs.reset(seed=4)[0])
+    for _ in range(60):
+        action = rng.uniform(-1.5, 1.5, 2)  # outside [-1, 1] too: both clip
+        obs, reward, terminated, _, info = ours.step(action)
+        for _ in range(ours.task.action_repeat):
+            inner, _, _, _, _ = theirs._env.step(np.clip(action, -1.0, 1.0))
+            success = bool(np.linalg.norm(inner["achieved_goal"] - theirs.goal_xy) <= 0.45)
+            if success:
+                break
+        assert np.array_equal(obs, inner["observation"].astype(np.float32))
+        assert terminated == success == info["success"] and reward == (0.0 if success else -1.0)
+
+
 def _generator():
     path = ROOT / "datasets" / "make_pointmaze_stitch.py"
     spec = importlib.util.spec_from_file_location("make_pointmaze_stitch", path)

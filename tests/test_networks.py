@@ -72,3 +72,24 @@ def test_adam_steps_downhill():
         loss.backward()
         opt.step()
     assert loss.item() < first
+
+
+def test_adam_is_torch_fused_adam_bit_for_bit():
+    """The kit's Adam against torch.optim.Adam(fused=True): the same parameters after every step, with a
+    parameter that gets no gradient (log_std: the loss uses only the mean) and the learning rate changed
+    between steps through param_groups (as the grader does)."""
+    torch.manual_seed(0)
+    ours, theirs = GaussianPolicy(3, 2, hidden=16), GaussianPolicy(3, 2, hidden=16)
+    theirs.load_state_dict(ours.state_dict())
+    opt_ours, opt_theirs = adam(ours, 1e-2), torch.optim.Adam(theirs.parameters(), lr=1e-2, fused=True)
+    x, y = torch.randn(32, 3), torch.rand(32, 2) * 2 - 1
+    for lr in (1e-2, 1e-2, 0.0, 3e-3, 3e-3):
+        for net, opt in ((ours, opt_ours), (theirs, opt_theirs)):
+            opt.param_groups[0]["lr"] = lr
+            opt.zero_grad()
+            ((net.mean(x) - y) ** 2).mean().backward()
+            opt.step()
+        assert ours.log_std.grad is None
+        for a, b in zip(ours.parameters(), theirs.parameters()):
+            assert torch.equal(a, b), lr
+    assert torch.equal(ours.log_std, torch.zeros(2))

@@ -21,8 +21,8 @@ import torch
 
 from offrl import impl as impl_loader
 from offrl.data import DEFAULT_DATASET, Normalizer, load_metadata, load_transitions
-from offrl.evaluation import evaluate_policy
-from offrl.train import ALGOS, make_config, make_eval_env
+from offrl.evaluation import EVAL_ENVS, evaluate_policy
+from offrl.train import ALGOS, make_config, make_eval_envs
 
 
 def steps_per_second(agent, sampler, steps: int, warmup: int = 20, max_seconds: float = 10.0) -> float:
@@ -93,13 +93,15 @@ def main(argv=None) -> int:
                         print(f"{algo:<12} 2x{hidden:<4} {threads} thread(s), {load} busy core(s): {rate:7.0f} "
                               f"steps/s ({1000 / rate:.2f} s per 1k steps)", flush=True)
     torch.set_num_threads(1)
-    env = make_eval_env(metadata)
-    start = time.perf_counter()
-    evaluate_policy(agent.policy, env, normalizer, 20, 0)
-    evaluation_seconds = time.perf_counter() - start
-    print(f"one evaluation (20 episodes): {evaluation_seconds:.2f} s")
+    evaluation = {}
+    for envs in (1, EVAL_ENVS):  # an untrained policy: every episode runs its full 120 decisions
+        start = time.perf_counter()
+        result = evaluate_policy(agent.policy, make_eval_envs(metadata, envs), normalizer, 20, 0)
+        evaluation[envs] = round(time.perf_counter() - start, 2)
+        print(f"one evaluation (20 episodes, {sum(len(p) - 1 for p in result.paths)} decisions) on {envs} env(s): "
+              f"{evaluation[envs]:.2f} s", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"updates": rows, "evaluation_20_episodes_seconds": round(evaluation_seconds, 2),
+    args.out.write_text(json.dumps({"updates": rows, "evaluation_20_episodes_seconds": evaluation,
                                     "torch": torch.__version__}, indent=2) + "\n")
     return 0
 

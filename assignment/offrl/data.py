@@ -228,24 +228,27 @@ class Batch:
 
 
 class BatchSampler:
-    """Uniform minibatches with replacement, from tensors held once on the training device."""
+    """Uniform minibatches with replacement, from one [N, columns] tensor held on the training device: a
+    batch is one row gather, and its fields are views of the gathered rows."""
 
     def __init__(self, data: Transitions, batch_size: int, seed: int, device: torch.device | str = "cpu",
                  returns: np.ndarray | None = None):
         if len(data) == 0:
             raise DatasetError("cannot sample from an empty dataset")
-        self.batch_size, self.device = batch_size, torch.device(device)
-        as_tensor = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)
-        self.tensors = {"observations": as_tensor(data.observations), "actions": as_tensor(data.actions),
-                        "rewards": as_tensor(data.rewards), "next_observations": as_tensor(data.next_observations),
-                        "terminals": as_tensor(data.terminals)}
+        if returns is not None and len(returns) != len(data):
+            raise DatasetError(f"returns has {len(returns)} rows for {len(data)} transitions")
+        self.batch_size, self.device, self.size = batch_size, torch.device(device), len(data)
+        fields = {"observations": data.observations, "actions": data.actions, "rewards": data.rewards,
+                  "next_observations": data.next_observations, "terminals": data.terminals}
         if returns is not None:
-            if len(returns) != len(data):
-                raise DatasetError(f"returns has {len(returns)} rows for {len(data)} transitions")
-            self.tensors["returns"] = as_tensor(returns)
+            fields["returns"] = returns
+        columns = [np.asarray(a, dtype=np.float32).reshape(self.size, -1) for a in fields.values()]
+        self.rows = torch.as_tensor(np.concatenate(columns, axis=1), device=self.device)
+        self.names, self.widths = list(fields), [c.shape[1] for c in columns]
+        self.flat = {name: np.ndim(a) == 1 for name, a in fields.items()}  # [B] rather than [B, 1]
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
-        self.size = len(data)
 
     def sample(self) -> Batch:
-        idx = torch.randint(self.size, (self.batch_size,), generator=self.generator).to(self.device)
-        return Batch(**{name: t[idx] for name, t in self.tensors.items()})
+        idx = torch.randint(self.size, (self.batch_size,), generator=self.generator)
+        parts = self.rows.index_select(0, idx.to(self.device)).split(self.widths, dim=1)
+        return Batch(**{name: part.squeeze(1) if self.flat[name] else part for name, part in zip(self.names, parts)})

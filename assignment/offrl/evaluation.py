@@ -32,34 +32,61 @@ def normalized_score(mean_return: float, ref_min: float, ref_max: float) -> floa
     return 100.0 * (mean_return - ref_min) / (ref_max - ref_min)
 
 
+EVAL_ENVS = 10  # episodes run side by side in an evaluation: each a MuJoCo env, made once per training run
+
+
+def run_episodes(envs: list, act, episodes: int, seed: int) -> Evaluation:
+    """Whole episodes, `len(envs)` at a time; episode i is reset with seed `seed + i`.
+
+    `act(obs [n, S], episode [n]) -> actions [n, A]` is called once per decision with the observations of the
+    n episodes still running and their indices, in episode order."""
+    returns, successes = np.zeros(episodes), np.zeros(episodes, dtype=bool)
+    paths: list[np.ndarray] = []
+    for first in range(0, episodes, len(envs)):
+        wave = dict(zip(range(first, min(first + len(envs), episodes)), envs))
+        obs = {i: env.reset(seed=seed + i)[0] for i, env in wave.items()}
+        trace = {i: [o[:2].copy()] for i, o in obs.items()}
+        while obs:
+            running = list(obs)
+            for i, action in zip(running, act(np.stack([obs[i] for i in running]), np.asarray(running))):
+                obs[i], reward, terminated, truncated, info = wave[i].step(action)
+                trace[i].append(obs[i][:2].copy())
+                returns[i] += reward
+                successes[i] |= bool(info.get("success", terminated))
+                if terminated or truncated:
+                    del obs[i]
+        paths += [np.asarray(trace[i]) for i in wave]
+    return Evaluation(returns, successes, paths)
+
+
 def rollout(env, act, episodes: int, seed: int) -> Evaluation:
-    """Run `act(obs) -> action` for whole episodes; episode i is reset with seed `seed + i`."""
-    returns, successes, paths = [], [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        path, total, success, done = [obs[:2].copy()], 0.0, False, False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(act(obs))
-            path.append(obs[:2].copy())
-            total += reward
-            success = success or bool(info.get("success", terminated))
-            done = terminated or truncated
-        returns.append(total)
-        successes.append(success)
-        paths.append(np.asarray(path))
-    return Evaluation(np.asarray(returns), np.asarray(successes), paths)
+    """Episodes one after another in one env, `act(obs [S]) -> action [A]`; episode i is reset with seed `seed + i`."""
+    return run_episodes([env], lambda obs, _: act(obs[0])[None], episodes, seed)
 
 
-def evaluate_policy(policy: torch.nn.Module, env, normalizer: Normalizer, episodes: int, seed: int,
+def evaluate_policy(policy: torch.nn.Module, envs, normalizer: Normalizer, episodes: int, seed: int,
                     device: torch.device | str = "cpu") -> Evaluation:
-    """The policy's deterministic action (its mean) on normalized observations, as in training."""
-    def act(obs: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(normalizer(obs), device=device).unsqueeze(0)
-        return policy.act(x, deterministic=True).squeeze(0).cpu().numpy()
+    """The policy's deterministic action (its mean) on normalized observations, as in training, with all
+    running episodes in one batch.
+
+    `envs`: one env or a list of up to EVAL_ENVS (`make_eval_envs`). The policy always gets EVAL_ENVS rows,
+    episode i in row i % EVAL_ENVS: a matrix kernel picks its blocking by the number of rows and may treat the
+    last rows apart, so with a fixed count and a fixed row each episode's actions, and so its result, are
+    the same however many envs run it and whichever episodes run beside it.
+    """
+    envs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
+    if not 1 <= len(envs) <= EVAL_ENVS:
+        raise ValueError(f"evaluate_policy takes 1 to {EVAL_ENVS} envs, got {len(envs)}")
+    rows = np.zeros((EVAL_ENVS, normalizer.mean.shape[-1]), dtype=np.float32)
+
+    def act(obs: np.ndarray, episode: np.ndarray) -> np.ndarray:
+        slot = episode % EVAL_ENVS
+        rows[slot] = normalizer(obs)
+        return policy.act(torch.as_tensor(rows, device=device), deterministic=True)[slot].cpu().numpy()
 
     was_training = policy.training
     policy.eval()
     try:
-        return rollout(env, act, episodes, seed)
+        return run_episodes(envs, act, episodes, seed)
     finally:
         policy.train(was_training)

@@ -22,10 +22,12 @@ The goal lies to the left of the start, but the wall at (6, 4) blocks the straig
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from dataclasses import dataclass
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 try:  # gymnasium-robotics 1.4.2 prints a notice about Adroit's rewards at import; this kit uses no Adroit env
@@ -102,6 +104,11 @@ class PointMazeTask(gym.Env):
         self.task = MazeTask(maze, tuple(start_cell), tuple(goal_cell), action_repeat)
         self.maze_map = MAZES[maze]
         self._env = PointMazeEnv(maze_map=self.maze_map, continuing_task=False, reward_type="sparse")
+        try:  # gymnasium-robotics writes the maze's MJCF to a temporary file and leaves it; the model is loaded
+            os.remove(self._env.tmp_xml_file_path)
+        except (AttributeError, OSError):
+            pass
+        self._goal_xy = self.cell_center(self.task.goal_cell)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
 
@@ -114,7 +121,7 @@ class PointMazeTask(gym.Env):
 
     @property
     def goal_xy(self) -> np.ndarray:
-        return self.cell_center(self.task.goal_cell)
+        return self._goal_xy.copy()
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -127,14 +134,25 @@ class PointMazeTask(gym.Env):
         return obs["observation"].astype(np.float32), {"success": False}
 
     def step(self, action):
+        """One decision: the force held for `action_repeat` physics steps, stopping on the goal.
+
+        Each physics step is what gymnasium-robotics' PointEnv.step does (clip the velocity to [-5, 5], set the
+        state, apply the force, step MuJoCo), called on MuJoCo directly: the same numbers, without the
+        per-step dictionaries and checks of the wrapping env, which cost more than the physics."""
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        point = self._env.point_env
+        model, data = point.model, point.data
         for _ in range(self.task.action_repeat):
-            obs, _, _, _, _ = self._env.step(action)
-            success = bool(np.linalg.norm(obs["achieved_goal"] - self.goal_xy) <= GOAL_RADIUS)
+            data.qvel[:] = np.clip(data.qvel, -5.0, 5.0)
+            mujoco.mj_forward(model, data)
+            data.ctrl[:] = action
+            mujoco.mj_step(model, data, nstep=point.frame_skip)
+            mujoco.mj_rnePostConstraint(model, data)
+            success = bool(np.linalg.norm(data.qpos[:2] - self._goal_xy) <= GOAL_RADIUS)
             if success:
                 break
-        reward = 0.0 if success else -1.0
-        return obs["observation"].astype(np.float32), reward, success, False, {"success": success}
+        obs = np.concatenate([data.qpos, data.qvel]).astype(np.float32)
+        return obs, 0.0 if success else -1.0, success, False, {"success": success}
 
 
 gym.register(TASK_ENV_ID, entry_point="offrl.maze:PointMazeTask", max_episode_steps=MazeTask.max_decisions)

@@ -36,7 +36,7 @@ from offrl.data import (
     load_preset,
     load_transitions,
 )
-from offrl.evaluation import evaluate_policy, normalized_score
+from offrl.evaluation import EVAL_ENVS, evaluate_policy, normalized_score
 
 # algo name -> (student file, algorithm class, config class, fixed config values)
 ALGOS = {
@@ -70,6 +70,11 @@ def make_eval_env(metadata: dict):
 
     spec = gym.envs.registration.EnvSpec.from_json(metadata["eval_env_spec"] or metadata["env_spec"])
     return gym.make(spec, disable_env_checker=True)
+
+
+def make_eval_envs(metadata: dict, episodes: int) -> list:
+    """The envs an evaluation of `episodes` episodes runs side by side (at most EVAL_ENVS)."""
+    return [make_eval_env(metadata) for _ in range(max(1, min(episodes, EVAL_ENVS)))]
 
 
 def seed_everything(seed: int) -> None:
@@ -121,7 +126,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         seed_everything(seed)
         agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config, dev)
         sampler = agent.sampler(normalizer.apply(data), seed)
-        env = make_eval_env(metadata)
+        envs = make_eval_envs(metadata, eval_episodes)
         ref_min, ref_max = metadata["ref_min_score"], metadata["ref_max_score"]
         (out / "config.json").write_text(json.dumps(
             {"algo": algo, "dataset": str(dataset), "impl": str(implementation.source), "steps": steps, "seed": seed,
@@ -132,7 +137,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         rows, train_seconds = [], 0.0
 
         def evaluate(step: int, metrics: dict):
-            result = evaluate_policy(agent.policy, env, normalizer, eval_episodes, EVAL_SEED, dev)
+            result = evaluate_policy(agent.policy, envs, normalizer, eval_episodes, EVAL_SEED, dev)
             rows.append({"step": step, "normalized_score": normalized_score(result.mean_return, ref_min, ref_max),
                          "return": result.mean_return, "success_rate": result.success_rate,
                          "train_seconds": round(train_seconds, 2), "wall_seconds": round(time.time() - t0, 2),
