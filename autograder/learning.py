@@ -93,7 +93,7 @@ def maze_split():
     """The embedded maze dataset without its held-out episodes, and the held-out episodes."""
     from offrl.data import episode_ids, load_transitions
 
-    data = load_transitions(DEFAULT_DATASET)
+    data = load_transitions(DEFAULT_DATASET, cache=False)  # no file another process could have written
     ids = episode_ids(data.episode_ends)
     n_episodes = int(ids[-1]) + 1
     rng = np.random.default_rng(HOLDOUT_SEED)

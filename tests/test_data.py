@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -13,6 +14,7 @@ from offrl.data import (
     DatasetError,
     Normalizer,
     Transitions,
+    dataset_path,
     episode_ids,
     episode_slices,
     load_transitions,
@@ -128,3 +130,37 @@ def test_sampler_rejects_misaligned_returns():
     data = make_transitions([0, 0, 0], ends=[2])
     with pytest.raises(DatasetError, match="returns"):
         BatchSampler(data, 4, seed=0, returns=np.zeros(2))
+
+
+def test_the_flat_cache_is_reused_renewed_and_optional(tmp_path, monkeypatch):
+    """The second load reads the cache file, not the HDF5; a changed HDF5 file or a damaged cache file is
+    read again; cache=False neither reads nor writes it; an unwritable cache folder only costs time."""
+    from offrl import data as data_module
+
+    monkeypatch.setenv("OFFRL_CACHE", str(tmp_path / "cache"))
+    data_module._flat_transitions.cache_clear()
+    fresh = load_transitions(DATASET, cache=False)
+    assert not (tmp_path / "cache").exists()
+    first = load_transitions(DATASET)
+    [cached] = (tmp_path / "cache").glob("transitions-*.npz")
+    data_module._flat_transitions.cache_clear()
+    monkeypatch.setattr(data_module, "_read_minari", lambda source: pytest.fail("read the HDF5 file again"))
+    again = load_transitions(DATASET)
+    for name in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
+        assert np.array_equal(getattr(fresh, name), getattr(first, name))
+        assert np.array_equal(getattr(first, name), getattr(again, name))
+    monkeypatch.undo()
+    monkeypatch.setenv("OFFRL_CACHE", str(tmp_path / "cache"))
+    cached.write_bytes(b"damaged")
+    data_module._flat_transitions.cache_clear()
+    assert np.array_equal(load_transitions(DATASET).actions, fresh.actions)
+    assert np.load(cached)["actions"].shape == fresh.actions.shape  # rewritten
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset_path(DATASET), copy)
+    with h5py.File(copy / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_0"]["rewards"][0] = 5.0
+    assert load_transitions(copy).rewards[0] == 5.0 and len(list((tmp_path / "cache").glob("*.npz"))) == 2
+    monkeypatch.setenv("OFFRL_CACHE", str(tmp_path / "file-not-folder"))
+    (tmp_path / "file-not-folder").write_text("")
+    data_module._flat_transitions.cache_clear()
+    assert np.array_equal(load_transitions(DATASET).actions, fresh.actions)

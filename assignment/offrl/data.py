@@ -8,8 +8,10 @@ timeout is a truncation by the time limit (the world goes on; bootstrap from s')
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
+import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -138,49 +140,114 @@ def load_preset(dataset: str | os.PathLike) -> dict[str, dict]:
     return algos
 
 
-def load_transitions(dataset: str | os.PathLike) -> Transitions:
-    """Read a Minari dataset into flat `Transitions` (observations as float32, flags as bool)."""
+def load_transitions(dataset: str | os.PathLike, cache: bool = True) -> Transitions:
+    """Read a Minari dataset into flat `Transitions` (observations as float32, flags as bool).
+
+    Reading thousands of small HDF5 episodes takes seconds, so the flat arrays are kept in memory (the last
+    few datasets) and, with `cache`, in a file under the user's cache folder (`OFFRL_CACHE`, else
+    `$XDG_CACHE_HOME/offrl` or `~/.cache/offrl`) named by the SHA-256 of the HDF5 file: any change to the data
+    is a new name. The grader reads without the file cache (it trusts no file another process could write).
+    """
     path = dataset_path(dataset).resolve()
     load_metadata(path)
-    stamp = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in sorted((path / "data").iterdir()))
-    cached = _read_minari(path, stamp)
-    return Transitions(**{f.name: getattr(cached, f.name).copy() for f in fields(Transitions)})
+    source = path / "data" / "main_data.hdf5"
+    try:
+        digest = hashlib.sha256(source.read_bytes()).hexdigest()
+    except OSError as err:
+        raise DatasetError(f"cannot read the Minari dataset at {path}: {err}") from None
+    flat = _flat_transitions(source, digest, cache)
+    return Transitions(**{f.name: getattr(flat, f.name).copy() for f in fields(Transitions)})
+
+
+CACHE_FILES = 8  # the cache folder keeps the most recently used datasets
+
+
+def cache_folder() -> Path:
+    default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "offrl"
+    return Path(os.environ.get("OFFRL_CACHE") or default)
 
 
 @functools.lru_cache(maxsize=4)
-def _read_minari(path: Path, stamp: tuple) -> Transitions:
-    """Reading thousands of small episodes takes seconds: keep the last few datasets (keyed by file stamps)."""
-    import minari
+def _flat_transitions(source: Path, digest: str, cache: bool) -> Transitions:
+    cached = cache_folder() / f"transitions-{digest[:32]}.npz"
+    if cache and cached.is_file():
+        try:
+            with np.load(cached, allow_pickle=False) as arrays:
+                flat = Transitions(**{f.name: arrays[f.name] for f in fields(Transitions)})
+            os.utime(cached)
+            return flat
+        except (OSError, ValueError, KeyError, DatasetError):
+            pass  # a damaged cache file is rewritten below
+    flat = _read_minari(source)
+    if cache:
+        _write_cache(cached, flat)
+    return flat
 
+
+def _write_cache(target: Path, flat: Transitions) -> None:
+    """Atomically (a whole file or none), best effort: an unwritable cache folder only costs time."""
     try:
-        episodes = list(minari.MinariDataset(path / "data").iterate_episodes())
-    except Exception as err:  # h5py / minari raise many types for a damaged file
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=target.parent, suffix=".tmp", delete=False) as f:
+            np.savez(f, **{field.name: getattr(flat, field.name) for field in fields(Transitions)})
+        os.replace(f.name, target)
+        for old in sorted(target.parent.glob("transitions-*.npz"), key=lambda p: p.stat().st_mtime)[:-CACHE_FILES]:
+            old.unlink()
+    except OSError:
+        pass
+
+
+def _read_minari(source: Path) -> Transitions:
+    """Minari's HDF5 layout, read through h5py's low-level API (several times faster than the high-level
+    objects for thousands of small episodes): groups `episode_<id>` in id order, each with observations
+    (an array, or a group whose `observation` member is one), actions, rewards, terminations, truncations."""
+    import h5py
+
+    path = source.parent.parent
+    try:
+        with h5py.File(source, "r") as f:
+            names = sorted((k for k in f if k.startswith("episode_")), key=lambda k: int(k.split("_", 1)[1]))
+            if not names:
+                raise DatasetError(f"the dataset at {path} holds no episodes")
+            dict_obs = isinstance(f[names[0]]["observations"], h5py.Group)
+            episodes = [_read_episode(f[name].id, dict_obs) for name in names]
+    except DatasetError:
+        raise
+    except Exception as err:  # h5py raises many types for a damaged file
         raise DatasetError(f"cannot read the Minari dataset at {path}: {type(err).__name__}: {err}") from None
-    if not episodes:
-        raise DatasetError(f"the dataset at {path} holds no episodes")
     parts = {f.name: [] for f in fields(Transitions)}
-    for ep in episodes:
-        obs = ep.observations
-        if isinstance(obs, dict):
-            obs = obs["observation"]
-        obs = np.asarray(obs, dtype=np.float32)
-        steps = len(ep.actions)
+    for name, (obs, actions, rewards, terminations, truncations) in zip(names, episodes):
+        obs = obs.astype(np.float32, copy=False)
+        steps = len(actions)
         if len(obs) != steps + 1:
-            raise DatasetError(f"episode {ep.id} of {path}: {len(obs)} observations for {steps} actions "
-                               f"(Minari stores one more observation than actions)")
+            raise DatasetError(f"episode {name.split('_', 1)[1]} of {path}: {len(obs)} observations for {steps} "
+                               f"actions (Minari stores one more observation than actions)")
         if steps == 0:
             continue
-        terminals = np.asarray(ep.terminations, dtype=bool)
-        timeouts = np.asarray(ep.truncations, dtype=bool) & ~terminals
+        terminals = terminations.astype(bool)
+        timeouts = truncations.astype(bool) & ~terminals
         if not (terminals[-1] or timeouts[-1]):
             timeouts[-1] = True  # an episode cut short by the recorder is a truncation
         parts["observations"].append(obs[:-1])
         parts["next_observations"].append(obs[1:])
-        parts["actions"].append(np.asarray(ep.actions, dtype=np.float32).reshape(steps, -1))
-        parts["rewards"].append(np.asarray(ep.rewards, dtype=np.float32))
+        parts["actions"].append(actions.astype(np.float32, copy=False).reshape(steps, -1))
+        parts["rewards"].append(rewards.astype(np.float32, copy=False))
         parts["terminals"].append(terminals)
         parts["timeouts"].append(timeouts)
     return Transitions(**{k: np.concatenate(v) for k, v in parts.items()})
+
+
+def _read_episode(group, dict_obs: bool) -> list[np.ndarray]:
+    from h5py import h5d, h5g, h5s
+
+    def read(parent, name: bytes) -> np.ndarray:
+        dataset = h5d.open(parent, name)
+        out = np.empty(dataset.shape, dtype=dataset.dtype)
+        dataset.read(h5s.ALL, h5s.ALL, out)
+        return out
+
+    obs = read(h5g.open(group, b"observations"), b"observation") if dict_obs else read(group, b"observations")
+    return [obs] + [read(group, name) for name in (b"actions", b"rewards", b"terminations", b"truncations")]
 
 
 # ----------------------------------------------------------------------------------- normalization
