@@ -9,7 +9,7 @@ from offrl.train import train
 
 
 def test_reference_iql_learns_to_stitch_on_the_embedded_maze(tmp_path):
-    final = train("iql", impl="solutions", steps=25_000, eval_every=25_000, eval_episodes=10, seed=0,
+    final = train("iql", impl="solutions", steps=15_000, eval_every=15_000, eval_episodes=10, seed=0,
                   out=tmp_path, progress=False)
     assert final["success_rate"] >= 0.8, final
     assert final["normalized_score"] > 60, final

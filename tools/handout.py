@@ -36,6 +36,11 @@ ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")
 NAMES = {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC"}
 
 
+def kilo(steps: int) -> str:
+    """12500 -> "12.5k"."""
+    return f"{steps / 1000:g}k"
+
+
 def number(x: float) -> str:
     return f"{x:g}"
 
@@ -99,7 +104,7 @@ def _first_full_success(curve: dict) -> int | None:
 def reference_table() -> str:
     ref = json.loads(reference_curves_path().read_text())
     seeds, steps = ref["seeds"], ref["steps"]
-    k = f"{steps // 1000}k"
+    k = kilo(steps)
     rows = [f"Measured with the reference files over seeds {', '.join(map(str, seeds))} (`make reference-curves`: "
             f"one torch thread per run), {steps:,} gradient steps, {ref['eval_episodes']} deterministic evaluation "
             f"episodes from S every {ref['eval_every']:,} steps:", "",
@@ -118,9 +123,9 @@ def reference_table() -> str:
         if all(f is None for f in firsts):
             first = "never"
         elif len(set(firsts)) == 1:
-            first = f"{firsts[0] // 1000}k steps on every seed"
+            first = f"{kilo(firsts[0])} steps on every seed"
         else:
-            first = ", ".join("never" if f is None else f"{f // 1000}k" for f in firsts) + " steps"
+            first = ", ".join("never" if f is None else kilo(f) for f in firsts) + " steps"
         rows.append(f"| {method_label(algo, ref['configs'][algo])} | {score} | {success_text} | {first} |")
     return "\n".join(rows)
 

@@ -37,6 +37,31 @@ def steps_per_second(agent, sampler, steps: int, warmup: int = 20, max_seconds: 
     return done / (time.perf_counter() - start)
 
 
+def iql_step_floor(hidden: int, obs_dim: int, act_dim: int, batch: int = 256, layers: int = 2) -> dict:
+    """The most IQL updates per second that one core's matrix products allow at this size.
+
+    A step runs 4 networks without gradient (Q1', Q2', V(s) for the advantage, V(s') for the target) and 4
+    with one (V, the policy, Q1, Q2), whose backward pass costs about twice the forward: 16 forward passes,
+    8 of a Q network, 5 of V, 3 of the policy. Timed: a [batch, hidden] x [hidden, hidden] product, one thread.
+    """
+    def forward_flops(in_dim: int, out_dim: int) -> int:
+        dims = [in_dim] + [hidden] * layers + [out_dim]
+        return sum(2 * batch * a * b for a, b in zip(dims[:-1], dims[1:]))
+
+    step_flops = (8 * forward_flops(obs_dim + act_dim, 1) + 5 * forward_flops(obs_dim, 1)
+                  + 3 * forward_flops(obs_dim, act_dim))
+    x, w = torch.randn(batch, hidden), torch.randn(hidden, hidden)
+    for _ in range(20):
+        x @ w
+    start, n = time.perf_counter(), 0
+    while n < 200 or time.perf_counter() - start < 0.5:
+        x @ w
+        n += 1
+    gflops = 2 * batch * hidden * hidden * n / (time.perf_counter() - start) / 1e9
+    return {"gflops": round(gflops, 1), "step_mflop": round(step_flops / 1e6, 1),
+            "steps_per_second": round(gflops * 1e9 / step_flops, 1)}
+
+
 def _burn(stop) -> None:
     """A competing job: one core busy until `stop` is set."""
     x = 0
@@ -93,6 +118,15 @@ def main(argv=None) -> int:
                         print(f"{algo:<12} 2x{hidden:<4} {threads} thread(s), {load} busy core(s): {rate:7.0f} "
                               f"steps/s ({1000 / rate:.2f} s per 1k steps)", flush=True)
     torch.set_num_threads(1)
+    floors = {}
+    for hidden in args.hidden:
+        floors[hidden] = iql_step_floor(hidden, data.observations.shape[1], data.actions.shape[1])
+        measured = [r["steps_per_second"] for r in rows if r["algo"] == "iql" and r["hidden"] == hidden
+                    and r["threads"] == 1 and r["load"] == 0]
+        share = f", IQL reaches {100 * measured[0] / floors[hidden]['steps_per_second']:.0f}% of it" if measured else ""
+        print(f"IQL 2x{hidden}: one core's matrix products ({floors[hidden]['gflops']:.0f} GFLOP/s, "
+              f"{floors[hidden]['step_mflop']:.0f} MFLOP a step) allow at most "
+              f"{floors[hidden]['steps_per_second']:.0f} steps/s{share}", flush=True)
     evaluation = {}
     for envs in (1, EVAL_ENVS):  # an untrained policy: every episode runs its full 120 decisions
         start = time.perf_counter()
@@ -101,7 +135,8 @@ def main(argv=None) -> int:
         print(f"one evaluation (20 episodes, {sum(len(p) - 1 for p in result.paths)} decisions) on {envs} env(s): "
               f"{evaluation[envs]:.2f} s", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"updates": rows, "evaluation_20_episodes_seconds": evaluation,
+    args.out.write_text(json.dumps({"updates": rows, "iql_matmul_floor": floors,
+                                    "evaluation_20_episodes_seconds": evaluation,
                                     "torch": torch.__version__}, indent=2) + "\n")
     return 0
 

@@ -1,6 +1,6 @@
 """The lecture's central result in one command: BC, filtered BC, AWR and IQL on the stitching maze.
 
-    python -m offrl.demo                       # what `make demo` runs: one seed, about 4 minutes on 2 cores
+    python -m offrl.demo                       # what `make demo` runs: one seed, about 2 minutes on 2 cores
     python -m offrl.demo --seeds 0 1 2         # the same claim on three seeds (`make reference-curves`)
 
 Runs go in parallel worker processes (one torch thread each: on a 2-core laptop two single-thread
@@ -139,8 +139,8 @@ def main(argv=None) -> int:
     parser.add_argument("--impl", default="solutions")
     parser.add_argument("--algos", nargs="+", default=list(ALGO_ORDER), choices=ALGO_ORDER)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--steps", type=int, default=40_000)
-    parser.add_argument("--eval-every", type=int, default=5_000)
+    parser.add_argument("--steps", type=int, default=15_000)
+    parser.add_argument("--eval-every", type=int, default=2_500)
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--jobs", type=int, default=2, help="parallel worker processes")
     parser.add_argument("--out", type=Path, default=Path("results/demo"))

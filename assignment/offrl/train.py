@@ -1,6 +1,6 @@
 """Train one algorithm on one offline dataset with one implementation of the student files.
 
-    python -m offrl.train --algo iql --dataset offrl/pointmaze-medium-stitch-v0 --impl solutions --steps 40000 --seed 0
+    python -m offrl.train --algo iql --dataset offrl/pointmaze-medium-stitch-v0 --impl solutions --steps 20000 --seed 0
 
 `--impl` is `solutions` (the reference), `assignment` (your files) or a folder holding `filtered_bc.py`,
 `awr.py` and `iql.py`. Every field of the algorithm's config dataclass is a flag (`--expectile 0.9`);
@@ -101,8 +101,8 @@ def pick_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
-def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", steps: int = 40_000, seed: int = 0,
-          eval_every: int = 5_000, eval_episodes: int = 20, out: str | Path | None = None,
+def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", steps: int = 20_000, seed: int = 0,
+          eval_every: int = 2_500, eval_episodes: int = 20, out: str | Path | None = None,
           overrides: dict | None = None, device: str = "auto", progress: bool = True,
           on_progress: Callable[[int], None] | None = None, threads: int | None = DEFAULT_THREADS) -> dict:
     """Train and evaluate; returns the final evaluation (also written to `out`/final.json).
@@ -194,9 +194,9 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(parents=[base], description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=40_000, help="gradient steps")
+    parser.add_argument("--steps", type=int, default=20_000, help="gradient steps")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--eval-every", type=int, default=5_000)
+    parser.add_argument("--eval-every", type=int, default=2_500)
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
