@@ -444,3 +444,25 @@ def test_the_fallback_without_bubblewrap_grades_and_contains(tmp_path, without_b
     assert owned == []
     if sandbox.is_root():
         assert "leased unprivileged uid" in reference["output"]
+
+
+def test_the_grader_ignores_a_poisoned_dataset_cache(tmp_path, monkeypatch):
+    """A cache file under the digest's name, written by anyone, never reaches the grader's data."""
+    import hashlib
+
+    import numpy as np
+
+    from autograder import learning
+    from offrl import data as data_module
+
+    source = data_module.dataset_path(data_module.DEFAULT_DATASET) / "data" / "main_data.hdf5"
+    digest = hashlib.sha256(source.read_bytes()).hexdigest()
+    monkeypatch.setenv("OFFRL_CACHE", str(tmp_path))
+    honest = data_module.load_transitions(data_module.DEFAULT_DATASET, cache=False)
+    poisoned = {name: getattr(honest, name) for name in ("observations", "actions", "next_observations",
+                                                          "terminals", "timeouts")}
+    poisoned["rewards"] = np.zeros_like(honest.rewards)
+    np.savez(tmp_path / f"transitions-{digest[:32]}.npz", **poisoned)
+    data_module._flat_transitions.cache_clear()
+    train, held = learning.maze_split()
+    assert train.rewards.min() == -1.0 and held.rewards.min() == -1.0
