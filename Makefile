@@ -34,8 +34,12 @@ lint: setup
 demo: setup
 	$(PY) -m offrl.demo --dataset $(DATASET) --out results/demo
 
+# Test files spread over one pytest-xdist worker per core (TEST_JOBS=1: one after another), handed out in
+# collection order (tests/conftest.py puts the longest first); a file's tests stay together, so its module
+# fixtures are built once.
+TEST_JOBS ?= auto
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
 
 datasets: setup
 	$(PY) datasets/make_pointmaze_stitch.py --out datasets

@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     c.add_argument("--seeds", nargs="+", type=int, default=list(range(10)), help="seeds the thresholds come from")
     c.add_argument("--check-seeds", nargs="+", type=int, default=list(range(10, 20)),
                    help="other seeds on which the reference's pass rate is measured")
+    c.add_argument("--jobs", type=int, default=2, help="reference runs in parallel (sandboxed children)")
     z = sub.add_parser("gradescope", help="build the Gradescope autograder zip")
     z.add_argument("--out", type=Path, default=Path("dist/gradescope-autograder.zip"))
     args = parser.parse_args(argv)
@@ -50,7 +51,7 @@ def main(argv=None) -> int:
     if args.command == "calibrate":
         from autograder.calibrate import calibrate
 
-        return calibrate(args.seeds, args.check_seeds)
+        return calibrate(args.seeds, args.check_seeds, args.jobs)
     from autograder.gradescope import build
 
     print(f"wrote {build(args.out)}")

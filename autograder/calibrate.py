@@ -8,6 +8,9 @@ autograder/thresholds.json (committed; rerun `make calibrate` after changing a l
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor, as_completed
+
+from tqdm import tqdm
 
 from autograder import learning, sandbox
 from autograder.grade import run_learning
@@ -16,18 +19,28 @@ from offrl.impl import STUDENT_FILES
 MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25}  # x for "max" metrics, - for "min" metrics
 
 
-def measure_reference(part_id: str, seeds: list[int]) -> list[float]:
+def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str, int], float]:
+    """The reference's value on each (part, seed), `jobs` sandboxed children at a time (each one torch
+    thread, the same value whichever runs beside it), under one progress bar."""
     from offrl.data import kit_root
 
     files = {name: (kit_root() / "solutions" / name).read_bytes() for name in STUDENT_FILES}
-    measured = []
-    for seed in seeds:
-        value, failure, child = run_learning(part_id, files, sandbox.Limits(wall_seconds=300, cpu_seconds=300), seed)
+    limits = sandbox.Limits(wall_seconds=300, cpu_seconds=300)
+
+    def measure(run: tuple[str, int]) -> float:
+        part_id, seed = run
+        value, failure, child = run_learning(part_id, files, limits, seed)
         if failure:
             raise RuntimeError(f"the reference failed part {part_id} on seed {seed}: {failure}\n{child.log_tail}")
-        print(f"{part_id} seed {seed}: {value:.4f} ({child.wall_seconds:.1f} s)", flush=True)
-        measured.append(value)
-    return measured
+        return value
+
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool, \
+            tqdm(total=len(runs), desc=f"calibration: {len(runs)} runs on {jobs} workers", unit="run") as bar:
+        futures = {pool.submit(measure, run): run for run in runs}
+        for future in as_completed(futures):
+            bar.update(1)
+            bar.set_postfix_str(f"last: {futures[future][0]} seed {futures[future][1]}")
+        return {run: future.result() for future, run in futures.items()}
 
 
 def threshold_for(part_id: str, measured: list[float], trivial: float) -> dict:
@@ -41,18 +54,20 @@ def threshold_for(part_id: str, measured: list[float], trivial: float) -> dict:
             "margin": f"x{margin}" if check.direction == "max" else f"-{margin}", "or": "halfway to trivial"}
 
 
-def calibrate(seeds: list[int], check_seeds: list[int]) -> int:
+def calibrate(seeds: list[int], check_seeds: list[int], jobs: int = 2) -> int:
+    measured = measure_reference([(part_id, seed) for part_id in learning.CHECKS for seed in seeds + check_seeds],
+                                 jobs)
     out = {}
     for part_id, check in learning.CHECKS.items():
-        measured = measure_reference(part_id, seeds)
-        limit = threshold_for(part_id, measured, learning.trivial_value(part_id))
+        values = [measured[part_id, seed] for seed in seeds]
+        limit = threshold_for(part_id, values, learning.trivial_value(part_id))
         limit.update(seeds=seeds, steps=check.steps, config=check.config)
-        held_out = measure_reference(part_id, check_seeds)
+        held_out = [measured[part_id, seed] for seed in check_seeds]
         passed = sum(learning.passes(part_id, v, limit) for v in held_out)
         limit.update(check_seeds=check_seeds, check_values=[round(v, 4) for v in held_out],
                      reference_pass_rate=round(passed / len(check_seeds), 3))
-        print(f"{part_id}: threshold {limit['threshold']}, reference passes {passed} of {len(check_seeds)} "
-              f"other seeds", flush=True)
+        print(f"{part_id}: reference {[round(v, 4) for v in values]}, threshold {limit['threshold']}; "
+              f"passes {passed} of {len(check_seeds)} other seeds", flush=True)
         out[part_id] = limit
     learning.THRESHOLDS.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {learning.THRESHOLDS}")

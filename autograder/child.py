@@ -1,11 +1,12 @@
-"""The sandboxed side of one grading step: load the student's files, run one probe, report plain JSON.
+"""The sandboxed side of one grading step: load the student's files, run probes, report plain JSON.
 
     python -I -B child.py RESULT_FD < request.json
 
-The request names the probe, the student files to load and the cases. The answer goes to RESULT_FD as
-one JSON document of plain numbers and names; whatever the student's code prints goes to stdout/stderr,
-which the grader ignores. Everything here runs beside the student's code, so the grader trusts none of it:
-it compares the numbers with the reference's and words every message itself.
+The request names the student files to load and the probes to run, each with its cases. The answer goes
+to RESULT_FD as one JSON document of plain numbers and names, one list of case results per probe; whatever
+the student's code prints goes to stdout/stderr, which the grader ignores. Everything here runs beside the
+student's code, so the grader trusts none of it: it compares the numbers with the reference's and words
+every message itself.
 """
 
 import json
@@ -36,7 +37,9 @@ def main() -> None:
     except BaseException as err:  # noqa: BLE001 - SystemExit at import time included
         payload = {"status": "import_error", "file": None, "error": probes.describe_exception(err)}
     else:
-        payload = {"status": "ok", "results": probes.run(_Namespace(modules), request["probe"], request["cases"])}
+        namespace = _Namespace(modules)
+        payload = {"status": "ok",
+                   "results": [probes.run(namespace, probe["probe"], probe["cases"]) for probe in request["probes"]]}
     channel.write(json.dumps(payload))
     channel.flush()
     channel.close()

@@ -29,6 +29,7 @@ from autograder import course as course_config
 from autograder import learning, probes, sandbox
 from autograder.checks import Part, add_variants, unit_parts
 from autograder.submission import STUDENT_FILES, SubmissionError, read_submission
+from offrl.train import torch_threads
 
 HERE = Path(__file__).resolve().parent
 MAX_OUTPUT = 500
@@ -142,19 +143,14 @@ def _precondition(needed: list[str], files: dict[str, bytes], broken: dict[str, 
     return None
 
 
-def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
-                    broken: dict[str, str]) -> PartResult:
+def _cases(part: Part) -> list[dict]:
+    return [case for check in part.checks for case in check.cases]
+
+
+def _unit_verdicts(part: Part, failure: str | None, answers: list, seconds: float,
+                   files: dict[str, bytes]) -> PartResult:
+    """Each of the part's checks judged on the child's answers (or all failed for `failure`)."""
     label = f"Part {part.id} ({part.function})"
-    failure = _precondition(part.files, files, broken)
-    answers, seconds = [], 0.0
-    if failure is None:
-        cases = [case for check in part.checks for case in check.cases]
-        request = {"probe": part.probe, "files": part.files, "cases": cases}
-        child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=min(limits.wall_seconds,
-                                                                                       part.wall_seconds)))
-        seconds = child.wall_seconds
-        failure = _child_failure(child.payload, child.error, files)
-        answers = child.payload.get("results", []) if failure is None else []
     expected = reference_answers()[part.id]
     results, offset = [], 0
     for check in part.checks:
@@ -177,17 +173,63 @@ def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
     return PartResult(results, seconds)
 
 
+def _probe_answers(child: sandbox.ChildResult, files: dict[str, bytes], probes: int) -> tuple[list, str | None]:
+    """The child's answers, one list per probe it was asked to run, or why there are none."""
+    failure = _child_failure(child.payload, child.error, files)
+    if failure:
+        return [], failure
+    answers = child.payload["results"]
+    if len(answers) != probes or not all(isinstance(a, list) for a in answers):
+        return [], "the answer had an unexpected form"
+    return answers, None
+
+
+def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
+                    broken: dict[str, str]) -> PartResult:
+    """One part in a sandboxed child of its own."""
+    failure = _precondition(part.files, files, broken)
+    if failure:
+        return _unit_verdicts(part, failure, [], 0.0, files)
+    request = {"files": part.files, "probes": [{"probe": part.probe, "cases": _cases(part)}]}
+    child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=min(limits.wall_seconds,
+                                                                                   part.wall_seconds)))
+    answers, failure = _probe_answers(child, files, 1)
+    return _unit_verdicts(part, failure, answers[0] if answers else [], child.wall_seconds, files)
+
+
+def grade_unit_group(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits,
+                     broken: dict[str, str]) -> dict[str, PartResult] | None:
+    """Parts that load the same student files, in one sandboxed child: one interpreter start and one torch
+    import for all of them, where each would cost about two seconds. None when that child failed as a
+    whole (a crash, a timeout, an answer of the wrong form): the caller then grades each part in a child of
+    its own, so that the failure costs only the part that caused it. A file that does not import fails
+    every part of the group alike."""
+    failure = _precondition(parts[0].files, files, broken)
+    if failure:
+        return {part.id: _unit_verdicts(part, failure, [], 0.0, files) for part in parts}
+    request = {"files": parts[0].files, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
+    wall = min(limits.wall_seconds, max(part.wall_seconds for part in parts))
+    child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=wall))
+    answers, failure = _probe_answers(child, files, len(parts))
+    if failure and child.payload is not None and child.payload.get("status") == "import_error":
+        answers = [[] for _ in parts]
+    elif failure:
+        return None
+    seconds = child.wall_seconds / len(parts)  # the child's time, shared out evenly
+    return {part.id: _unit_verdicts(part, failure, answer, seconds, files) for part, answer in zip(parts, answers)}
+
+
 def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
                  seed: int = learning.LEARNING_SEED) -> tuple[float | None, str | None, sandbox.ChildResult]:
     """Train the part's algorithm in a sandboxed child and measure its networks here: (the metric, why
     there is none, the child)."""
     folder, _ = learning.learning_inputs()
     check = learning.CHECKS[part_id]
-    request = {"probe": "learn", "files": check.files, "cases": [learning.learning_case(part_id, seed)]}
+    request = {"files": check.files, "probes": [{"probe": "learn", "cases": [learning.learning_case(part_id, seed)]}]}
     child = sandbox.run_child(request, files, [folder], limits)
-    failure = _child_failure(child.payload, child.error, files)
+    answers, failure = _probe_answers(child, files, 1)
     if failure is None:
-        result = child.payload["results"][0] if child.payload["results"] else None
+        result = answers[0][0] if answers[0] else None
         failure = _case_failure(result, {}, lambda s, r: None, files)
     if failure:
         return None, failure, child
@@ -230,20 +272,16 @@ def _planned(parts: list[str] | None, course: course_config.Course) -> list[tupl
     does not assign keeps its checks' own weights as points)."""
     wanted = course.graded if parts is None else parts
     points = {entry: course.points(entry) for entry in course.graded}
-    unit = [("unit", with_points(p, points.get(p.id, p.points)), points.get(p.id, p.points))
-            for p in unit_parts() if p.id in wanted]
+    groups: dict[tuple, list[Part]] = {}
+    for p in unit_parts():
+        if p.id in wanted:
+            groups.setdefault(tuple(p.files), []).append(with_points(p, points.get(p.id, p.points)))
     learn = [("learning", p, points.get(p, learning.CHECKS[p].points)) for p in learning.CHECKS if p in wanted]
-    return learn + unit  # the long ones first
+    return learn + [("unit", group, None) for group in groups.values()]  # the long ones first
 
 
-def _part_id(job) -> str:
-    kind, part, _ = job
-    return part if kind == "learning" else part.id
-
-
-def _failed_part(job) -> PartResult:
+def _failed_part(kind: str, part, points: float | None) -> PartResult:
     """A part the grader itself could not grade: zero, with a message, and the other parts keep theirs."""
-    kind, part, points = job
     if kind == "learning":
         check = learning.CHECKS[part]
         return PartResult([TestResult(part, f"Part {part} (learning check): {check.what}", 0, points,
@@ -252,22 +290,46 @@ def _failed_part(job) -> PartResult:
                        for c in part.checks])
 
 
-def _run_job(job, files, limits, broken) -> PartResult:
-    kind, part, points = job
+def _failed_job(job) -> dict[str, PartResult]:
+    kind, parts, points = job
+    if kind == "learning":
+        return {parts: _failed_part(kind, parts, points)}
+    return {part.id: _failed_part(kind, part, None) for part in parts}
+
+
+def _guarded(part_id: str, grade_part, *args) -> PartResult | None:
     try:
-        if kind == "unit":
-            return grade_unit_part(part, files, limits, broken)
-        return grade_learning_part(part, files, limits, broken, points)
+        return grade_part(*args)
     except Exception:  # noqa: BLE001 - the grader's own bug in one part: that part only
-        print(f"grading part {_part_id(job)} failed:\n{traceback.format_exc()}", file=sys.stderr)
-        return _failed_part(job)
+        print(f"grading part {part_id} failed:\n{traceback.format_exc()}", file=sys.stderr)
+        return None
+
+
+def _run_job(job, files, limits, broken) -> dict[str, PartResult]:
+    kind, parts, points = job
+    if kind == "learning":
+        result = _guarded(parts, grade_learning_part, parts, files, limits, broken, points)
+        return {parts: result or _failed_part(kind, parts, points)}
+    if len(parts) > 1:
+        grouped = _guarded("/".join(p.id for p in parts), grade_unit_group, parts, files, limits, broken)
+        if grouped is not None:
+            return grouped
+    return {part.id: _guarded(part.id, grade_unit_part, part, files, limits, broken) or _failed_part(kind, part, None)
+            for part in parts}
 
 
 def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[str] | None = None,
           limits: sandbox.Limits | None = None) -> dict:
     """Grade and write `out` (Gradescope format): the parts course.toml assigns (or `parts`), each worth
     its points there. Never raises for anything the submission does; if the grader itself fails, the
-    results still hold every part graded before."""
+    results still hold every part graded before. The grader's own torch work (the reference's answers, the
+    measurements) runs on one thread, as its children do: `jobs` of them already share the cores."""
+    with torch_threads(1):
+        return _grade(submission, out, jobs, parts, limits)
+
+
+def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | None,
+           limits: sandbox.Limits | None) -> dict:
     start = time.monotonic()
     limits = limits or sandbox.Limits()
     graded: dict[str, PartResult] = {}
@@ -292,14 +354,15 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
                 planned += jobs_of_kind
             except Exception:  # noqa: BLE001 - the grader's own inputs failed: those parts only
                 print(f"preparing the {kind} parts failed:\n{traceback.format_exc()}", file=sys.stderr)
-                graded.update({_part_id(job): _failed_part(job) for job in jobs_of_kind})
+                for job in jobs_of_kind:
+                    graded.update(_failed_job(job))
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            futures = {_part_id(job): (job, pool.submit(_run_job, job, files, limits, broken)) for job in planned}
-            for part_id, (job, future) in futures.items():
+            futures = [(job, pool.submit(_run_job, job, files, limits, broken)) for job in planned]
+            for job, future in futures:
                 try:
-                    graded[part_id] = future.result()
-                except Exception:  # noqa: BLE001 - as in _run_job, one part only
-                    graded[part_id] = _failed_part(job)
+                    graded.update(future.result())
+                except Exception:  # noqa: BLE001 - as in _run_job, its parts only
+                    graded.update(_failed_job(job))
     except SubmissionError as err:
         return _finish({"score": 0, "tests": [], "output": f"The submission could not be read: {err}"}, start, out)
     except Exception:  # noqa: BLE001 - the grader's own failure still writes what was graded

@@ -1,12 +1,18 @@
 import importlib.util
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+import torch
 
 from offrl.data import DEFAULT_DATASET as DATASET
 
 ROOT = Path(__file__).resolve().parents[1]
+# one torch thread in the tests' own processes, as in the kit's entry points: pytest-xdist runs a worker per
+# core, and threads that wait on each other under load cost many times their work
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
@@ -21,6 +27,29 @@ def embedded():
     from offrl.data import load_transitions
 
     return load_transitions(DATASET)
+
+
+@pytest.fixture
+def grader_tmp(tmp_path, monkeypatch):
+    """The grader's temporary folders (its children's staging) made in a folder of this test alone, so that
+    what a grading leaves there is this test's, whatever else grades beside it."""
+    folder = Path(tempfile.mkdtemp(prefix="offrl-test-tmp-"))
+    folder.chmod(0o755)  # like /tmp: a child's uid must reach its own staging folder inside
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    yield folder
+    monkeypatch.undo()
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+# the longest files first (a fresh install, the nbgrader course, the grader's attacks, the stitching run):
+# pytest-xdist hands out files in collection order, so none of them starts last and runs alone
+LONGEST_FIRST = ("test_handout.py", "test_autograder.py", "test_grader_trust.py", "test_notebooks.py",
+                 "test_learning.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))  # stable: the rest keep their order
 
 
 def _public_helpers():

@@ -1,4 +1,5 @@
-"""Helpers for the autograder's tests: scores per part, the Gradescope format, leftover child processes."""
+"""Helpers for the autograder's tests: scores per part, the Gradescope format, leftover child processes and
+folders (those of this test process alone, when pytest-xdist runs another beside it)."""
 
 from __future__ import annotations
 
@@ -43,9 +44,37 @@ def words_not_from_the_grader(text: str) -> set[str]:
     return set(re.findall(r"[A-Za-z_]+", re.sub(r"\d+(\.\d+)?(e[-+]?\d+)?", " ", text))) - known
 
 
+def _parents() -> dict[int, int]:
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        try:
+            parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+    return parents
+
+
+def _another_workers(pid: int, parents: dict[int, int]) -> bool:
+    """Whether `pid` lies below the pytest-xdist session but not below this worker: the live grading of a test
+    that another worker is running. What this worker's gradings leave behind is below this worker or, once
+    it escaped, below init."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return False
+    me, session, seen = os.getpid(), os.getppid(), set()
+    while pid not in seen and pid > 1:
+        seen.add(pid)
+        if pid == me:
+            return False
+        if pid == session:
+            return True
+        pid = parents.get(pid, 0)
+    return False
+
+
 def leftover_children() -> list[str]:
-    """Live (not zombie) processes of the grader's children: their uid range, or child.py in their command."""
-    left = []
+    """Live (not zombie) processes of this test process's grader children: their uid range, or child.py in
+    their command."""
+    left, parents = [], _parents()
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
             continue
@@ -60,5 +89,6 @@ def leftover_children() -> list[str]:
             continue
         if "autograder/child.py" in cmdline or "offrl-grader/child.py" in cmdline or \
                 isolation.CHILD_UID_BASE <= uid < isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT:
-            left.append(cmdline)
+            if not _another_workers(int(entry.name), parents):
+                left.append(cmdline)
     return left

@@ -7,7 +7,6 @@ import subprocess
 import sys
 import time
 import zipfile
-from pathlib import Path
 
 import pytest
 
@@ -146,7 +145,7 @@ def test_zip_submission_with_a_top_folder(tmp_path):
 
 
 @pytest.mark.parametrize("name, file, code", HOSTILE, ids=[h[0] for h in HOSTILE])
-def test_hostile_submission_is_contained(tmp_path, name, file, code):
+def test_hostile_submission_is_contained(tmp_path, grader_tmp, name, file, code):
     out = tmp_path / "results" / "results.json"
     hidden = ROOT / "autograder"
     code = code.format(results=str(out), solutions=str(ROOT / "solutions"), hidden=str(hidden))
@@ -165,8 +164,7 @@ def test_hostile_submission_is_contained(tmp_path, name, file, code):
     for secret in ("np.add.reduceat(rewards, first_steps)", "GRADING_SEED", "BEGIN SOLUTION", "def unit_parts"):
         assert secret not in feedback
     assert leftover_children() == []
-    recent = [p for p in Path("/tmp").iterdir() if p.stat().st_mtime > time.time() - 60]
-    assert not any(p.name.startswith("offrl-child-") for p in recent)
+    assert not any(p.name.startswith("offrl-child-") for p in grader_tmp.iterdir())
 
 
 def test_an_exception_is_reported_by_type_and_line_only(tmp_path):

@@ -291,13 +291,13 @@ CRAFTED = {
     """,
     "a number with 100,000 digits": """
         import json
-        json.dumps = lambda obj, **kw: '{"status": "ok", "results": [{"ok": true, "out": {"kind": "array", ' \\
-            '"shape": [1], "values": [' + "9" * 100_000 + ']}}]}'
+        json.dumps = lambda obj, **kw: '{"status": "ok", "results": [[{"ok": true, "out": {"kind": "array", ' \\
+            '"shape": [1], "values": [' + "9" * 100_000 + ']}}]]}'
     """,
     "answers that are not flat numbers": """
         import json
-        json.dumps = lambda obj, **kw: '{"status": "ok", "results": [' + ','.join(
-            ['{"ok": true, "out": {"kind": "array", "shape": [[1]], "values": [[1, 2], {"a": 1}]}}'] * 8) + ']}'
+        json.dumps = lambda obj, **kw: '{"status": "ok", "results": [[' + ','.join(
+            ['{"ok": true, "out": {"kind": "array", "shape": [[1]], "values": [[1, 2], {"a": 1}]}}'] * 8) + ']]}'
     """,
 }
 
@@ -309,6 +309,40 @@ def test_a_crafted_answer_costs_its_own_part_only(tmp_path, name):
     valid_gradescope(results)
     scores = by_part(results)
     assert scores["1a"][0] == 0 and scores["2a"][0] == scores["2a"][1], summary_table(results)
+
+
+def test_a_part_that_ends_the_shared_child_costs_that_part_only(tmp_path):
+    """1a-1c share one child (they load the same file); a function that ends the process, or hangs, takes
+    that child down with the other parts' answers in it. Each part is then graded in a child of its own:
+    the others keep every point, the guilty part gets a reason of its own."""
+    limits = sandbox.Limits(wall_seconds=15, cpu_seconds=15)
+    for name, body in (("ends", "import os\n    os._exit(0)"), ("hangs", "while True:\n        pass")):
+        code = f"def filter_top_trajectories(*args, **kwargs):\n    {body}"
+        results = grade(with_module_code(tmp_path / name, "filtered_bc.py", code), None, parts=["1a", "1b", "1c"],
+                        limits=limits)
+        scores = by_part(results)
+        assert scores["1a"][0] == scores["1a"][1] and scores["1c"][0] == scores["1c"][1], summary_table(results)
+        assert scores["1b"][0] == 0
+        reason = {"ends": "exited before answering", "hangs": "timed out"}[name]
+        assert all(reason in t["output"] for t in results["tests"] if t["number"] == "1b"), summary_table(results)
+    assert leftover_children() == []
+
+
+@pytest.mark.parametrize("lists, passing", [("[obj['results'][0]]", ["1a", "1b", "1c"]),
+                                             ("[obj['results'][0]] * len(obj['results'])", ["1a"])],
+                         ids=["one list where three were asked", "the first part's list for every part"])
+def test_a_group_answer_lends_no_part_another_parts_numbers(tmp_path, lists, passing):
+    """A group answer of the wrong form is graded again part by part (alone, each list is the part's own);
+    one of the right form is judged list by list against each part's own reference."""
+    forged = f"""
+        import json
+        _dumps = json.dumps
+        json.dumps = lambda obj, **kw: _dumps({{"status": "ok", "results": {lists}}})
+    """
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", forged), None, parts=["1a", "1b", "1c"])
+    scores = by_part(results)
+    assert [p for p in ("1a", "1b", "1c") if scores[p][0] == scores[p][1]] == passing, summary_table(results)
+    assert all(scores[p][0] == 0 for p in ("1a", "1b", "1c") if p not in passing)
 
 
 LITTER = """
@@ -337,12 +371,10 @@ LITTER = """
 """
 
 
-def test_a_deep_tree_and_a_full_folder_left_behind_cost_nothing(tmp_path):
-    before = {p.name for p in Path("/tmp").iterdir() if p.name.startswith("offrl-child-")}
+def test_a_deep_tree_and_a_full_folder_left_behind_cost_nothing(tmp_path, grader_tmp):
     results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", LITTER), None, parts=["1a", "2a"])
     assert results["score"] == sum(t["max_score"] for t in results["tests"]), summary_table(results)
-    after = {p.name for p in Path("/tmp").iterdir() if p.name.startswith("offrl-child-")}
-    assert after <= before and leftover_children() == []
+    assert list(grader_tmp.iterdir()) == [] and leftover_children() == []
 
 
 def test_one_parts_grader_failure_costs_no_other_part(tmp_path, monkeypatch):

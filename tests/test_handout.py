@@ -100,7 +100,11 @@ def _jupyter_serves(command: str, folder: Path, env: dict) -> str:
                 break
     finally:
         os.killpg(server.pid, signal.SIGTERM)
-        server.wait(30)
+        try:
+            server.wait(30)
+        except subprocess.TimeoutExpired:  # a server slow to shut down on a busy machine
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(30)
     return "".join(seen)
 
 

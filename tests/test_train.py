@@ -9,7 +9,7 @@ import pytest
 from conftest import DATASET, ROOT
 from offrl import impl
 from offrl.data import PRESET_FILE, DatasetError, dataset_path
-from offrl.train import ALGOS, main, make_config, train
+from offrl.train import ALGOS, main, make_config, train, train_many
 
 SHORT = dict(steps=60, eval_every=30, eval_episodes=2)
 
@@ -41,6 +41,27 @@ def test_same_seed_same_run_other_seed_other_run(tmp_path):
     assert keep(_rows(tmp_path / "a")) == keep(_rows(tmp_path / "b"))
     assert keep(_rows(tmp_path / "a")) != keep(_rows(tmp_path / "c"))
     assert a["return"] == b["return"]
+
+
+def test_runs_over_worker_processes_match_runs_one_after_another(tmp_path, capsys):
+    runs = lambda folder: [dict(algo=algo, seed=seed, out=str(tmp_path / folder / f"{algo}{seed}"), steps=250,
+                                eval_every=125, eval_episodes=2) for algo, seed in (("iql", 0), ("awr", 1), ("iql", 2))]
+    parallel = train_many(runs("parallel"), workers=2, desc="test")
+    serial = train_many(runs("serial"), workers=1, desc="test")
+    assert [(f["algo"], f["seed"]) for f in parallel] == [("iql", 0), ("awr", 1), ("iql", 2)]
+    keep = lambda rows: [{k: v for k, v in r.items() if "seconds" not in k} for r in rows]
+    for p, s in zip(parallel, serial):
+        assert p["return"] == s["return"]
+        assert keep(_rows(tmp_path / "parallel" / f"{p['algo']}{p['seed']}")) == \
+            keep(_rows(tmp_path / "serial" / f"{s['algo']}{s['seed']}"))
+    bars = capsys.readouterr().out
+    assert "test: 3 runs on 2 workers" in bars and "750/750" in bars  # one bar over every run's steps
+
+
+def test_a_failing_run_among_many_raises_its_own_error(tmp_path):
+    good = dict(algo="bc", steps=20, eval_every=20, eval_episodes=1, out=str(tmp_path / "good"))
+    with pytest.raises(ValueError, match="has no field"):
+        train_many([good, {**good, "overrides": {"no_such_field": 1}, "out": str(tmp_path / "bad")}], workers=2)
 
 
 def test_cli_exposes_config_fields_and_applies_them(tmp_path, capsys):

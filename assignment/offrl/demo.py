@@ -15,35 +15,16 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import multiprocessing as mp
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from offrl.data import DEFAULT_DATASET, dataset_path, load_metadata, reference_curves_path
+from offrl.train import default_workers, train_many
 
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # longest first, so the pool finishes together
-_progress_queue = None
-
-
-def _init_worker(queue) -> None:
-    import torch
-
-    global _progress_queue
-    _progress_queue = queue
-    torch.set_num_threads(1)
-
-
-def _run(job: dict) -> dict:
-    from offrl.train import train
-
-    return train(**job, progress=False, on_progress=_progress_queue.put)
-
-
 def read_curve(run_dir: Path) -> dict:
     with open(run_dir / "progress.csv") as f:
         rows = list(csv.DictReader(f))
@@ -57,31 +38,10 @@ def dataset_summary(dataset: str) -> dict:
 
 
 def run_all(algos, seeds, dataset, impl, steps, eval_every, eval_episodes, out: Path, jobs: int) -> list[dict]:
-    work = [{"algo": a, "seed": s, "dataset": dataset, "impl": impl, "steps": steps, "eval_every": eval_every,
+    runs = [{"algo": a, "seed": s, "dataset": dataset, "impl": impl, "steps": steps, "eval_every": eval_every,
              "eval_episodes": eval_episodes, "out": str(out / "runs" / a / f"seed{s}")}
             for s in seeds for a in algos]
-    ctx = mp.get_context("spawn")
-    queue = ctx.Manager().Queue()
-    finals = []
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                             initargs=(queue,)) as pool, \
-            tqdm(total=steps * len(work), desc=f"demo: {len(work)} runs on {jobs} workers", unit="step",
-                 dynamic_ncols=True, file=sys.stdout) as bar:
-        futures = {pool.submit(_run, job): job for job in work}
-        pending = set(futures)
-        while pending:
-            while not queue.empty():
-                bar.update(queue.get())
-            done = {f for f in pending if f.done()}
-            for f in done:
-                finals.append(f.result())  # a failed run raises here, with its own traceback
-                bar.set_postfix_str(f"last: {finals[-1]['algo']} seed {finals[-1]['seed']} "
-                                    f"score {finals[-1]['normalized_score']:.0f}")
-            pending -= done
-            time.sleep(0.2)
-        while not queue.empty():
-            bar.update(queue.get())
-    return finals
+    return train_many(runs, jobs, desc="demo")
 
 
 def summarize(finals: list[dict], algos, seeds, data_summary: dict, wall: float) -> dict:
@@ -142,7 +102,8 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=15_000)
     parser.add_argument("--eval-every", type=int, default=2_500)
     parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--jobs", type=int, default=2, help="parallel worker processes")
+    parser.add_argument("--jobs", type=int, default=default_workers(),
+                        help="parallel worker processes (default: one per core)")
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument("--save-reference", action="store_true",

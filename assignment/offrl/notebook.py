@@ -1,6 +1,8 @@
 """Helpers for the notebooks: quick or full mode, training runs as curves, figures saved as PNG.
 
     OFFRL_QUICK=1      run every experiment short, on one seed (what CI does; a few minutes in all)
+
+Full mode spreads a cell's runs over one worker process per core (`offrl.train.train_many`).
     OFFRL_IMPL=...     which student files the notebooks use: `assignment` (yours, the default), `solutions`
                        (the instructors' reference) or a folder
 """
@@ -13,16 +15,20 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+import torch
 
 from offrl import impl as impl_loader
 from offrl.data import DEFAULT_DATASET, PRESET_FILE, dataset_path, kit_root, load_metadata, reference_curves_path
 from offrl.demo import read_curve
-from offrl.train import train
+from offrl.train import DEFAULT_THREADS, train_many
 
 QUICK = os.environ.get("OFFRL_QUICK", "0") == "1"
 IMPL = os.environ.get("OFFRL_IMPL", "assignment")
 FIGURES = Path("figures")
 RUNS = Path("runs")
+# training in the notebook's own process (not only in `runs`' workers) at offrl.train's thread count: on a
+# busy laptop more torch threads wait on each other
+torch.set_num_threads(DEFAULT_THREADS)
 
 
 def steps(full: int, quick: int) -> int:
@@ -41,14 +47,35 @@ def student():
 def run(algo: str, n_steps: int, seed_list, overrides: dict | None = None, tag: str = "",
         dataset: str = DEFAULT_DATASET, eval_episodes: int | None = None) -> list[dict]:
     """Train `algo` once per seed with the notebook's implementation; return one curve per seed."""
-    curves = []
-    eval_every = max(n_steps // 8, 1)
-    for seed in seed_list:
-        out = RUNS / f"{algo}{tag}" / f"seed{seed}"
-        final = train(algo, dataset=dataset, impl=IMPL, steps=n_steps, seed=seed, eval_every=eval_every,
-                      eval_episodes=eval_episodes or (5 if QUICK else 20), out=out, overrides=overrides,
-                      progress=True)
-        curves.append({"seed": seed, "out": str(out), "final": final, **read_curve(out)})
+    return runs({None: dict(algo=algo, n_steps=n_steps, seed_list=seed_list, overrides=overrides, tag=tag,
+                            dataset=dataset, eval_episodes=eval_episodes)})[None]
+
+
+def sweep(algo: str, n_steps: int, grid: dict, seed_list=(0,), dataset: str = DEFAULT_DATASET) -> dict:
+    """Config fields changed one at a time, every run at once: `grid` is {field: values};
+    returns {(field, value): one curve per seed}, the other fields at the dataset's preset."""
+    return runs({(field, v): dict(algo=algo, n_steps=n_steps, seed_list=seed_list, overrides={field: v},
+                                  tag=f"_{field}{v:g}", dataset=dataset)
+                 for field, values in grid.items() for v in values})
+
+
+def runs(experiments: dict) -> dict:
+    """Several experiments at once, their runs spread over one worker process per core under one progress
+    bar (the same numbers as one after another): {key: dict of `run`'s arguments} -> {key: one curve per seed}."""
+    jobs = []
+    for key, e in experiments.items():
+        n_steps = e["n_steps"]
+        for seed in e["seed_list"]:
+            jobs.append((key, dict(algo=e["algo"], dataset=str(e.get("dataset", DEFAULT_DATASET)), impl=IMPL,
+                                   steps=n_steps, seed=seed, eval_every=max(n_steps // 8, 1),
+                                   eval_episodes=e.get("eval_episodes") or (5 if QUICK else 20),
+                                   out=str(RUNS / f"{e['algo']}{e.get('tag', '')}" / f"seed{seed}"),
+                                   overrides=e.get("overrides"))))
+    # quick mode's runs are shorter than a worker's start: they run here, with the same numbers
+    finals = train_many([job for _, job in jobs], workers=1 if QUICK else None, desc="notebook")
+    curves = {key: [] for key in experiments}
+    for (key, job), final in zip(jobs, finals):
+        curves[key].append({"seed": job["seed"], "out": job["out"], "final": final, **read_curve(Path(job["out"]))})
     return curves
 
 
@@ -106,8 +133,6 @@ def make_dataset(name: str, episodes: int, **generate) -> Path:
 
 def load_policy(run_dir: str | Path):
     """The final policy a run saved (policy.pt), rebuilt with the run's network size."""
-    import torch
-
     from offrl.networks import GaussianPolicy
 
     run_dir = Path(run_dir)

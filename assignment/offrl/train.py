@@ -15,6 +15,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import os
 import random
 import sys
 import time
@@ -49,6 +50,8 @@ ALGOS = {
 # keeps the cores busy (a laptop with a browser open) two threads wait on each other and run 10x or more
 # slower than one (`make bench` measures both).
 DEFAULT_THREADS = 1
+DEFAULT_STEPS = 20_000
+PROGRESS_EVERY = 100  # steps between a run's reports to `train_many`'s progress bar
 EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
 
 
@@ -101,7 +104,7 @@ def pick_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
-def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", steps: int = 20_000, seed: int = 0,
+def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", steps: int = DEFAULT_STEPS, seed: int = 0,
           eval_every: int = 2_500, eval_episodes: int = 20, out: str | Path | None = None,
           overrides: dict | None = None, device: str = "auto", progress: bool = True,
           on_progress: Callable[[int], None] | None = None, threads: int | None = DEFAULT_THREADS) -> dict:
@@ -146,6 +149,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
             return result
 
         result = evaluate(0, {})
+        reported = 0
         bar = tqdm(total=steps, desc=f"{algo} seed {seed}", disable=not progress, dynamic_ncols=True, file=sys.stdout)
         for step in range(1, steps + 1):
             tick = time.perf_counter()
@@ -155,8 +159,9 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
                 result = evaluate(step, metrics)
                 bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
             bar.update(1)
-            if on_progress and step % 500 == 0:
-                on_progress(500)
+            if on_progress and (step % PROGRESS_EVERY == 0 or step == steps):
+                on_progress(step - reported)
+                reported = step
         bar.close()
         torch.save(agent.policy.state_dict(), out / "policy.pt")
         np.savez_compressed(out / "rollouts.npz", *result.paths, successes=result.successes)
@@ -166,6 +171,60 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
                  "out": str(out)}
         (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
         return final
+
+
+def default_workers() -> int:
+    """One worker process per core this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+_progress_queue = None  # a worker's line to the parent's progress bar
+
+
+def _init_worker(queue) -> None:
+    global _progress_queue
+    _progress_queue = queue
+    torch.set_num_threads(1)
+
+
+def _train_in_worker(run: dict) -> dict:
+    return train(**run, progress=False, threads=1, on_progress=_progress_queue.put)
+
+
+def train_many(runs: list[dict], workers: int | None = None, desc: str = "training") -> list[dict]:
+    """Several `train` runs (each a dict of its keyword arguments) spread over worker processes, one torch
+    thread each, under one progress bar over all their steps; returns their finals in the order of `runs`.
+
+    A run's results do not depend on where it ran: `workers=1` trains them one after another in this
+    process, with the same numbers. The first run that fails raises here, with its own traceback."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    workers = max(1, min(workers or default_workers(), len(runs)))
+    total = sum(run.get("steps", DEFAULT_STEPS) for run in runs)
+    with tqdm(total=total, desc=f"{desc}: {len(runs)} run{'s' * (len(runs) != 1)} on {workers} "
+              f"worker{'s' * (workers != 1)}", unit="step", dynamic_ncols=True, file=sys.stdout) as bar:
+        if workers == 1:
+            return [train(**run, progress=False, threads=1, on_progress=bar.update) for run in runs]
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
+                futures = [pool.submit(_train_in_worker, run) for run in runs]
+                pending = set(futures)
+                while pending:
+                    done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                    while not queue.empty():
+                        bar.update(queue.get())
+                    for future in done:
+                        if future.exception() is not None:
+                            pool.shutdown(wait=False, cancel_futures=True)
+                        final = future.result()
+                        bar.set_postfix_str(f"last: {final['algo']} seed {final['seed']} "
+                                            f"score {final['normalized_score']:.0f}")
+                while not queue.empty():
+                    bar.update(queue.get())
+                return [future.result() for future in futures]
 
 
 def write_progress(path: Path, rows: list[dict]) -> None:
@@ -194,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(parents=[base], description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=20_000, help="gradient steps")
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="gradient steps")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-every", type=int, default=2_500)
     parser.add_argument("--eval-episodes", type=int, default=20)
