@@ -26,6 +26,7 @@ def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str,
 
     files = {name: (kit_root() / "solutions" / name).read_bytes() for name in STUDENT_FILES}
     limits = sandbox.Limits(wall_seconds=300, cpu_seconds=300)
+    learning.learning_inputs()  # made once, before the threads (each would otherwise make its own folder)
 
     def measure(run: tuple[str, int]) -> float:
         part_id, seed = run

@@ -220,3 +220,14 @@ def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
                            cwd=root / "source", env={**env, "PYTHONPATH": str(root / "source" / "assignment")},
                            capture_output=True, text=True).stdout
     assert where.count(str(root / "source")) == 2, where  # the zip's own copies, not the checkout's
+
+
+def test_calibration_over_parallel_children_reproduces_the_committed_values():
+    """`make calibrate` runs the reference's learning checks two at a time; the values are those of the
+    committed thresholds.json, measured one after another."""
+    from autograder import calibrate, learning
+
+    committed = learning.thresholds()["4a"]
+    seeds = committed["seeds"][:2]
+    measured = calibrate.measure_reference([("4a", seed) for seed in seeds], jobs=2)
+    assert [round(measured["4a", seed], 4) for seed in seeds] == committed["reference"][:2]

@@ -22,6 +22,7 @@ import torch
 from offrl import impl as impl_loader
 from offrl.data import DEFAULT_DATASET, Normalizer, load_metadata, load_transitions
 from offrl.evaluation import EVAL_ENVS, evaluate_policy
+from offrl.networks import GaussianPolicy
 from offrl.train import ALGOS, make_config, make_eval_envs
 
 
@@ -128,11 +129,15 @@ def main(argv=None) -> int:
               f"{floors[hidden]['step_mflop']:.0f} MFLOP a step) allow at most "
               f"{floors[hidden]['steps_per_second']:.0f} steps/s{share}", flush=True)
     evaluation = {}
-    for envs in (1, EVAL_ENVS):  # an untrained policy: every episode runs its full 120 decisions
+    torch.manual_seed(0)  # an untrained policy: every episode runs its full 120 decisions
+    policy = GaussianPolicy(data.observations.shape[1], data.actions.shape[1], args.hidden[0])
+    for envs in (1, EVAL_ENVS):
+        made = make_eval_envs(metadata, envs)  # once per run in training: not timed
         start = time.perf_counter()
-        result = evaluate_policy(agent.policy, make_eval_envs(metadata, envs), normalizer, 20, 0)
+        result = evaluate_policy(policy, made, normalizer, 20, 0)
         evaluation[envs] = round(time.perf_counter() - start, 2)
-        print(f"one evaluation (20 episodes, {sum(len(p) - 1 for p in result.paths)} decisions) on {envs} env(s): "
+        print(f"one evaluation of an untrained 2x{args.hidden[0]} policy (20 episodes, "
+              f"{sum(len(p) - 1 for p in result.paths)} decisions) on {envs} env(s): "
               f"{evaluation[envs]:.2f} s", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"updates": rows, "iql_matmul_floor": floors,

@@ -203,7 +203,8 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
     workers = max(1, min(workers or default_workers(), len(runs)))
     total = sum(run.get("steps", DEFAULT_STEPS) for run in runs)
     with tqdm(total=total, desc=f"{desc}: {len(runs)} run{'s' * (len(runs) != 1)} on {workers} "
-              f"worker{'s' * (workers != 1)}", unit="step", dynamic_ncols=True, file=sys.stdout) as bar:
+              f"worker{'s' * (workers != 1)}", unit="step", dynamic_ncols=True, file=sys.stdout,
+              mininterval=1.0) as bar:
         if workers == 1:
             return [train(**run, progress=False, threads=1, on_progress=bar.update) for run in runs]
         ctx = mp.get_context("spawn")
