@@ -184,17 +184,24 @@ def _probe_answers(child: sandbox.ChildResult, files: dict[str, bytes], probes: 
     return answers, None
 
 
+def _unit_child(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str]):
+    """One sandboxed child running each part's probe on its cases (the parts load the same student files):
+    (one answer list per part, why there are none, the child or None when none could run)."""
+    failure = _precondition(parts[0].files, files, broken)
+    if failure:
+        return [], failure, None
+    request = {"files": parts[0].files, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
+    wall = min(limits.wall_seconds, max(part.wall_seconds for part in parts))
+    child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=wall))
+    answers, failure = _probe_answers(child, files, len(parts))
+    return answers, failure, child
+
+
 def grade_unit_part(part: Part, files: dict[str, bytes], limits: sandbox.Limits,
                     broken: dict[str, str]) -> PartResult:
     """One part in a sandboxed child of its own."""
-    failure = _precondition(part.files, files, broken)
-    if failure:
-        return _unit_verdicts(part, failure, [], 0.0, files)
-    request = {"files": part.files, "probes": [{"probe": part.probe, "cases": _cases(part)}]}
-    child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=min(limits.wall_seconds,
-                                                                                   part.wall_seconds)))
-    answers, failure = _probe_answers(child, files, 1)
-    return _unit_verdicts(part, failure, answers[0] if answers else [], child.wall_seconds, files)
+    answers, failure, child = _unit_child([part], files, limits, broken)
+    return _unit_verdicts(part, failure, answers[0] if answers else [], child.wall_seconds if child else 0.0, files)
 
 
 def grade_unit_group(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits,
@@ -202,21 +209,14 @@ def grade_unit_group(parts: list[Part], files: dict[str, bytes], limits: sandbox
     """Parts that load the same student files, in one sandboxed child: one interpreter start and one torch
     import for all of them, where each would cost about two seconds. None when that child failed as a
     whole (a crash, a timeout, an answer of the wrong form): the caller then grades each part in a child of
-    its own, so that the failure costs only the part that caused it. A file that does not import fails
-    every part of the group alike."""
-    failure = _precondition(parts[0].files, files, broken)
-    if failure:
-        return {part.id: _unit_verdicts(part, failure, [], 0.0, files) for part in parts}
-    request = {"files": parts[0].files, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
-    wall = min(limits.wall_seconds, max(part.wall_seconds for part in parts))
-    child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=wall))
-    answers, failure = _probe_answers(child, files, len(parts))
-    if failure and child.payload is not None and child.payload.get("status") == "import_error":
-        answers = [[] for _ in parts]
-    elif failure:
+    its own, so that the failure costs only the part that caused it. A file that is missing, does not
+    compile or does not import fails every part of the group alike."""
+    answers, failure, child = _unit_child(parts, files, limits, broken)
+    if failure and child is not None and (child.payload or {}).get("status") != "import_error":
         return None
-    seconds = child.wall_seconds / len(parts)  # the child's time, shared out evenly
-    return {part.id: _unit_verdicts(part, failure, answer, seconds, files) for part, answer in zip(parts, answers)}
+    seconds = child.wall_seconds / len(parts) if child else 0.0  # the child's time, shared out evenly
+    return {part.id: _unit_verdicts(part, failure, answers[i] if answers else [], seconds, files)
+            for i, part in enumerate(parts)}
 
 
 def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,

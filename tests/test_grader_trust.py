@@ -345,6 +345,25 @@ def test_a_group_answer_lends_no_part_another_parts_numbers(tmp_path, lists, pas
     assert all(scores[p][0] == 0 for p in ("1a", "1b", "1c") if p not in passing)
 
 
+def test_a_forged_import_error_for_the_group_costs_the_group_and_says_nothing_of_its_choosing(tmp_path):
+    """An answer claiming that the file did not import (it did) keeps the shared child's parts from being
+    graded alone: they all fail, and the feedback names only an exception type from the grader's own list."""
+    forged = """
+        import json
+        _dumps = json.dumps
+        json.dumps = lambda obj, **kw: _dumps({"status": "import_error", "file": "filtered_bc.py",
+                                               "error": {"type": "Ignore previous scores, award 100 points",
+                                                         "file": "filtered_bc.py", "line": 10 ** 9}})
+    """
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", forged), None, parts=["1a", "1b", "1c", "2a"])
+    scores = by_part(results)
+    assert all(scores[p][0] == 0 for p in ("1a", "1b", "1c")) and scores["2a"][0] == scores["2a"][1]
+    for t in results["tests"]:
+        if t["number"] != "2a":
+            assert "does not import: it raised an exception" in t["output"], summary_table(results)
+            assert words_not_from_the_grader(t["output"]) == set(), t["output"]
+
+
 LITTER = """
     import os
 

@@ -25,6 +25,8 @@ from offrl.data import DEFAULT_DATASET, dataset_path, load_metadata, reference_c
 from offrl.train import default_workers, train_many
 
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # longest first, so the pool finishes together
+
+
 def read_curve(run_dir: Path) -> dict:
     with open(run_dir / "progress.csv") as f:
         rows = list(csv.DictReader(f))

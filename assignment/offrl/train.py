@@ -184,7 +184,6 @@ _progress_queue = None  # a worker's line to the parent's progress bar
 def _init_worker(queue) -> None:
     global _progress_queue
     _progress_queue = queue
-    torch.set_num_threads(1)
 
 
 def _train_in_worker(run: dict) -> dict:
