@@ -18,7 +18,10 @@ NOTEBOOKS = ROOT / "notebooks" / "source"
 GRADINGS = ("automatic", "by hand", "notebooks")
 # What the code needs, whatever the course: IQL's update calls the student's own awr_weights and
 # weighted_bc_loss, and the learning checks train the student's three files.
-REQUIRES = {"3": ("2",), "4": ("1", "2", "3")}
+REQUIRES = {"3": ("2",), "4": ("1", "2", "3"), "7": ("2",), "9": ("2",)}
+# The optional parts (the lecture's other methods) and their student files: the student zip holds a file and
+# its public tests only when the course assigns its part.
+OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py"}
 
 
 class CourseError(ValueError):
@@ -54,6 +57,11 @@ class Course:
     def graded(self) -> list[str]:
         """Every automatically graded entry the course assigns, in order."""
         return [entry for part in self.parts if part.grading == "automatic" for entry in part.points]
+
+    @property
+    def optional_files(self) -> list[str]:
+        """The student files of the optional parts the course assigns."""
+        return [OPTIONAL_PARTS[part.id] for part in self.parts if part.id in OPTIONAL_PARTS]
 
     @property
     def automatic_total(self) -> float:

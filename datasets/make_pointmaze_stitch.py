@@ -49,22 +49,29 @@ def generate_episodes(episodes: int, horizon: int, max_hops: int, seed: int, noi
         target = targets[rng.integers(len(targets))] if target_cell is None else tuple(target_cell)
         controller = WaypointController(env, target, rng, noise_std=noise_std)
         obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"reset_cell": start})
-        observations, actions, rewards, terminations = [obs], [], [], []
-        for _ in range(horizon):
-            action = controller(obs)
-            obs, reward, terminated, _, _ = env.step(action)
-            observations.append(obs)
-            actions.append(action)
-            rewards.append(reward)
-            terminations.append(terminated)
-            if terminated:
-                break
-        truncations = [False] * len(actions)
-        truncations[-1] = not terminations[-1]
-        out.append({"observations": np.asarray(observations, np.float32), "actions": np.asarray(actions, np.float32),
-                    "rewards": np.asarray(rewards, np.float32), "terminations": np.asarray(terminations),
-                    "truncations": np.asarray(truncations), "start_cell": start, "target_cell": target, "id": i})
+        out.append({**record_episode(env, controller, obs, horizon), "start_cell": start, "target_cell": target,
+                    "id": i})
     return out
+
+
+def record_episode(env, controller, obs: np.ndarray, horizon: int) -> dict:
+    """One episode from `obs` (the env just reset): `controller(obs) -> action` for up to `horizon` decisions,
+    stopping at a terminal; its arrays, the last transition a truncation unless it is a terminal."""
+    observations, actions, rewards, terminations = [obs], [], [], []
+    for _ in range(horizon):
+        action = controller(obs)
+        obs, reward, terminated, _, _ = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        terminations.append(terminated)
+        if terminated:
+            break
+    truncations = [False] * len(actions)
+    truncations[-1] = not terminations[-1]
+    return {"observations": np.asarray(observations, np.float32), "actions": np.asarray(actions, np.float32),
+            "rewards": np.asarray(rewards, np.float32), "terminations": np.asarray(terminations),
+            "truncations": np.asarray(truncations)}
 
 
 def reference_scores(episodes: int, seed: int) -> dict[str, float]:
@@ -101,7 +108,9 @@ def summarize(episodes: list[dict], refs: dict, task: MazeTask) -> dict:
     }
 
 
-def write_minari(episodes: list[dict], out: Path, dataset_id: str, refs: dict, horizon: int, description: str):
+def write_minari(episodes: list[dict], out: Path, dataset_id: str, refs: dict, horizon: int, description: str,
+                 algorithm_name: str = "noisy BFS waypoint controller, 1-3 cell hops",
+                 code_permalink: str = "datasets/make_pointmaze_stitch.py"):
     import minari
     from minari.data_collector import EpisodeBuffer
 
@@ -117,8 +126,8 @@ def write_minari(episodes: list[dict], out: Path, dataset_id: str, refs: dict, h
     task_env = make_task_env(max_decisions=horizon)
     minari.create_dataset_from_buffers(
         dataset_id=dataset_id, buffer=buffers, env=task_env.spec, eval_env=make_task_env().spec,
-        algorithm_name="noisy BFS waypoint controller, 1-3 cell hops", author="offrl kit",
-        author_email="offrl@example.org", code_permalink="datasets/make_pointmaze_stitch.py",
+        algorithm_name=algorithm_name, author="offrl kit",
+        author_email="offrl@example.org", code_permalink=code_permalink,
         ref_min_score=refs["ref_min_score"], ref_max_score=refs["ref_max_score"],
         description=description, data_format="hdf5",
         requirements=["gymnasium-robotics==1.4.2", "mujoco==4.0.1"],

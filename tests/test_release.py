@@ -246,7 +246,7 @@ def test_the_committed_stubs_are_the_full_level():
     assert release.check(hints="full") == []
     drift = release.check(hints="minimal")
     assert drift == [f"assignment/{name} differs from what `make release HINTS=minimal` writes from solutions/{name}"
-                     for name in release.STUDENT_FILES]
+                     for name in release.STUB_FILES]
 
 
 def test_the_1b_hint_says_what_to_sort():
@@ -282,9 +282,28 @@ def test_a_minimal_zip_holds_the_minimal_stubs(tmp_path, monkeypatch):
     assert release.main(["zip", "--hints", "minimal", "--zip", str(path)]) == 0
     with zipfile.ZipFile(path) as z:
         inside = {name: z.read(f"offrl-homework/{name}").decode() for name in release.STUDENT_FILES}
-    assert inside == release.stubs("minimal") and "# HINT:" not in "".join(inside.values())
+    minimal = release.stubs("minimal")
+    assert inside == {name: minimal[name] for name in release.STUDENT_FILES}
+    assert "# HINT:" not in "".join(inside.values())
     assert release.zip_stub_problems(path, ("minimal",)) == [] and release.zip_stub_problems(path, ("full",))
     assert release.check(path) == []
+
+
+def test_an_optional_part_is_in_the_zip_only_when_the_course_assigns_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(release, "released_notebooks", lambda: {})
+    core = release.zip_members()
+    assert not [n for n in core if n in release.OPTIONAL_FILES or n.startswith(("tests/test_part7", "tests/test_part8",
+                                                                                  "tests/test_part9"))]
+    assert {"filtered_bc.py", "awr.py", "iql.py", "tests/test_part3_iql.py"} <= set(core)
+    monkeypatch.setattr(release, "assigned_optional_files", lambda: ["cql.py"])
+    with_cql = release.zip_members()
+    assert set(with_cql) - set(core) == {"cql.py", "tests/test_part8_cql.py"}
+    assert with_cql["cql.py"] == release.stubs()["cql.py"]
+    path = release.build_zip(tmp_path / "with_cql.zip")
+    assert release.zip_stub_problems(path, ("full",)) == []
+    monkeypatch.setattr(release, "assigned_optional_files", lambda: [])
+    assert release.zip_stub_problems(path, ("full",)) == [
+        "with_cql.zip holds offrl-homework/cql.py, a part the course does not assign"]
 
 
 def _public_tests(impl_dir, cwd):

@@ -1,6 +1,7 @@
 """Instructor tool: the student release is generated from the reference files in solutions/.
 
-    python tools/release.py release [--hints full|minimal]  # write assignment/{filtered_bc,awr,iql}.py
+    python tools/release.py release [--hints full|minimal]  # write assignment/{filtered_bc,awr,iql}.py and
+                                                            # the optional parts' awac.py, cql.py, rcbc.py
     python tools/release.py check [--hints full|minimal]    # fail on drift (committed stubs != generated at
                                                             # that hints level) or a leaked solution line
     python tools/release.py zip [--hints full|minimal]      # write dist/student-release.zip, its stubs at that
@@ -47,7 +48,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "assignment"))  # the kit's package, installed or not
 from offrl.data import reference_curves_path  # noqa: E402
-from offrl.impl import STUDENT_FILES  # noqa: E402
+from offrl.impl import OPTIONAL_FILES, STUDENT_FILES  # noqa: E402
+
+STUB_FILES = STUDENT_FILES + OPTIONAL_FILES  # every file generated from solutions/
 
 BEGIN, END = "# BEGIN SOLUTION", "# END SOLUTION"
 SCAFFOLD_BEGIN, SCAFFOLD_END = "# BEGIN SCAFFOLD", "# END SCAFFOLD"
@@ -202,7 +205,7 @@ def _mark_solution_only_imports(out: list[str], source: str, filename: str) -> l
 
 def splits(hints: str = DEFAULT_HINTS) -> dict[str, Split]:
     return {name: split((ROOT / "solutions" / name).read_text(), f"solutions/{name}", hints)
-            for name in STUDENT_FILES}
+            for name in STUB_FILES}
 
 
 def stubs(hints: str = DEFAULT_HINTS) -> dict[str, str]:
@@ -279,7 +282,7 @@ def drift(levels: tuple[str, ...] = (DEFAULT_HINTS,)) -> list[str]:
     """Problems unless the committed stubs are what `release --hints <level>` writes, for one of the levels."""
     generated = {level: stubs(level) for level in levels}
     committed = {}
-    for name in STUDENT_FILES:
+    for name in STUB_FILES:
         path = ROOT / "assignment" / name
         if not path.is_file():
             return [f"assignment/{name} is missing: run `make release`"]
@@ -288,19 +291,24 @@ def drift(levels: tuple[str, ...] = (DEFAULT_HINTS,)) -> list[str]:
         return []
     level = levels[0]
     return [f"assignment/{name} differs from what `make release HINTS={level}` writes from solutions/{name}"
-            for name in STUDENT_FILES if committed[name] != generated[level][name]]
+            for name in STUB_FILES if committed[name] != generated[level][name]]
 
 
 def zip_stub_problems(zip_path: Path, levels: tuple[str, ...] = HINT_LEVELS) -> list[str]:
-    """Problems unless the zip's three stubs are the generated ones at one of the levels."""
+    """Problems unless the zip's stubs (the core files and the assigned optional ones) are the generated ones
+    at one of the levels."""
+    expected = STUDENT_FILES + tuple(assigned_optional_files())
     with zipfile.ZipFile(zip_path) as z:
         names = set(z.namelist())
         inside = {name: z.read(f"{ZIP_ROOT}/{name}").decode(errors="replace")
-                  for name in STUDENT_FILES if f"{ZIP_ROOT}/{name}" in names}
-    missing = [name for name in STUDENT_FILES if name not in inside]
+                  for name in STUB_FILES if f"{ZIP_ROOT}/{name}" in names}
+    missing = [name for name in expected if name not in inside]
     if missing:
         return [f"{zip_path.name} lacks {ZIP_ROOT}/{name}" for name in missing]
-    if any(inside == stubs(level) for level in levels):
+    extra = sorted(set(inside) - set(expected))
+    if extra:
+        return [f"{zip_path.name} holds {ZIP_ROOT}/{name}, a part the course does not assign" for name in extra]
+    if any(inside == {name: stubs(level)[name] for name in expected} for level in levels):
         return []
     return [f"{zip_path.name}: its stubs are not what `release --hints {' or '.join(levels)}` generates"]
 
@@ -345,9 +353,17 @@ def student_pyproject() -> str:
     return text
 
 
+def assigned_optional_files() -> list[str]:
+    """The optional parts' student files that course.toml assigns."""
+    from autograder import course
+
+    return course.load().optional_files
+
+
 def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
-    """Archive name -> file on disk (or generated text). What a student needs and nothing else; the three
-    student files are generated from solutions/ at the hints level."""
+    """Archive name -> file on disk (or generated text). What a student needs and nothing else; the student
+    files are generated from solutions/ at the hints level. An optional part the course does not assign
+    leaves out its file and its public tests."""
     members: dict[str, Path | str] = {"pyproject.toml": student_pyproject(),
                                       "constraints.txt": ROOT / "constraints.txt"}
     assignment = ROOT / "assignment"
@@ -356,6 +372,12 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
                                       for part in path.relative_to(assignment).parts):
             members[str(path.relative_to(assignment))] = path
     members.update(stubs(hints))
+    assigned = assigned_optional_files()
+    for name in OPTIONAL_FILES:
+        if name not in assigned:
+            members.pop(name)
+            for test in (assignment / "tests").glob(f"test_part*_{name[:-3]}.py"):
+                members.pop(str(test.relative_to(assignment)))
     for path in sorted((ROOT / "datasets").rglob("*")):
         if path.is_file() and "__pycache__" not in path.parts:
             members[str(path.relative_to(ROOT))] = path

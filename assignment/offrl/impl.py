@@ -1,5 +1,6 @@
 """Loading an implementation of the student files: the reference (`solutions`), the student's
-(`assignment`), or any folder that holds `filtered_bc.py`, `awr.py` and `iql.py`."""
+(`assignment`), or any folder that holds `filtered_bc.py`, `awr.py` and `iql.py` (and, for the optional
+parts a course may assign, `awac.py`, `cql.py`, `rcbc.py`)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
-STUDENT_MODULES = ("filtered_bc", "awr", "iql")  # the student files, the one list of them
+STUDENT_MODULES = ("filtered_bc", "awr", "iql")  # the core student files, the one list of them
 STUDENT_FILES = tuple(f"{name}.py" for name in STUDENT_MODULES)
+OPTIONAL_MODULES = ("awac", "cql", "rcbc")  # the optional parts' files: loaded only when an algorithm needs one
+OPTIONAL_FILES = tuple(f"{name}.py" for name in OPTIONAL_MODULES)
+ALL_MODULES = STUDENT_MODULES + OPTIONAL_MODULES
 
 
 class ImplementationError(ImportError):
@@ -23,6 +27,16 @@ class Implementation:
     filtered_bc: ModuleType
     awr: ModuleType
     iql: ModuleType
+
+    def module(self, name: str) -> ModuleType:
+        """A core module, or an optional one imported from the same folder (with that folder's `awr.py`)."""
+        if name in STUDENT_MODULES:
+            return getattr(self, name)
+        if name not in OPTIONAL_MODULES:
+            raise ValueError(f"{name!r} is not a student file")
+        if not (self.source / f"{name}.py").is_file():
+            raise ImplementationError(f"{self.source} has no {name}.py (an optional part: see HOMEWORK.md)")
+        return load_modules(self.source, (name,))[name]
 
 
 def resolve(impl: str | Path) -> Path:
@@ -59,7 +73,7 @@ def load_modules(path: Path, names=STUDENT_MODULES) -> dict[str, ModuleType]:
     """
     path = Path(path).resolve()
     modules = {}
-    for name in STUDENT_MODULES:
+    for name in ALL_MODULES:
         sys.modules.pop(name, None)
     sys.path.insert(0, str(path))
     try:
@@ -77,6 +91,6 @@ def load_modules(path: Path, names=STUDENT_MODULES) -> dict[str, ModuleType]:
                     path=str(path / f"{name}.py")) from err
     finally:
         sys.path.remove(str(path))
-        for name in STUDENT_MODULES:
+        for name in ALL_MODULES:
             sys.modules.pop(name, None)
     return modules

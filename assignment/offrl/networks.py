@@ -39,6 +39,14 @@ class GaussianPolicy(nn.Module):
         z = (act - self.mean(obs)) / log_std.exp()
         return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """a ~ pi(.|s) by reparameterization, a = mean(s) + std * eps (gradient flows into the policy), and
+        log pi(a|s): ([B, A], [B]). Not clipped to [-1, 1], so that log pi is the density of a itself."""
+        log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        eps = torch.randn(obs.shape[0], self.log_std.shape[0], device=obs.device, dtype=obs.dtype)
+        act = self.mean(obs) + log_std.exp() * eps
+        return act, (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         mean = self.mean(obs)

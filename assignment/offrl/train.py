@@ -45,6 +45,10 @@ ALGOS = {
     "filtered_bc": ("filtered_bc", "FilteredBC", "FilteredBCConfig", {}),
     "awr": ("awr", "AWR", "AWRConfig", {}),
     "iql": ("iql", "IQL", "IQLConfig", {}),
+    "awac": ("awac", "AWAC", "AWACConfig", {}),
+    "cql": ("cql", "CQL", "CQLConfig", {}),
+    "actor_critic": ("cql", "CQL", "CQLConfig", {"alpha": 0.0}),  # unconstrained: the cautionary baseline
+    "rcbc": ("rcbc", "RCBC", "RCBCConfig", {}),
 }
 # One torch thread by default: idle, a second thread gains little at the kit's sizes, and when another job
 # keeps the cores busy (a laptop with a browser open) two threads wait on each other and run 10x or more
@@ -118,7 +122,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         t0 = time.time()
         dev = pick_device(device)
         implementation = impl_loader.load(impl)
-        module = getattr(implementation, ALGOS[algo][0])
+        module = implementation.module(ALGOS[algo][0])
         metadata = load_metadata(dataset)
         config = make_config(algo, module, dataset, overrides)  # a wrong override fails before anything is written
         data = load_transitions(dataset)
@@ -138,11 +142,15 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
              "normalizer": normalizer.to_json()}, indent=2) + "\n")
 
         rows, train_seconds = [], 0.0
+        gamma = getattr(config, "gamma", 0.99)
 
         def evaluate(step: int, metrics: dict):
-            result = evaluate_policy(agent.policy, envs, normalizer, eval_episodes, EVAL_SEED, dev)
+            result = evaluate_policy(agent.policy, envs, normalizer, eval_episodes, EVAL_SEED, dev,
+                                     getattr(agent, "policy_input", None))
             rows.append({"step": step, "normalized_score": normalized_score(result.mean_return, ref_min, ref_max),
                          "return": result.mean_return, "success_rate": result.success_rate,
+                         "discounted_return": round(float(result.discounted_returns(gamma).mean()), 6),
+                         **initial_q(agent, normalizer, result, dev),
                          "train_seconds": round(train_seconds, 2), "wall_seconds": round(time.time() - t0, 2),
                          **{k: round(v, 6) for k, v in metrics.items()}})
             write_progress(out / "progress.csv", rows)
@@ -171,6 +179,16 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
                  "out": str(out)}
         (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
         return final
+
+
+@torch.no_grad()
+def initial_q(agent, normalizer: Normalizer, result, device) -> dict:
+    """For an agent with critics: min(Q1, Q2)(s_0, pi(s_0)) averaged over the evaluation's initial states, the
+    return its critics predict for its own policy (against `discounted_return`, what it actually got)."""
+    if not hasattr(agent, "q"):
+        return {}
+    obs = torch.as_tensor(normalizer(result.initial_observations), device=device)
+    return {"q_initial": round(float(torch.min(*agent.q(obs, agent.policy.act(obs))).mean()), 6)}
 
 
 def default_workers() -> int:
@@ -265,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true")
     config_fields = []
     try:
-        module = getattr(impl_loader.load(known.impl), ALGOS[known.algo][0])
+        module = impl_loader.load(known.impl).module(ALGOS[known.algo][0])
         defaults = make_config(known.algo, module, known.dataset)
         group = parser.add_argument_group(f"{ALGOS[known.algo][2]} (defaults for this dataset)")
         for field in dataclasses.fields(defaults):
