@@ -55,6 +55,24 @@ def plan(kind: str, rng: np.random.Generator, cells: list, goal) -> list:
     return [top[rng.integers(len(top))]]
 
 
+def route_driver(env: PointMazeTask, targets: list, noise: float, random_actions: float, rng: np.random.Generator):
+    """`obs -> action` of one episode: the waypoint controller to each target cell in turn (the next one once
+    within ARRIVED of the current one's centre), a uniformly random action with probability random_actions."""
+    controllers = [WaypointController(env, t, rng, noise_std=noise) for t in targets]
+    leg = 0
+
+    def drive(obs: np.ndarray) -> np.ndarray:
+        nonlocal leg
+        if leg < len(targets) - 1 and np.linalg.norm(obs[:2] - env.cell_center(targets[leg])) < ARRIVED:
+            leg += 1
+        action = controllers[leg](obs)
+        if rng.random() < random_actions:
+            action = rng.uniform(-1, 1, 2).astype(np.float32)
+        return action
+
+    return drive
+
+
 def generate_routes(episodes: int, seed: int, task: MazeTask | None = None) -> list[dict]:
     """Episodes as dicts of arrays (observations [T+1, 4], actions [T, 2], rewards, terminations,
     truncations), each from the start cell, episode i of kind KIND_CYCLE[i % 6]."""
@@ -68,18 +86,7 @@ def generate_routes(episodes: int, seed: int, task: MazeTask | None = None) -> l
         noise = float(rng.uniform(*NOISE[kind]))
         random_actions = float(rng.uniform(*RANDOM_ACTIONS)) if kind == "erratic" else 0.0
         targets = plan(kind, rng, cells, task.goal_cell)
-        controllers = [WaypointController(env, t, rng, noise_std=noise) for t in targets]
-        leg = 0
-
-        def drive(obs):
-            nonlocal leg
-            if leg < len(targets) - 1 and np.linalg.norm(obs[:2] - env.cell_center(targets[leg])) < ARRIVED:
-                leg += 1
-            action = controllers[leg](obs)
-            if rng.random() < random_actions:
-                action = rng.uniform(-1, 1, 2).astype(np.float32)
-            return action
-
+        drive = route_driver(env, targets, noise, random_actions, rng)
         obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"reset_cell": task.start_cell})
         out.append({**record_episode(env, drive, obs, task.max_decisions), "start_cell": task.start_cell,
                     "target_cell": targets[-1], "kind": kind, "noise_std": noise, "id": i})
