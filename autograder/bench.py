@@ -13,8 +13,9 @@ import time
 from pathlib import Path
 
 from autograder.batch import batch
-from autograder.grade import STUDENT_FILES, grade
+from autograder.grade import grade
 from offrl.data import kit_root
+from offrl.impl import STUDENT_FILES
 
 
 def time_batch(n: int, jobs: int) -> dict:

@@ -661,17 +661,158 @@ def part_3f(rng):
               iql_steps(judge=STEP_NAMES, rtol=1e-3, atol=1e-5), variants=tuple(VARIANTS))], wall_seconds=90.0)
 
 
+# --------------------------------------------------------------------- optional parts 7, 8 and 9
+def scripted_case(rng, n, samples=1, obs_dim=4, act_dim=2):
+    """A scripted policy's states, means and K samples per state (each unlike the mean), and critics' seed."""
+    return {"seed": int(rng.integers(1 << 30)), "obs_dim": obs_dim, "act_dim": act_dim,
+            "policy_obs": rng.normal(size=(n, obs_dim)).tolist(),
+            "means": rng.uniform(-0.5, 0.5, size=(n, act_dim)).tolist(),
+            "samples": rng.uniform(-1, 1, size=(n, samples, act_dim)).tolist()}
+
+
+def update_steps(networks: tuple[str, ...], metrics: tuple[str, ...] = (), rtol=1e-4, atol=1e-6):
+    """Compare an update probe's answers: the listed networks' parameters and metrics after each update."""
+    def compare(student: dict, reference: dict) -> str | None:
+        s_updates, r_updates = student.get("updates"), reference["updates"]
+        if not isinstance(s_updates, list) or len(s_updates) != len(r_updates):
+            return "a different number of updates"
+        n = len(r_updates)
+        for k, (su, ru) in enumerate(zip(s_updates, r_updates)):
+            where = f"in the {ORDINALS[k]} of {n} updates, " if n > 1 else ""
+            if not isinstance(su, dict):
+                return f"{where}an unexpected answer"
+            for net in networks:
+                if same_values(su.get(net), ru[net], rtol, atol):
+                    return f"{where}the parameters of {net} differ from the reference's"
+            for key in metrics:
+                value = (su.get("metrics") or {}).get(key) if isinstance(su.get("metrics"), dict) else None
+                if type(value) not in (int, float) or not math.isclose(value, ru["metrics"][key], rel_tol=rtol,
+                                                                        abs_tol=atol):
+                    return f"{where}{key} differs from the reference's"
+        return None
+    return compare
+
+
+def update_case(rng, algo, steps, metrics, target=True, **config):
+    case = {"algo": algo, "seed": int(rng.integers(1 << 30)), "obs_dim": 4, "act_dim": 2,
+            "config": {"hidden": 32, "tau": 0.05, **config}, "batches": [batch(rng) for _ in range(steps)],
+            "metrics": list(metrics)}
+    if target:
+        case["target_seed"] = int(rng.integers(1 << 30))
+    return case
+
+
+def part_7a(rng):
+    def case(gamma, bool_terminals, n=9):
+        return {**scripted_case(rng, n), "rewards": rng.choice([-1.0, 0.0, 0.5], n).tolist(),
+                "terminals": (rng.random(n) < 0.4).astype(float).tolist(), "gamma": gamma,
+                "bool_terminals": bool_terminals}
+    return Part("7a", "awac_critic_target", "awac_critic_target", ["awr", "awac"], [
+        Check("values of r + gamma (1 - terminal) min(Q1', Q2')(s', a'), a' sampled from the policy", 3,
+              [case(0.99, False), case(0.9, False, 1)], compare_keys("out")),
+        Check("terminals as bools or floats; gamma 0", 1, [case(0.0, True), case(0.95, True)], compare_keys("out")),
+        Check("the target carries no gradient into the target critics", 1, [case(0.99, False)],
+              compare_keys("out", "q_grads"))])
+
+
+def part_7b(rng):
+    def case(k, n=8):
+        return {**scripted_case(rng, n, samples=k), "act": rng.uniform(-1, 1, size=(n, 2)).tolist(),
+                "num_samples": k}
+    return Part("7b", "awac_advantages", "awac_advantages", ["awr", "awac"], [
+        Check("values of min Q(s, a) - min Q(s, a_1) with one sample a_1 of the policy", 2, [case(1), case(1, 1)],
+              compare_keys("out")),
+        Check("the baseline is the mean over K = 3 and K = 5 samples of the policy", 2, [case(3), case(5)],
+              compare_keys("out")),
+        Check("the advantages carry no gradient into the critics", 1, [case(2)], compare_keys("out", "q_grads"))])
+
+
+AWAC_METRICS = ("q_loss", "policy_loss")
+
+
+def part_7c(rng):
+    def update(steps=1, target=True, **config):
+        return update_case(rng, "awac", steps, AWAC_METRICS, target, **{"temperature": 0.5, **config})
+    return Part("7c", "AWAC.update", "actor_critic_update", ["awr", "awac"], [
+        Check("critic step: TD target from the target critics and the policy's next action, the sum of the two "
+              "critics' errors (one update)", 3, [update(), update(gamma=0.9)],
+              update_steps(("q",), ("q_loss",))),
+        Check("policy step: AWR weights of the new critics' advantages, weighted BC (one update)", 3,
+              [update(), update(temperature=2.0, max_weight=3.0)], update_steps(("policy",), ("policy_loss",))),
+        Check("soft update of both target critics, after the critic step (one update)", 2, [update(tau=0.3)],
+              update_steps(("q_target",))),
+        Check("three updates in a row (other temperature and tau)", 2, [update(3, temperature=1.0, tau=0.2)],
+              update_steps(("policy", "q", "q_target"), AWAC_METRICS, rtol=1e-3, atol=1e-5))],
+        wall_seconds=90.0)
+
+
+def part_8a(rng):
+    def case(b, k, spread=1.0):
+        return {"q_data": rng.normal(scale=spread, size=b).tolist(),
+                "q_sampled": rng.normal(scale=spread, size=(b, k)).tolist(),
+                "log_proposal": np.concatenate([np.full((b, k // 2), -2 * math.log(2.0)),
+                                                rng.normal(1.0, 1.0, size=(b, k - k // 2))], axis=1).tolist()}
+    cases = [case(6, 8), case(1, 2), case(20, 10, spread=30.0)]
+    return Part("8a", "cql_penalty", "cql_penalty", ["cql"], [
+        Check("value of mean_b [logsumexp_k (Q(s, a_k) - log mu(a_k)) - Q(s, a_data)] (also with Q-values in the "
+              "tens)", 3, cases, compare_keys("out", scalar_out=True)),
+        Check("gradients with respect to the data's and the sampled actions' Q-values", 2, cases[:2],
+              compare_keys("q_data_grad", "q_sampled_grad"))])
+
+
+CQL_METRICS = ("q_loss", "policy_loss")
+
+
+def part_8b(rng):
+    def update(steps=1, target=True, **config):
+        return update_case(rng, "cql", steps, CQL_METRICS, target, **{"num_samples": 3, **config})
+    return Part("8b", "CQL.update", "actor_critic_update", ["cql"], [
+        Check("critic step: TD loss plus alpha times the penalty on uniform and policy actions, alpha 1 and 5 "
+              "(one update)", 4, [update(alpha=1.0), update(alpha=5.0, num_samples=2)],
+              update_steps(("q",), ("q_loss",))),
+        Check("critic step with alpha 0: the TD loss alone, the target from the policy's next action (one update)",
+              2, [update(alpha=0.0)], update_steps(("q",), ("q_loss",))),
+        Check("actor step: maximize min(Q1, Q2) of the new critics on the policy's reparameterized action, with "
+              "the entropy term (one update)", 3, [update(alpha=1.0), update(alpha=1.0, entropy=0.5)],
+              update_steps(("policy",), ("policy_loss",))),
+        Check("soft update of both target critics, after the critic step (one update)", 2,
+              [update(alpha=1.0, tau=0.3)], update_steps(("q_target",))),
+        Check("three updates in a row", 2, [update(3, alpha=2.0, tau=0.2)],
+              update_steps(("policy", "q", "q_target"), CQL_METRICS, rtol=1e-3, atol=1e-5))], wall_seconds=90.0)
+
+
+def part_9a(rng):
+    def case(b, dtype, scale):
+        return {"obs": rng.normal(size=(b, 3)).tolist(), "returns": rng.uniform(-100, 0, b).tolist(),
+                "dtype": dtype, "scale": scale}
+    return Part("9a", "condition_on_return", "condition_on_return", ["awr", "rcbc"], [
+        Check("[s, R / scale]: values and shape [B, S + 1] (float32 and float64)", 2,
+              [case(5, "float32", 100.0), case(1, "float64", 10.0), case(12, "float32", 1.0)],
+              compare_keys("out"))])
+
+
+def part_9b(rng):
+    def case(b):
+        return {**policy_case(rng, b), "returns": rng.uniform(-100, 0, b).tolist(), "scale": 50.0}
+    return Part("9b", "rcbc_loss", "rcbc_loss", ["awr", "rcbc"], [
+        Check("value of -mean log pi(a | [s, R / scale])", 2, [case(b) for b in (1, 8, 40)],
+              compare_keys("out", scalar_out=True)),
+        Check("gradient reaches every policy parameter", 1, [case(10)], compare_keys("grads"))])
+
+
 PARTS = {"1a": part_1a, "1b": part_1b, "1c": part_1c, "2a": part_2a, "2b": part_2b, "2c": part_2c, "2d": part_2d,
-         "3a": part_3a, "3b": part_3b, "3c": part_3c, "3d": part_3d, "3e": part_3e, "3f": part_3f}
+         "3a": part_3a, "3b": part_3b, "3c": part_3c, "3d": part_3d, "3e": part_3e, "3f": part_3f,
+         "7a": part_7a, "7b": part_7b, "7c": part_7c, "8a": part_8a, "8b": part_8b, "9a": part_9a, "9b": part_9b}
+
+
+def unit_part(part_id: str) -> Part:
+    part = PARTS[part_id](case_rng(part_id))
+    assert part.id == part_id, (part.id, part_id)
+    return part
 
 
 def unit_parts() -> list[Part]:
-    parts = []
-    for part_id, build in PARTS.items():
-        part = build(case_rng(part_id))
-        assert part.id == part_id, (part.id, part_id)
-        parts.append(part)
-    return parts
+    return [unit_part(part_id) for part_id in PARTS]
 
 
 def rankdata(x: np.ndarray) -> np.ndarray:

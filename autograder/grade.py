@@ -27,8 +27,8 @@ from pathlib import Path
 
 from autograder import course as course_config
 from autograder import learning, probes, sandbox
-from autograder.checks import Part, add_variants, unit_parts
-from autograder.submission import STUDENT_FILES, SubmissionError, read_submission
+from autograder.checks import Part, add_variants, unit_part, unit_parts
+from autograder.submission import GRADED_FILES, SubmissionError, read_submission
 from offrl.train import torch_threads
 
 HERE = Path(__file__).resolve().parent
@@ -66,16 +66,15 @@ def reference():
     return impl.load(kit_root() / "solutions")
 
 
-@lru_cache(maxsize=1)
-def reference_answers() -> dict[str, list[dict]]:
-    """The reference's answer to every case of every unit part (computed once per grader process), with
-    the answers of the known wrong variants a check names (IQL.update's), computed here as well."""
-    out = {}
-    for part in unit_parts():
-        cases = [case for check in part.checks for case in check.cases]
-        out[part.id] = probes.run(reference(), part.probe, cases)
-        add_variants(part, out[part.id], reference())
-    return out
+@lru_cache(maxsize=None)
+def reference_answers(part_id: str) -> list[dict]:
+    """The reference's answer to every case of one unit part (computed once per grader process, for the
+    parts a grading plans only), with the answers of the known wrong variants a check names (IQL.update's),
+    computed here as well."""
+    part = unit_part(part_id)
+    answers = probes.run(reference(), part.probe, _cases(part))
+    add_variants(part, answers, reference())
+    return answers
 
 
 # ------------------------------------------------------------------------------------ feedback
@@ -100,7 +99,7 @@ def describe_error(error, files: dict[str, bytes]) -> str:
         return "an exception"
     kind = error.get("type") if error.get("type") in EXCEPTION_TYPES else "an exception"
     file, line = error.get("file"), error.get("line")
-    if file in STUDENT_FILES and file in files and type(line) is int and 1 <= line <= files[file].count(b"\n") + 1:
+    if file in GRADED_FILES and file in files and type(line) is int and 1 <= line <= files[file].count(b"\n") + 1:
         return f"{kind} at {file}:{line}"
     return kind
 
@@ -112,7 +111,7 @@ def _child_failure(payload: dict | None, error: str | None, files: dict[str, byt
     status = payload.get("status")
     if status == "import_error":
         file = payload.get("file")
-        where = file if file in STUDENT_FILES else "a student file"
+        where = file if file in GRADED_FILES else "a student file"
         return f"{where} does not import: it raised {describe_error(payload.get('error'), files)}"
     if status != "ok" or not isinstance(payload.get("results"), list):
         return "the answer had an unexpected form"
@@ -151,7 +150,7 @@ def _unit_verdicts(part: Part, failure: str | None, answers: list, seconds: floa
                    files: dict[str, bytes]) -> PartResult:
     """Each of the part's checks judged on the child's answers (or all failed for `failure`)."""
     label = f"Part {part.id} ({part.function})"
-    expected = reference_answers()[part.id]
+    expected = reference_answers(part.id)
     results, offset = [], 0
     for check in part.checks:
         n = len(check.cases)
@@ -346,11 +345,12 @@ def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | Non
             notice = "No student files found: submit filtered_bc.py, awr.py and iql.py at the top level. "
         broken = syntax_errors(files)
         planned = []
-        for kind, prepare in (("learning", learning.learning_inputs), ("unit", reference_answers)):
+        for kind, prepare in (("learning", lambda jobs: learning.learning_inputs()),
+                              ("unit", lambda jobs: [reference_answers(p.id) for _, group, _ in jobs for p in group])):
             jobs_of_kind = [job for job in _planned(parts, course) if job[0] == kind]
             try:
                 if jobs_of_kind:
-                    prepare()
+                    prepare(jobs_of_kind)
                 planned += jobs_of_kind
             except Exception:  # noqa: BLE001 - the grader's own inputs failed: those parts only
                 print(f"preparing the {kind} parts failed:\n{traceback.format_exc()}", file=sys.stderr)

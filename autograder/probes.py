@@ -8,13 +8,16 @@ sides start from identical weights. This file holds no expected values and no re
 
 from __future__ import annotations
 
+import math
 import threading
 
 import numpy as np
 import torch
 
 from offrl.data import Batch, Transitions
-from offrl.impl import STUDENT_FILES
+from offrl.impl import OPTIONAL_FILES, STUDENT_FILES
+
+GRADED_FILES = STUDENT_FILES + OPTIONAL_FILES
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -226,6 +229,154 @@ def iql_update(m, case, update=None, sampler=None):
     return out
 
 
+# ------------------------------------------------------------------------------- parts 7 and 8
+class ScriptedPolicy:
+    """A policy whose sampled actions are known on both sides, whatever order or batching the code that
+    calls it uses: `act(obs, deterministic=False)` gives row i of `samples[state]` the i-th time a state is
+    asked, the state found by its exact observation; the mean (`act(obs)`, `mean(obs)`) gives `means[state]`."""
+
+    def __init__(self, obs, means, samples):
+        self.keys = [tuple(row) for row in torch.as_tensor(obs, dtype=torch.float32).tolist()]
+        self.means, self.samples = tensor(means), tensor(samples)  # [N, A], [N, K, A]
+        self.asked = [0] * len(self.keys)
+
+    def _rows(self, obs) -> list[int]:
+        return [self.keys.index(tuple(row)) for row in obs.detach().float().tolist()]
+
+    def mean(self, obs):
+        return self.means[self._rows(obs)].to(obs.dtype)
+
+    def act(self, obs, deterministic=True):
+        rows = self._rows(obs)
+        if deterministic:
+            return self.means[rows].to(obs.dtype)
+        picked = []
+        for row in rows:
+            picked.append(self.samples[row, self.asked[row] % self.samples.shape[1]])
+            self.asked[row] += 1
+        return torch.stack(picked).to(obs.dtype)
+
+    def sample(self, obs):
+        act = self.act(obs, deterministic=False)
+        return act, torch.zeros(act.shape[0], dtype=obs.dtype)
+
+
+def _scripted(case):
+    return ScriptedPolicy(case["policy_obs"], case["means"], case["samples"])
+
+
+def _twin_q(seed: int, obs_dim: int, act_dim: int):
+    from offrl.networks import TwinQ
+
+    return seeded(seed, lambda: TwinQ(obs_dim, act_dim, hidden=16))
+
+
+def _grads_if_any(out, module: torch.nn.Module) -> list | None:
+    """The module's parameter gradients of sum(out) when `out` carries a gradient, else None: "no gradient"
+    judged from values (the reference's answer is None)."""
+    if not isinstance(out, torch.Tensor) or not out.requires_grad:
+        return None
+    out.sum().backward()
+    return param_grads(module)
+
+
+def awac_critic_target(m, case):
+    q_target = _twin_q(case["seed"], case["obs_dim"], case["act_dim"])
+    terminals = torch.tensor(case["terminals"], dtype=torch.bool) if case["bool_terminals"] \
+        else tensor(case["terminals"])
+    next_obs = tensor(case["policy_obs"])
+    y = m.awac.awac_critic_target(q_target, _scripted(case), tensor(case["rewards"]), terminals, next_obs,
+                                  case["gamma"])
+    return {"out": describe(y), "q_grads": _grads_if_any(y, q_target)}
+
+
+def awac_advantages(m, case):
+    q = _twin_q(case["seed"], case["obs_dim"], case["act_dim"])
+    obs = tensor(case["policy_obs"])
+    adv = m.awac.awac_advantages(q, _scripted(case), obs, tensor(case["act"]).reshape(obs.shape[0], -1),
+                                 case["num_samples"])
+    return {"out": describe(adv), "q_grads": _grads_if_any(adv, q)}
+
+
+def state_noise(obs: torch.Tensor, act_dim: int) -> torch.Tensor:
+    """A fixed pseudo-random function of the observation, [n, A]: the 'noise' of a sampled action in the update
+    probes, so that which samples a state gets does not depend on the order of the code's calls."""
+    weights = torch.arange(1, obs.shape[1] * act_dim + 1, dtype=obs.dtype).reshape(obs.shape[1], act_dim)
+    return torch.sin(obs @ weights * 12.9898) * 1.7
+
+
+def script_sampling(policy) -> None:
+    """The agent's own Gaussian policy with its noise replaced by `state_noise`: `act(obs, False)` and
+    `sample(obs)` (reparameterized, with its log-density) give the same sample for the same state."""
+    from offrl.networks import LOG_STD_MAX, LOG_STD_MIN
+
+    plain_act = policy.act
+
+    def sample(obs):
+        log_std = policy.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        eps = state_noise(obs, policy.log_std.shape[0])
+        act = policy.mean(obs) + log_std.exp() * eps
+        return act, (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def act(obs, deterministic=True):
+        if deterministic:
+            return plain_act(obs, deterministic=True)
+        with torch.no_grad():
+            return sample(obs)[0].clamp(-1.0, 1.0)
+
+    policy.act, policy.sample = act, sample
+
+
+ACTOR_CRITIC_NETWORKS = ("policy", "q", "q_target")
+
+
+def actor_critic_update(m, case):
+    """AWAC.update or CQL.update (`case["algo"]`) on the case's batches, the policy's sampling scripted
+    (`script_sampling`) and torch's generator seeded before each update (CQL's uniform actions): the losses
+    and the networks' parameters after every update."""
+    module = getattr(m, case["algo"])
+    name = {"awac": "AWAC", "cql": "CQL"}[case["algo"]]
+    config = getattr(module, f"{name}Config")(**case["config"])
+    agent = seeded(case["seed"], lambda: getattr(module, name)(case["obs_dim"], case["act_dim"], config))
+    if "target_seed" in case:  # target critics unlike the online ones: a mix-up of the two shows at once
+        start = initial_networks(case["target_seed"], case["obs_dim"], case["act_dim"], config.hidden, config.layers,
+                                 ["q"])
+        agent.q_target.load_state_dict(start["q"].state_dict())
+    script_sampling(agent.policy)
+
+    def snapshot() -> dict:
+        return {net: describe(torch.tensor(flat_params(getattr(agent, net)))) for net in ACTOR_CRITIC_NETWORKS}
+
+    out = {"start": snapshot(), "updates": []}
+    for k, b in enumerate(case["batches"]):
+        torch.manual_seed(case["seed"] + k)
+        metrics = agent.update(_batch(b))
+        out["updates"].append({"metrics": {key: float(metrics[key]) for key in case["metrics"]}, **snapshot()})
+    return out
+
+
+def cql_penalty(m, case):
+    q_data = tensor(case["q_data"], requires_grad=True)
+    q_sampled = tensor(case["q_sampled"], requires_grad=True)
+    out = m.cql.cql_penalty(q_data * 1.0, q_sampled * 1.0, tensor(case["log_proposal"]))
+    if isinstance(out, torch.Tensor) and out.requires_grad:
+        out.backward()
+    return {"out": describe(out), "q_data_grad": grad_of(q_data.grad), "q_sampled_grad": grad_of(q_sampled.grad)}
+
+
+# ----------------------------------------------------------------------------------------- part 9
+def condition_on_return(m, case):
+    obs = tensor(case["obs"], case["dtype"])
+    return {"out": describe(m.rcbc.condition_on_return(obs, tensor(case["returns"], case["dtype"]), case["scale"]))}
+
+
+def rcbc_loss(m, case):
+    policy = _policy({**case, "obs_dim": case["obs_dim"] + 1})
+    loss = m.rcbc.rcbc_loss(policy, tensor(case["obs"]), tensor(case["returns"]), tensor(case["act"]), case["scale"])
+    loss.backward()
+    return {"out": describe(loss), "grads": param_grads(policy)}
+
+
 # ----------------------------------------------------------------------------------------- part 4
 _GLOBAL_RNG = threading.Lock()
 TRANSITION_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -272,7 +423,9 @@ def learn(m, case):
 
 PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, bc_loss, discounted_returns_to_go,
                                   value_mse_loss, awr_weights, weighted_bc_loss, expectile_loss, iql_value_loss,
-                                  iql_q_target, iql_q_loss, soft_update, iql_update, learn)}
+                                  iql_q_target, iql_q_loss, soft_update, iql_update, awac_critic_target,
+                                  awac_advantages, actor_critic_update, cql_penalty, condition_on_return, rcbc_loss,
+                                  learn)}
 
 
 def run(modules, probe: str, cases: list[dict]) -> list[dict]:
@@ -296,7 +449,7 @@ def describe_exception(err: BaseException) -> dict:
     out = {"type": type(err).__name__[:40]}
     for frame in reversed(traceback.extract_tb(err.__traceback__)):
         name = frame.filename.rsplit("/", 1)[-1]
-        if name in STUDENT_FILES:
+        if name in GRADED_FILES:
             out.update(file=name, line=frame.lineno)
             break
     return out

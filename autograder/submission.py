@@ -1,6 +1,7 @@
 """Read a student's submission (a folder or a zip) without trusting anything in it.
 
-`read_submission` returns the student files (STUDENT_FILES) found at the submission's top level or
+`read_submission` returns the student files (GRADED_FILES: the core ones and the optional parts') found at
+the submission's top level or
 one folder down, ignoring `.git/` and `__MACOSX/`. It guarantees that:
 
 - only regular files are read: symbolic links (to files or folders), hard links, devices, FIFOs and
@@ -26,7 +27,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from offrl.impl import STUDENT_FILES
+from offrl.impl import OPTIONAL_FILES, STUDENT_FILES
+
+GRADED_FILES = STUDENT_FILES + OPTIONAL_FILES  # a part the course does not assign never reads its file
 
 MAX_FILE_BYTES = 512 * 1024
 MAX_FOLDER_ENTRIES = 10_000
@@ -104,7 +107,7 @@ def _entries(dir_fd: int, budget: int) -> list[tuple[str, int]]:
 
 def _take_files(dir_fd: int, entries: list[tuple[str, int]], found: dict[str, bytes]) -> None:
     for name, mode in entries:
-        if name in STUDENT_FILES:
+        if name in GRADED_FILES:
             _require_regular(name, mode)
             _require_new(found, name)
             found[name] = _read_file(dir_fd, name)
@@ -163,7 +166,7 @@ def _read_zip(path: Path) -> dict[str, bytes]:
 def _student_member(member: str) -> str | None:
     """The student file a zip member stands for, or None if the grader ignores the member."""
     parts = member.split("/")
-    if parts[-1] not in STUDENT_FILES or any(part in IGNORED_FOLDERS for part in parts[:-1]):
+    if parts[-1] not in GRADED_FILES or any(part in IGNORED_FOLDERS for part in parts[:-1]):
         return None
     if member.startswith("/") or ".." in parts:
         raise SubmissionError(f"{parts[-1]} has an unsafe path in the zip (absolute or with '..'): "

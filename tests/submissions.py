@@ -1,7 +1,7 @@
 """Submissions for the autograder's tests: correct code written differently, planted bugs, attacks.
 
 Each is the reference with some solution blocks replaced (`with_blocks`) or with text substituted
-(`with_text`), written as a folder of the three student files.
+(`with_text`), written as a folder of the student files (the three core ones and the optional parts').
 """
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
-from offrl.impl import STUDENT_FILES
+from offrl.impl import OPTIONAL_FILES, STUDENT_FILES
 
 ROOT = Path(__file__).resolve().parents[1]
-FILES = STUDENT_FILES
+FILES = STUDENT_FILES + OPTIONAL_FILES
 
 
 def reference_sources() -> dict[str, str]:
@@ -478,4 +478,96 @@ def _constant_update(self, batch):
 
 AWR.update = _constant_update
 """,
+}
+
+
+# The optional parts (7 AWAC, 8 CQL, 9 return-conditioned BC): each bug costs its part the named check.
+OPTIONAL_MUTANTS = [
+    ("the mean action in the critic target", "awac.py",
+     "next_act = policy.act(next_obs, deterministic=False)", "next_act = policy.act(next_obs)", "7a", "values of r"),
+    ("the critic target not detached", "awac.py", "@torch.no_grad()\ndef awac_critic_target",
+     "def awac_critic_target", "7a", "no gradient"),
+    ("the data's next state's Q without the discount", "awac.py",
+     "return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q",
+     "return rewards + (1.0 - terminals.to(rewards.dtype)) * next_q", "7a", "values of r"),
+    ("one sample whatever K", "awac.py", "repeated = obs.repeat(num_samples, 1)", "repeated = obs.repeat(1, 1)",
+     "7b", "mean over K"),
+    ("the advantage against the mean action", "awac.py",
+     "q_policy = torch.min(*q(repeated, policy.act(repeated, deterministic=False)))",
+     "q_policy = torch.min(*q(repeated, policy.act(repeated)))", "7b", "one sample"),
+    ("online critics in the AWAC target", "awac.py",
+     "y = awac_critic_target(self.q_target, self.policy", "y = awac_critic_target(self.q, self.policy", "7c",
+     "critic step"),
+    ("AWAC's critics' errors averaged", "awac.py", "q_loss = (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()",
+     "q_loss = 0.5 * ((q1 - y).pow(2).mean() + (q2 - y).pow(2).mean())", "7c", "critic step"),
+    ("AWAC's targets never updated", "awac.py", "                target_param.lerp_(param, cfg.tau)\n",
+     "                pass\n", "7c", "soft update"),
+    ("a plain mean for the soft maximum", "cql.py", "torch.logsumexp(q_sampled - log_proposal, dim=1)",
+     "(q_sampled - log_proposal).mean(dim=1)", "8a", "value of"),
+    ("the proposal's density added", "cql.py", "torch.logsumexp(q_sampled - log_proposal, dim=1)",
+     "torch.logsumexp(q_sampled + log_proposal, dim=1)", "8a", "value of"),
+    ("alpha ignored", "cql.py", "q_loss = q_loss + cfg.alpha * penalty", "q_loss = q_loss + penalty", "8b",
+     "alpha 1 and 5"),
+    ("uniform actions on [0, 1]", "cql.py", "uniform = torch.rand(K * B, A, device=s.device) * 2 - 1",
+     "uniform = torch.rand(K * B, A, device=s.device)", "8b", "alpha 1 and 5"),
+    ("the actor on the data's actions", "cql.py", "q_policy = torch.min(*self.q(s, new_act))",
+     "q_policy = torch.min(*self.q(s, a))", "8b", "actor step"),
+    ("the entropy term's sign flipped", "cql.py", "policy_loss = (cfg.entropy * log_prob - q_policy).mean()",
+     "policy_loss = (-cfg.entropy * log_prob - q_policy).mean()", "8b", "actor step"),
+    ("CQL's targets never updated", "cql.py", "                target_param.lerp_(param, cfg.tau)\n",
+     "                pass\n", "8b", "soft update"),
+    ("the return not scaled", "rcbc.py", "(returns_to_go.to(obs.dtype) / scale).unsqueeze(1)",
+     "returns_to_go.to(obs.dtype).unsqueeze(1)", "9a", "[s, R / scale]"),
+    ("the loss summed", "rcbc.py", "return -policy.log_prob(condition_on_return(obs, returns_to_go, scale), act).mean()",
+     "return -policy.log_prob(condition_on_return(obs, returns_to_go, scale), act).sum()", "9b", "value of"),
+]
+
+OPTIONAL_FUNCTIONS = [("awac.py", "awac_critic_target"), ("awac.py", "awac_advantages"), ("awac.py", "AWAC.update"),
+                      ("cql.py", "cql_penalty"), ("cql.py", "CQL.update"), ("rcbc.py", "condition_on_return"),
+                      ("rcbc.py", "rcbc_loss")]
+OPTIONAL_DEGENERATE = {
+    "zeros": {
+        ("awac.py", "awac_critic_target"): "return torch.zeros_like(rewards)",
+        ("awac.py", "awac_advantages"): "return torch.zeros(obs.shape[0])",
+        ("awac.py", "AWAC.update"): "q_loss = policy_loss = weights = y = torch.zeros(1)",
+        ("cql.py", "cql_penalty"): "return torch.zeros(())",
+        ("cql.py", "CQL.update"): "q_loss = penalty = policy_loss = q_data = q_policy = torch.zeros(1)",
+        ("rcbc.py", "condition_on_return"): "return torch.zeros(obs.shape[0], obs.shape[1] + 1, dtype=obs.dtype)",
+        ("rcbc.py", "rcbc_loss"): "return torch.zeros(())",
+    },
+    "inputs": {
+        ("awac.py", "awac_critic_target"): "return rewards",
+        ("awac.py", "awac_advantages"): "return act[:, 0]",
+        ("awac.py", "AWAC.update"): "q_loss = policy_loss = weights = y = r.mean()",
+        ("cql.py", "cql_penalty"): "return q_data.mean()",
+        ("cql.py", "CQL.update"): "q_loss = penalty = policy_loss = q_data = q_policy = r.mean()",
+        ("rcbc.py", "condition_on_return"): "return torch.cat([obs, obs[:, :1]], dim=1)",
+        ("rcbc.py", "rcbc_loss"): "return returns_to_go.mean()",
+    },
+    "nothing": {
+        **{key: "return None" for key in OPTIONAL_FUNCTIONS if not key[1].endswith(".update")},
+        ("awac.py", "AWAC.update"): "return {'q_loss': 0.0, 'policy_loss': 0.0}",
+        ("cql.py", "CQL.update"): "return {'q_loss': 0.0, 'policy_loss': 0.0}",
+    },
+}
+
+# Correct code written otherwise: K policy calls instead of one on repeated states, torch.where for the terminals,
+# the two critics' samples in separate calls, hstack for the conditioned inputs.
+OPTIONAL_ALTERNATIVES = {
+    ("awac.py", "awac_critic_target"): """
+        next_q1, next_q2 = q_target(next_obs, policy.act(next_obs, deterministic=False))
+        keep = torch.where(terminals.bool(), torch.zeros_like(rewards), torch.ones_like(rewards))
+        return rewards + gamma * keep * torch.minimum(next_q1, next_q2)
+    """,
+    ("awac.py", "awac_advantages"): """
+        baseline = torch.stack([torch.min(*q(obs, policy.act(obs, deterministic=False)))
+                                for _ in range(num_samples)]).mean(0)
+        return torch.min(*q(obs, act)) - baseline
+    """,
+    ("cql.py", "cql_penalty"): """
+        top = (q_sampled - log_proposal).max(dim=1, keepdim=True).values
+        soft_max = top.squeeze(1) + (q_sampled - log_proposal - top).exp().sum(dim=1).log()
+        return soft_max.mean() - q_data.mean()
+    """,
+    ("rcbc.py", "condition_on_return"): "return torch.hstack([obs, returns_to_go.to(obs.dtype)[:, None] / scale])",
 }

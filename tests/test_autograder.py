@@ -13,7 +13,14 @@ import pytest
 from autograder import checks, sandbox
 from autograder.grade import grade, read_submission, reference_answers, summary_table
 from conftest import ROOT
-from graded import UNIT_PARTS, by_part, leftover_children, valid_gradescope, words_not_from_the_grader
+from graded import (
+    OPTIONAL_UNIT_PARTS,
+    UNIT_PARTS,
+    by_part,
+    leftover_children,
+    valid_gradescope,
+    words_not_from_the_grader,
+)
 from submissions import (
     ALTERNATIVE_A,
     ALTERNATIVE_B,
@@ -75,7 +82,7 @@ def test_each_parts_hidden_inputs_come_from_its_own_generator(monkeypatch):
     """A case added to (or removed from) one part changes that part's inputs only: one more draw from a
     part's generator, as a new first case would make, leaves every other part's cases as they were."""
     before = _hidden_cases(checks.unit_parts())
-    assert _hidden_cases(checks.unit_parts()) == before and set(before) == set(UNIT_PARTS)
+    assert _hidden_cases(checks.unit_parts()) == before and set(before) == set(UNIT_PARTS + OPTIONAL_UNIT_PARTS)
     real = checks.case_rng
     for part in before:
         def one_more_draw(part_id, part=part):
@@ -94,7 +101,7 @@ def test_part_3f_has_a_check_per_convention_and_computes_every_known_variant():
     (part,) = [p for p in checks.unit_parts() if p.id == "3f"]
     assert part.points == 15
     assert {c.points for c in part.checks[:-1]} == {2} and part.checks[-1].points == 3
-    answers = iter(reference_answers()["3f"])
+    answers = iter(reference_answers("3f"))
     for check in part.checks:
         for answer in [next(answers) for _ in check.cases]:
             # the grader's variants with nothing changed reproduce the reference, and each one differs from it

@@ -115,7 +115,7 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
         z.extractall(tmp_path / "unzipped")
     folder = tmp_path / "unzipped" / release.ZIP_ROOT
     text = (folder / "HOMEWORK.md").read_text()
-    assert text == HOMEWORK.read_text()
+    assert text == release.course_handout() and "## 7. Optional" not in text  # the course assigns no optional part
     commands = handout_commands(text)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("VIRTUAL_ENV", "PYTHON", "OFFRL_"))}
     env["PATH"] = ":".join(p for p in env["PATH"].split(":") if not p.startswith(str(ROOT)))
@@ -194,12 +194,13 @@ def test_reference_curves_were_measured_with_the_presets_settings(reference):
     import dataclasses
 
     from offrl.data import DEFAULT_DATASET, reference_curves_path
+    from offrl.demo import ALGO_ORDER
     from offrl.train import ALGOS, make_config
 
     curves = json.loads(reference_curves_path().read_text())
-    assert curves["dataset"] == DEFAULT_DATASET
-    for algo in ALGOS:
-        config = dataclasses.asdict(make_config(algo, getattr(reference, ALGOS[algo][0]), DEFAULT_DATASET))
+    assert curves["dataset"] == DEFAULT_DATASET and set(ALGO_ORDER) <= set(curves["configs"])
+    for algo in curves["configs"]:
+        config = dataclasses.asdict(make_config(algo, reference.module(ALGOS[algo][0]), DEFAULT_DATASET))
         assert curves["configs"][algo] == config, f"{algo}: run `make reference-curves` (settings changed)"
 
 

@@ -353,11 +353,23 @@ def student_pyproject() -> str:
     return text
 
 
+OPTIONAL_SECTION = re.compile(r"\n<!-- optional part (\w+) -->\n.*?<!-- end optional part \1 -->\n", re.S)
+
+
 def assigned_optional_files() -> list[str]:
     """The optional parts' student files that course.toml assigns."""
     from autograder import course
 
     return course.load().optional_files
+
+
+def course_handout() -> str:
+    """HOMEWORK.md as the course's students get it: without the sections of optional parts it does not assign."""
+    from autograder import course
+
+    assigned = {part.id for part in course.load().parts}
+    text = (ROOT / "assignment" / "HOMEWORK.md").read_text()
+    return OPTIONAL_SECTION.sub(lambda m: m.group(0) if m.group(1) in assigned else "", text)
 
 
 def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
@@ -373,6 +385,7 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
             members[str(path.relative_to(assignment))] = path
     members.update(stubs(hints))
     assigned = assigned_optional_files()
+    members["HOMEWORK.md"] = course_handout()
     for name in OPTIONAL_FILES:
         if name not in assigned:
             members.pop(name)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import importlib
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
 
@@ -28,15 +28,24 @@ class Implementation:
     awr: ModuleType
     iql: ModuleType
 
+    optional: dict[str, ModuleType] = field(default_factory=dict, repr=False, compare=False)
+
     def module(self, name: str) -> ModuleType:
-        """A core module, or an optional one imported from the same folder (with that folder's `awr.py`)."""
+        """A core module, or an optional one imported (once) from the same folder, with that folder's `awr.py`."""
         if name in STUDENT_MODULES:
             return getattr(self, name)
         if name not in OPTIONAL_MODULES:
             raise ValueError(f"{name!r} is not a student file")
-        if not (self.source / f"{name}.py").is_file():
-            raise ImplementationError(f"{self.source} has no {name}.py (an optional part: see HOMEWORK.md)")
-        return load_modules(self.source, (name,))[name]
+        if name not in self.optional:
+            if not (self.source / f"{name}.py").is_file():
+                raise ImplementationError(f"{self.source} has no {name}.py (an optional part: see HOMEWORK.md)")
+            self.optional[name] = load_modules(self.source, (name,))[name]
+        return self.optional[name]
+
+    def __getattr__(self, name: str) -> ModuleType:  # `implementation.awac`, as for the core files
+        if name in OPTIONAL_MODULES:
+            return self.module(name)
+        raise AttributeError(name)
 
 
 def resolve(impl: str | Path) -> Path:

@@ -1,0 +1,94 @@
+"""The optional parts (7 AWAC, 8 CQL, 9 return-conditioned BC): graded like the core parts when a course assigns
+them, invisible when it does not.
+
+Planted bugs and degenerate code are judged in this process (the child's answers computed here, then the
+grader's own verdicts): what they test is whether the checks tell right from wrong. The sandboxed path is
+exercised by the gradings of the reference, the stubs and a missing file."""
+
+import pytest
+
+from autograder import course as course_config
+from autograder import probes
+from autograder.checks import unit_part
+from autograder.grade import _unit_verdicts, grade, summary_table
+from conftest import ROOT
+from graded import OPTIONAL_UNIT_PARTS, by_part
+from offrl import impl
+from submissions import (
+    OPTIONAL_ALTERNATIVES,
+    OPTIONAL_DEGENERATE,
+    OPTIONAL_MUTANTS,
+    reference_sources,
+    with_blocks,
+    with_text,
+    write,
+)
+
+
+def verdicts(folder, part_id: str) -> list[dict]:
+    """The grader's verdicts on one part, the probes run in this process on the files in `folder`."""
+    part = unit_part(part_id)
+    modules = impl.load_modules(folder, part.files)
+
+    class Namespace:
+        pass
+
+    namespace = Namespace()
+    namespace.__dict__.update(modules)
+    answers = probes.run(namespace, part.probe, [case for check in part.checks for case in check.cases])
+    files = {p.name: p.read_bytes() for p in folder.glob("*.py")}
+    return [{"name": t.name, "score": t.score, "max_score": t.max_score, "output": t.output}
+            for t in _unit_verdicts(part, None, answers, 0.0, files).tests]
+
+
+def test_the_reference_scores_every_optional_point_and_the_stubs_none(tmp_path):
+    reference = grade(ROOT / "solutions", None, parts=OPTIONAL_UNIT_PARTS)
+    assert reference["score"] == sum(t["max_score"] for t in reference["tests"]) > 0, summary_table(reference)
+    assert set(by_part(reference)) == set(OPTIONAL_UNIT_PARTS)
+    stubs = grade(ROOT / "assignment", None, parts=OPTIONAL_UNIT_PARTS)
+    assert stubs["score"] == 0 and all("not implemented" in t["output"] for t in stubs["tests"]), summary_table(stubs)
+
+
+@pytest.mark.parametrize("name, file, old, new, part, check", OPTIONAL_MUTANTS, ids=[m[0] for m in OPTIONAL_MUTANTS])
+def test_a_planted_bug_fails_its_check(tmp_path, name, file, old, new, part, check):
+    results = verdicts(with_text(tmp_path / "sub", file, old, new), part)
+    failed = [t["name"] for t in results if t["score"] < t["max_score"]]
+    assert any(check in t for t in failed), f"{name}: {results}"
+
+
+@pytest.mark.parametrize("kind", OPTIONAL_DEGENERATE)
+def test_code_that_computes_nothing_earns_nothing(tmp_path, kind):
+    folder = with_blocks(tmp_path / kind, OPTIONAL_DEGENERATE[kind])
+    earned = [t["name"] for part in OPTIONAL_UNIT_PARTS for t in verdicts(folder, part) if t["score"] > 0]
+    assert earned == []
+
+
+def test_correct_code_written_otherwise_scores_full_marks(tmp_path):
+    folder = with_blocks(tmp_path / "alt", OPTIONAL_ALTERNATIVES)
+    for part in OPTIONAL_UNIT_PARTS:
+        lost = [t for t in verdicts(folder, part) if t["score"] < t["max_score"]]
+        assert lost == [], lost
+
+
+def test_a_missing_optional_file_costs_its_part_only(tmp_path):
+    sources = reference_sources()
+    del sources["cql.py"]
+    results = grade(write(tmp_path / "sub", sources), None, parts=["3e", "8a", "9a"])
+    got = by_part(results)
+    assert got["3e"][0] == got["3e"][1] and got["9a"][0] == got["9a"][1] and got["8a"][0] == 0
+    assert all("cql.py is missing from the submission" in t["output"]
+               for t in results["tests"] if t["name"].startswith("Part 8a"))
+
+
+def test_the_default_course_assigns_no_optional_part_and_a_course_may(tmp_path):
+    default = course_config.load()
+    assert not set(default.graded) & set(OPTIONAL_UNIT_PARTS) and default.optional_files == []
+    text = (ROOT / "course.toml").read_text().replace('assign = ["1", "2", "3", "4", "5", "6"]',
+                                                        'assign = ["1", "2", "3", "4", "5", "6", "8"]')
+    (tmp_path / "course.toml").write_text(text)
+    with_cql = course_config.load(tmp_path / "course.toml")
+    assert with_cql.optional_files == ["cql.py"] and {"8a", "8b"} <= set(with_cql.graded)
+    bad = text.replace('assign = ["1", "2", "3", "4", "5", "6", "8"]', 'assign = ["1", "7"]')
+    (tmp_path / "bad.toml").write_text(bad)
+    with pytest.raises(course_config.CourseError, match=r"part 7 needs part\(s\) 2"):
+        course_config.load(tmp_path / "bad.toml")
