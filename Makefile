@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate constraints lint
 
 setup: $(STAMP)
 
@@ -33,6 +33,11 @@ lint: setup
 
 demo: setup
 	$(PY) -m offrl.demo --dataset $(DATASET) --out results/demo
+
+# Every method of the kit on both embedded datasets, one seed each, and the table of their final scores.
+DATASETS ?= offrl/pointmaze-medium-stitch-v0 offrl/pointmaze-medium-routes-v0
+demo-all: setup
+	$(PY) -m offrl.demo --algos all --datasets $(DATASETS) --out results/demo-all
 
 # Test files spread over one pytest-xdist worker per core (TEST_JOBS=1: one after another), handed out in
 # collection order (tests/conftest.py puts the longest first); a file's tests stay together, so its module

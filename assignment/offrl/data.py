@@ -20,6 +20,7 @@ import torch
 
 # The embedded dataset, as a Minari id (namespace/name-vN): datasets/offrl/pointmaze-medium-stitch-v0/.
 DEFAULT_DATASET = "offrl/pointmaze-medium-stitch-v0"
+ROUTES_DATASET = "offrl/pointmaze-medium-routes-v0"  # whole start-to-goal routes of mixed quality
 PRESET_FILE = "preset.json"  # beside data/: the hyperparameters the kit uses on that dataset
 
 
@@ -92,9 +93,11 @@ def kit_root() -> Path:
     return here.parents[1]
 
 
-def reference_curves_path() -> Path:
-    """The reference learning curves (`make reference-curves` writes them; plots and notebooks read them)."""
-    return kit_root() / "notebooks" / "reference_curves.json"
+def reference_curves_path(dataset: str = DEFAULT_DATASET) -> Path:
+    """A dataset's reference learning curves (`make reference-curves` writes them; plots and notebooks read
+    them): notebooks/reference_curves.json for the default dataset, reference_curves_<name>.json otherwise."""
+    name = "" if str(dataset) == DEFAULT_DATASET else f"_{Path(dataset).name}"
+    return kit_root() / "notebooks" / f"reference_curves{name}.json"
 
 
 def datasets_root() -> Path:

@@ -1,13 +1,16 @@
 """The lecture's central result in one command: BC, filtered BC, AWR and IQL on the stitching maze.
 
     python -m offrl.demo                       # what `make demo` runs: one seed, about 2 minutes on 2 cores
-    python -m offrl.demo --seeds 0 1 2         # the same claim on three seeds (`make reference-curves`)
+    python -m offrl.demo --seeds 0 1 2         # the same claim on three seeds
+    python -m offrl.demo --algos all --datasets offrl/pointmaze-medium-stitch-v0 offrl/pointmaze-medium-routes-v0
+                                               # every method on both datasets (`make demo-all`)
 
 Runs go in parallel worker processes (one torch thread each: on a 2-core laptop two single-thread
-processes beat one process with two threads). Writes to --out: learning_curves.png, trajectories.png,
-summary.json, curves.json (every evaluation curve as data) and runs/<algo>/seed<k>/ with each run's logs.
-Exits 1 if the claim fails on any seed: IQL must beat BC, filtered BC and the dataset's best trajectory
-from the task's start.
+processes beat one process with two threads). Writes to --out (one dataset) or --out/<dataset name>/ (several):
+learning_curves.png, trajectories.png, summary.json, curves.json (every evaluation curve as data) and
+runs/<algo>/seed<k>/ with each run's logs. Exits 1 if a dataset's claim fails on any seed: on data that needs
+stitching (no episode joins the task's start and goal) IQL must beat BC, filtered BC and the dataset's best
+trajectory from the start; on data with whole routes, filtered BC must beat BC.
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ import numpy as np
 from offrl.data import DEFAULT_DATASET, dataset_path, load_metadata, reference_curves_path
 from offrl.train import default_workers, train_many
 
-ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # longest first, so the pool finishes together
+ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # the demo's claim; longest first, so the pool finishes together
+ALL_ALGOS = ("cql", "actor_critic", "awac", "iql", "awr", "rcbc", "bc", "filtered_bc")  # every method, longest first
 
 
 def read_curve(run_dir: Path) -> dict:
@@ -39,10 +43,15 @@ def dataset_summary(dataset: str) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def run_all(algos, seeds, dataset, impl, steps, eval_every, eval_episodes, out: Path, jobs: int) -> list[dict]:
-    runs = [{"algo": a, "seed": s, "dataset": dataset, "impl": impl, "steps": steps, "eval_every": eval_every,
-             "eval_episodes": eval_episodes, "out": str(out / "runs" / a / f"seed{s}")}
-            for s in seeds for a in algos]
+def run_dir(out: Path, datasets: list[str], dataset: str) -> Path:
+    """A dataset's output folder: --out itself for one dataset, --out/<dataset name> for several."""
+    return out if len(datasets) == 1 else out / Path(dataset).name
+
+
+def run_all(algos, seeds, datasets, impl, steps, eval_every, eval_episodes, out: Path, jobs: int) -> list[dict]:
+    runs = [{"algo": a, "seed": s, "dataset": d, "impl": impl, "steps": steps, "eval_every": eval_every,
+             "eval_episodes": eval_episodes, "out": str(run_dir(out, datasets, d) / "runs" / a / f"seed{s}")}
+            for d in datasets for s in seeds for a in algos]
     return train_many(runs, jobs, desc="demo")
 
 
@@ -59,21 +68,37 @@ def summarize(finals: list[dict], algos, seeds, data_summary: dict, wall: float)
             "wall_seconds_mean": float(pick("wall_seconds").mean()),
             "per_seed": [{k: r[k] for k in ("seed", "normalized_score", "return", "success_rate", "wall_seconds",
                                             "steps_per_second")} for r in runs]}
-    best = data_summary.get("best_trajectory_normalized_score")
-    claim = None
-    if {"iql", "bc", "filtered_bc"} <= set(methods):
-        per_seed = []
-        for seed in seeds:
-            score = {f["algo"]: f["normalized_score"] for f in finals if f["seed"] == seed}
-            per_seed.append(score["iql"] > max(score["bc"], score["filtered_bc"], best if best is not None else -1e9))
-        claim = {"statement": "IQL beats BC, filtered BC and the dataset's best trajectory from the start",
-                 "holds_on_every_seed": all(per_seed), "per_seed": dict(zip(map(str, seeds), per_seed))}
+    claim = dataset_claim(finals, seeds, data_summary)
     return {"seeds": list(seeds), "wall_seconds": round(wall, 1), "methods": methods,
             "dataset": {k: data_summary.get(k) for k in (
                 "dataset_id", "episodes", "transitions", "best_return", "mean_return", "best_return_from_start_cell",
                 "episodes_from_start_reaching_goal", "best_trajectory_task_return",
                 "best_trajectory_normalized_score", "ref_min_score", "ref_max_score")},
             "claim": claim}
+
+
+def dataset_claim(finals: list[dict], seeds, data_summary: dict) -> dict | None:
+    """What the dataset shows, checked on every seed: stitching data (no episode from the start reaches the
+    goal) that IQL beats BC, filtered BC and its best trajectory from the start; data with whole routes that
+    filtered BC beats BC. None when the runs lack a method the claim needs."""
+    algos = {f["algo"] for f in finals}
+    stitching = data_summary.get("episodes_from_start_reaching_goal", 0) == 0
+    if stitching and {"iql", "bc", "filtered_bc"} <= algos:
+        best = data_summary.get("best_trajectory_normalized_score")
+        statement = "IQL beats BC, filtered BC and the dataset's best trajectory from the start"
+
+        def holds(score):
+            return score["iql"] > max(score["bc"], score["filtered_bc"], best if best is not None else -1e9)
+    elif not stitching and {"bc", "filtered_bc"} <= algos:
+        statement = "filtered BC beats BC"
+
+        def holds(score):
+            return score["filtered_bc"] > score["bc"]
+    else:
+        return None
+    per_seed = [holds({f["algo"]: f["normalized_score"] for f in finals if f["seed"] == seed}) for seed in seeds]
+    return {"statement": statement, "holds_on_every_seed": all(per_seed),
+            "per_seed": dict(zip(map(str, seeds), per_seed))}
 
 
 def print_table(summary: dict) -> None:
@@ -85,8 +110,9 @@ def print_table(summary: dict) -> None:
               f"{m['steps_per_second_mean']:>9.0f}{m['wall_seconds_mean']:>8.0f}")
     d = summary["dataset"]
     if d.get("best_return") is not None:
+        reaching = d.get("episodes_from_start_reaching_goal") or 0
         print(f"dataset: best trajectory return {d['best_return']:.0f} (anywhere), mean {d['mean_return']:.1f}; "
-              f"from the start cell none reaches the goal "
+              f"from the start cell {reaching or 'none'} reach{'es' if reaching < 2 else ''} the goal "
               f"(best on the task: {d['best_trajectory_task_return']:.0f}, "
               f"normalized {d['best_trajectory_normalized_score']:.0f})")
     if summary["claim"]:
@@ -95,11 +121,24 @@ def print_table(summary: dict) -> None:
     print(f"demo wall time: {summary['wall_seconds']:.0f} s")
 
 
+def print_overview(summaries: dict[str, dict]) -> None:
+    """Every method's final normalized score (mean +- std over seeds) on every dataset, side by side."""
+    names = [Path(d).name.removeprefix("pointmaze-medium-") for d in summaries]
+    print(f"\n{'method':<14}" + "".join(f"{n:>22}" for n in names))
+    algos = list(dict.fromkeys(a for s in summaries.values() for a in s["methods"]))
+    for algo in algos:
+        cells = [f"{m['normalized_score_mean']:.1f} +- {m['normalized_score_std']:.1f}" if m else "-"
+                 for m in (s["methods"].get(algo) for s in summaries.values())]
+        print(f"{algo:<14}" + "".join(f"{c:>22}" for c in cells))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dataset", default=DEFAULT_DATASET)
+    parser.add_argument("--dataset", "--datasets", dest="datasets", nargs="+", default=[DEFAULT_DATASET],
+                        help="one dataset id (or Minari folder) or several")
     parser.add_argument("--impl", default="solutions")
-    parser.add_argument("--algos", nargs="+", default=list(ALGO_ORDER), choices=ALGO_ORDER)
+    parser.add_argument("--algos", nargs="+", default=list(ALGO_ORDER), choices=list(ALL_ALGOS) + ["all"],
+                        help="methods to run (all: every method of the kit)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--steps", type=int, default=15_000)
     parser.add_argument("--eval-every", type=int, default=2_500)
@@ -111,24 +150,38 @@ def main(argv=None) -> int:
     parser.add_argument("--save-reference", action="store_true",
                         help="also write the curves as the kit's reference curves (what `make reference-curves` does)")
     args = parser.parse_args(argv)
+    if "all" in args.algos:
+        args.algos = list(ALL_ALGOS)
 
     t0 = time.time()
-    dataset_path(args.dataset)  # a clear error before any worker starts
+    for dataset in args.datasets:
+        dataset_path(dataset)  # a clear error before any worker starts
     args.out.mkdir(parents=True, exist_ok=True)
-    finals = run_all(args.algos, args.seeds, args.dataset, args.impl, args.steps, args.eval_every,
+    finals = run_all(args.algos, args.seeds, args.datasets, args.impl, args.steps, args.eval_every,
                      args.eval_episodes, args.out, args.jobs)
-    summary = summarize(finals, args.algos, args.seeds, dataset_summary(args.dataset), time.time() - t0)
-    write_curves(args, args.out / "curves.json")
-    holds = summary["claim"] is None or summary["claim"]["holds_on_every_seed"]
-    if args.save_reference and holds:
-        write_curves(args, reference_curves_path())
-        print(f"wrote the reference curves {reference_curves_path()}")
-    if not args.no_plots:
-        make_figures(args, summary)
-    summary["wall_seconds"] = round(time.time() - t0, 1)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print_table(summary)
-    print(f"wrote {args.out}/summary.json" + ("" if args.no_plots else ", learning_curves.png, trajectories.png"))
+    summaries, holds = {}, True
+    for dataset in args.datasets:
+        out = run_dir(args.out, args.datasets, dataset)
+        mine = [f for f in finals if Path(f["out"]).is_relative_to(out / "runs")]
+        summary = summarize(mine, args.algos, args.seeds, dataset_summary(dataset), time.time() - t0)
+        write_curves(args, dataset, out, out / "curves.json")
+        dataset_holds = summary["claim"] is None or summary["claim"]["holds_on_every_seed"]
+        holds &= dataset_holds
+        if args.save_reference and dataset_holds:
+            write_curves(args, dataset, out, reference_curves_path(dataset))
+            print(f"wrote the reference curves {reference_curves_path(dataset)}")
+        if not args.no_plots:
+            make_figures(args, dataset, out, summary)
+        summary["wall_seconds"] = round(time.time() - t0, 1)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if len(args.datasets) > 1:
+            print(f"\n== {dataset}")
+        print_table(summary)
+        print(f"wrote {out}/summary.json" + ("" if args.no_plots else ", learning_curves.png, trajectories.png"))
+        summaries[dataset] = summary
+    if len(args.datasets) > 1:
+        print_overview(summaries)
+        (args.out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
     return 0 if holds else 1
 
 
@@ -146,35 +199,36 @@ def git_commit() -> str | None:
         return None
 
 
-def write_curves(args, path: Path) -> None:
+def write_curves(args, dataset: str, out: Path, path: Path) -> None:
     """Every run's evaluation curve as data, with what produced it (the reference curves' format)."""
-    curves = {a: [{"seed": s, **read_curve(args.out / "runs" / a / f"seed{s}")} for s in args.seeds]
-              for a in args.algos}
-    configs = {a: json.loads((args.out / "runs" / a / f"seed{args.seeds[0]}" / "config.json").read_text())["config"]
+    curves = {a: [{"seed": s, **read_curve(out / "runs" / a / f"seed{s}")} for s in args.seeds] for a in args.algos}
+    configs = {a: json.loads((out / "runs" / a / f"seed{args.seeds[0]}" / "config.json").read_text())["config"]
                for a in args.algos}
-    path.write_text(json.dumps({"commit": git_commit(), "dataset": args.dataset, "impl": args.impl,
+    path.write_text(json.dumps({"commit": git_commit(), "dataset": dataset, "impl": args.impl,
                                 "steps": args.steps, "eval_every": args.eval_every,
                                 "eval_episodes": args.eval_episodes, "seeds": list(args.seeds),
                                 "configs": configs, "curves": curves}, indent=1) + "\n")
 
 
-def make_figures(args, summary: dict) -> None:
+def make_figures(args, dataset: str, out: Path, summary: dict) -> None:
     from offrl.maze import MAZES
     from offrl.plots import plot_learning_curves, plot_rollouts
 
-    curves = {a: [read_curve(args.out / "runs" / a / f"seed{s}") for s in args.seeds] for a in args.algos}
-    plot_learning_curves(curves, args.out / "learning_curves.png",
+    curves = {a: [read_curve(out / "runs" / a / f"seed{s}") for s in args.seeds] for a in args.algos}
+    stitching = summary["dataset"].get("episodes_from_start_reaching_goal") == 0
+    plot_learning_curves(curves, out / "learning_curves.png",
                          summary["dataset"].get("best_trajectory_normalized_score"),
-                         title="IQL stitches segments that BC and filtered BC can only copy")
-    task = json.loads(load_metadata(args.dataset)["eval_env_spec"])["kwargs"]
+                         title="IQL stitches segments that BC and filtered BC can only copy" if stitching else
+                         f"{Path(dataset).name}: whole routes of mixed quality", stitching=stitching)
+    task = json.loads(load_metadata(dataset)["eval_env_spec"])["kwargs"]
     maze = MAZES[task.get("maze", "medium")]
     paths, success = {}, {}
     for a in args.algos:
-        rollouts = np.load(args.out / "runs" / a / f"seed{args.seeds[0]}" / "rollouts.npz")
+        rollouts = np.load(out / "runs" / a / f"seed{args.seeds[0]}" / "rollouts.npz")
         paths[a] = [rollouts[k] for k in rollouts.files if k.startswith("arr_")]
         success[a] = float(rollouts["successes"].mean())
     plot_rollouts(paths, maze, task.get("start_cell", (6, 6)), task.get("goal_cell", (6, 1)),
-                  args.out / "trajectories.png", success)
+                  out / "trajectories.png", success)
 
 
 if __name__ == "__main__":

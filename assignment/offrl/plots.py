@@ -10,9 +10,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-COLORS = {"bc": "tab:gray", "filtered_bc": "tab:orange", "awr": "tab:blue", "iql": "tab:green"}
-MARKERS = {"bc": "^", "filtered_bc": "D", "awr": "s", "iql": "o"}  # overlapping curves stay visible
-LABELS = {"bc": "BC", "filtered_bc": "filtered BC (top 10%)", "awr": "AWR (Monte Carlo)", "iql": "IQL"}
+COLORS = {"bc": "tab:gray", "filtered_bc": "tab:orange", "awr": "tab:blue", "iql": "tab:green", "awac": "tab:purple",
+          "cql": "tab:red", "actor_critic": "tab:brown", "rcbc": "tab:pink"}
+MARKERS = {"bc": "^", "filtered_bc": "D", "awr": "s", "iql": "o", "awac": "v", "cql": "P", "actor_critic": "X",
+           "rcbc": "*"}  # overlapping curves stay visible
+LABELS = {"bc": "BC", "filtered_bc": "filtered BC (top 10%)", "awr": "AWR (Monte Carlo)", "iql": "IQL",
+          "awac": "AWAC", "cql": "CQL", "actor_critic": "actor-critic (no constraint)",
+          "rcbc": "return-conditioned BC"}
 
 
 def cell_xy(maze_map, row: int, col: int) -> tuple[float, float]:
@@ -48,7 +52,7 @@ def curve_style(name: str, index: int) -> dict:
 
 
 def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_trajectory: float | None = None,
-                         title: str = "") -> None:
+                         title: str = "", stitching: bool = True) -> None:
     """curves: algo -> list over seeds of {"step": [...], "normalized_score": [...], "success_rate": [...]}.
 
     Left: normalized score, the mean over seeds and a band from the lowest to the highest seed (so the band
@@ -67,7 +71,7 @@ def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_traject
     ax.axhline(100, color="k", ls=":", lw=1, label="controller driving the whole route (= 100)")
     if best_trajectory is not None:
         ax.axhline(best_trajectory, color="tab:red", ls="--", lw=1.5,
-                   label="best dataset trajectory from the start (none reaches the goal)")
+                   label="best dataset trajectory from the start" + (" (none reaches the goal)" if stitching else ""))
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("normalized score (0 = random, 100 = controller)")
     ax.set_title(title or "Offline RL on the stitching maze: does the method beat the data?", fontsize=10)

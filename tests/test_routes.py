@@ -1,0 +1,84 @@
+"""The full-routes dataset (every episode from the task's start, of mixed quality) and the demo over several
+datasets and methods."""
+
+import importlib.util
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from offrl.data import ROUTES_DATASET, dataset_path, episode_slices, load_transitions
+from offrl.demo import dataset_claim
+from offrl.maze import PointMazeTask
+
+
+def _generator():
+    sys.path.insert(0, str(ROOT / "datasets"))
+    path = ROOT / "datasets" / "make_pointmaze_routes.py"
+    spec = importlib.util.spec_from_file_location("make_pointmaze_routes", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def routes():
+    return load_transitions(ROUTES_DATASET)
+
+
+def test_the_generator_reproduces_the_shipped_routes(routes):
+    summary = json.loads((dataset_path(ROUTES_DATASET) / "summary.json").read_text())
+    episodes = _generator().generate_routes(12, summary["generator"]["seed"])
+    for ep, span in zip(episodes, episode_slices(routes.episode_ends)):
+        assert np.allclose(ep["observations"][:-1], routes.observations[span], atol=1e-5)
+        assert np.array_equal(ep["actions"], routes.actions[span])
+        assert np.array_equal(ep["terminations"], routes.terminals[span])
+
+
+def test_every_episode_starts_at_the_start_and_the_best_ones_are_whole_routes(routes):
+    env = PointMazeTask()
+    spans = episode_slices(routes.episode_ends)
+    assert all(env.cell_of(routes.observations[s.start, :2]) == (6, 6) for s in spans)
+    returns = np.array([routes.rewards[s].sum() for s in spans])
+    reached = np.array([routes.terminals[s].any() for s in spans])
+    top = np.argsort(-returns, kind="stable")[: len(spans) // 10]
+    assert reached[top].all() and returns[top].max() > -35  # filtered BC's top 10%: whole, fast routes
+    assert 0.4 < 1 - reached.mean() < 0.6  # about half the episodes never reach the goal (the lost ones)
+    summary = json.loads((dataset_path(ROUTES_DATASET) / "summary.json").read_text())
+    assert summary["kinds"]["lost"]["reaching_goal"] == 0 and summary["kinds"]["direct"]["reaching_goal"] > 100
+
+
+def test_each_dataset_has_its_claim_checked_on_every_seed():
+    def finals(scores):
+        return [{"algo": a, "seed": s, "normalized_score": v} for s, row in scores.items() for a, v in row.items()]
+
+    stitch = {"episodes_from_start_reaching_goal": 0, "best_trajectory_normalized_score": 0.0}
+    good = finals({0: {"iql": 100, "bc": 0, "filtered_bc": 0}, 1: {"iql": 90, "bc": 0, "filtered_bc": 5}})
+    assert dataset_claim(good, [0, 1], stitch)["holds_on_every_seed"]
+    bad = finals({0: {"iql": 100, "bc": 0, "filtered_bc": 0}, 1: {"iql": 3, "bc": 0, "filtered_bc": 5}})
+    claim = dataset_claim(bad, [0, 1], stitch)
+    assert not claim["holds_on_every_seed"] and claim["per_seed"] == {"0": True, "1": False}
+    routes = {"episodes_from_start_reaching_goal": 300, "best_trajectory_normalized_score": 110.0}
+    claim = dataset_claim(finals({0: {"bc": 10, "filtered_bc": 100, "iql": 20}}), [0], routes)
+    assert claim["statement"] == "filtered BC beats BC" and claim["holds_on_every_seed"]
+    assert dataset_claim(finals({0: {"iql": 100}}), [0], stitch) is None  # no baseline to beat: no claim
+
+
+def test_the_demo_runs_methods_on_several_datasets(tmp_path):
+    from offrl.demo import main
+
+    code = main(["--algos", "rcbc", "bc", "filtered_bc", "--datasets", "offrl/pointmaze-medium-stitch-v0",
+                 ROUTES_DATASET, "--steps", "60", "--eval-every", "30", "--eval-episodes", "2", "--jobs", "1",
+                 "--out", str(tmp_path), "--no-plots"])
+    overview = json.loads((tmp_path / "summary.json").read_text())
+    assert set(overview) == {"offrl/pointmaze-medium-stitch-v0", ROUTES_DATASET}
+    routes = overview[ROUTES_DATASET]
+    assert set(routes["methods"]) == {"rcbc", "bc", "filtered_bc"}
+    assert routes["claim"]["statement"] == "filtered BC beats BC"
+    assert overview["offrl/pointmaze-medium-stitch-v0"]["claim"] is None  # no IQL run: nothing to claim
+    assert code == (0 if routes["claim"]["holds_on_every_seed"] else 1)
+    for name in ("pointmaze-medium-stitch-v0", "pointmaze-medium-routes-v0"):
+        curves = json.loads((tmp_path / name / "curves.json").read_text())
+        assert curves["dataset"].endswith(name) and len(curves["curves"]["rcbc"][0]["step"]) == 3
