@@ -137,3 +137,49 @@ def test_a_run_uses_one_torch_thread_by_default_and_restores_the_setting(tmp_pat
         assert json.loads((tmp_path / "two" / "config.json").read_text())["torch_threads"] == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_workers_end_when_the_process_that_started_them_is_killed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    script = tmp_path / "many.py"
+    script.write_text(textwrap.dedent(f"""
+        from offrl.train import train_many
+        if __name__ == "__main__":
+            runs = [{{"algo": "bc", "steps": 100_000, "eval_every": 100_000, "eval_episodes": 1,
+                     "out": "{tmp_path}/run" + str(i), "seed": i}} for i in range(2)]
+            train_many(runs, 2)
+    """))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def workers():
+        out = subprocess.run(["pgrep", "-P", str(parent.pid)], capture_output=True, text=True).stdout.split()
+        grandchildren = [c for pid in out for c in subprocess.run(["pgrep", "-P", pid], capture_output=True,
+                                                                    text=True).stdout.split()]
+        return out + grandchildren
+
+    deadline = time.time() + 120
+    while not (tmp_path / "run0" / "config.json").exists() and time.time() < deadline:
+        time.sleep(0.5)
+    started = workers()
+    assert started, "the workers never started"
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(30)
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(int(pid)) for pid in started):
+        time.sleep(0.5)
+    assert not [pid for pid in started if _alive(int(pid))], "a worker outlived the process that started it"
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False

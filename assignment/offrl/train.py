@@ -202,6 +202,20 @@ _progress_queue = None  # a worker's line to the parent's progress bar
 def _init_worker(queue) -> None:
     global _progress_queue
     _progress_queue = queue
+    _end_with_parent()
+
+
+def _end_with_parent() -> None:
+    """On Linux, have the kernel end this worker when the process that started it ends (killed, say), so that
+    no orphaned training keeps the cores busy."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
 
 
 def _train_in_worker(run: dict) -> dict:
@@ -216,6 +230,7 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
     process, with the same numbers. The first run that fails raises here, with its own traceback."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from multiprocessing.managers import SyncManager
 
     workers = max(1, min(workers or default_workers(), len(runs)))
     total = sum(run.get("steps", DEFAULT_STEPS) for run in runs)
@@ -225,7 +240,9 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
         if workers == 1:
             return [train(**run, progress=False, threads=1, on_progress=bar.update) for run in runs]
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager:
+        manager = SyncManager(ctx=ctx)
+        manager.start(_end_with_parent)  # the progress queue's server process, which must not outlive us either
+        with manager:
             queue = manager.Queue()
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
                 futures = [pool.submit(_train_in_worker, run) for run in runs]
