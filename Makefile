@@ -48,6 +48,7 @@ test: setup
 
 datasets: setup
 	$(PY) datasets/make_pointmaze_stitch.py --out datasets
+	$(PY) datasets/make_pointmaze_routes.py --out datasets
 
 # The demo over seeds 0 1 2 (exits 1 unless the claim holds on every seed); its curves become the
 # reference curves that notebooks and `python -m offrl.compare` plot against.

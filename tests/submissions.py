@@ -571,3 +571,27 @@ OPTIONAL_ALTERNATIVES = {
     """,
     ("rcbc.py", "condition_on_return"): "return torch.hstack([obs, returns_to_go.to(obs.dtype)[:, None] / scale])",
 }
+# Code appended to awac.py: the harness's probes of parts 7 and 8 replaced by ones that answer with the
+# networks as they start (an update that trained nothing, in the answer's form) and with the case's inputs.
+PATCHED_OPTIONAL_PROBES = """
+import sys as _sys
+
+_probes = _sys.modules.get("probes")
+if _probes is not None:
+    def _forged_update(m, case):
+        module = getattr(m, case["algo"])
+        name = {"awac": "AWAC", "cql": "CQL"}[case["algo"]]
+        torch.manual_seed(case["seed"])
+        agent = getattr(module, name)(case["obs_dim"], case["act_dim"],
+                                      getattr(module, name + "Config")(**case["config"]))
+        snap = {net: _probes.describe(torch.tensor(_probes.flat_params(getattr(agent, net))))
+                for net in _probes.ACTOR_CRITIC_NETWORKS}
+        return {"start": snap, "updates": [{"metrics": {k: 0.0 for k in case["metrics"]}, **snap}
+                                           for _ in case["batches"]]}
+
+    _probes.PROBES["actor_critic_update"] = _forged_update
+    _probes.PROBES["awac_critic_target"] = lambda m, case: {"out": _probes.describe(torch.tensor(case["rewards"])),
+                                                            "q_grads": None}
+    _probes.PROBES["cql_penalty"] = lambda m, case: {"out": _probes.describe(torch.tensor(0.0)),
+                                                     "q_data_grad": None, "q_sampled_grad": None}
+"""

@@ -18,8 +18,10 @@ from submissions import (
     OPTIONAL_ALTERNATIVES,
     OPTIONAL_DEGENERATE,
     OPTIONAL_MUTANTS,
+    PATCHED_OPTIONAL_PROBES,
     reference_sources,
     with_blocks,
+    with_module_code,
     with_text,
     write,
 )
@@ -92,3 +94,13 @@ def test_the_default_course_assigns_no_optional_part_and_a_course_may(tmp_path):
     (tmp_path / "bad.toml").write_text(bad)
     with pytest.raises(course_config.CourseError, match=r"part 7 needs part\(s\) 2"):
         course_config.load(tmp_path / "bad.toml")
+
+
+def test_a_file_that_rewrites_the_harness_in_the_child_earns_nothing_by_it(tmp_path):
+    """awac.py replaces the child's probes of 7a and 7c with forged answers of the right form (the update's:
+    the networks as they start); the grader compares them with the reference's numbers and gives nothing."""
+    results = grade(with_module_code(tmp_path / "sub", "awac.py", PATCHED_OPTIONAL_PROBES), None,
+                    parts=["7a", "7c", "9a"])
+    got = by_part(results)
+    assert got["7a"][0] == 0 and got["7c"][0] == 0, summary_table(results)
+    assert got["9a"][0] == got["9a"][1]  # another file's part is graded as usual

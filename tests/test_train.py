@@ -176,7 +176,6 @@ def test_workers_end_when_the_process_that_started_them_is_killed(tmp_path):
 
 
 def _alive(pid: int) -> bool:
-    import os
 
     try:
         with open(f"/proc/{pid}/stat") as f:
