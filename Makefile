@@ -50,10 +50,11 @@ datasets: setup
 	$(PY) datasets/make_pointmaze_stitch.py --out datasets
 	$(PY) datasets/make_pointmaze_routes.py --out datasets
 
-# The demo over seeds 0 1 2 (exits 1 unless the claim holds on every seed); its curves become the
-# reference curves that notebooks and `python -m offrl.compare` plot against.
+# Every method on both datasets over seeds 0 1 2 (exits 1 unless each dataset's claim holds on every seed);
+# the curves become the reference curves that notebooks and `python -m offrl.compare` plot against
+# (notebooks/reference_curves.json for the stitching maze, reference_curves_<dataset>.json for the others).
 reference-curves: setup
-	$(PY) -m offrl.demo --dataset $(DATASET) --out results/reference --seeds $(SEEDS) --save-reference
+	$(PY) -m offrl.demo --algos all --datasets $(DATASETS) --out results/reference --seeds $(SEEDS) --save-reference
 
 # The student files in assignment/ are generated from solutions/ (the single source).
 release: setup

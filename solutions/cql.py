@@ -52,7 +52,8 @@ class CQLConfig:
     gamma: float = 0.99
     alpha: float = 1.0          # weight of the conservative penalty: CQL's one hyperparameter
     num_samples: int = 4        # K uniform and K policy actions per state in the penalty
-    entropy: float = 0.0        # beta, the actor's entropy bonus
+    entropy: float = 0.1        # beta, the actor's entropy bonus: with none the policy's std collapses, its samples
+                                # get a huge log pi, and the importance-weighted penalty no longer reaches them
     tau: float = 0.005
     hidden: int = 256
     layers: int = 2

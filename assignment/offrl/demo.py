@@ -32,10 +32,15 @@ ALL_ALGOS = ("cql", "actor_critic", "awac", "iql", "awr", "rcbc", "bc", "filtere
 
 
 def read_curve(run_dir: Path) -> dict:
+    """A run's evaluations: step, normalized score, success rate, return, discounted return and, for methods
+    with critics, q_initial (the critics' estimate of that discounted return)."""
     with open(run_dir / "progress.csv") as f:
         rows = list(csv.DictReader(f))
-    return {"step": [int(r["step"]) for r in rows], "normalized_score": [float(r["normalized_score"]) for r in rows],
-            "success_rate": [float(r["success_rate"]) for r in rows], "return": [float(r["return"]) for r in rows]}
+    curve = {"step": [int(r["step"]) for r in rows]}
+    for key in ("normalized_score", "success_rate", "return", "discounted_return", "q_initial"):
+        if rows and rows[0].get(key) not in (None, ""):
+            curve[key] = [float(r[key]) for r in rows]
+    return curve
 
 
 def dataset_summary(dataset: str) -> dict:
