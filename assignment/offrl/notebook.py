@@ -79,8 +79,9 @@ def runs(experiments: dict) -> dict:
     return curves
 
 
-def reference_curves() -> dict:
-    return json.loads(reference_curves_path().read_text())
+def reference_curves(dataset: str = DEFAULT_DATASET) -> dict:
+    """The dataset's reference curves (`make reference-curves`): every method over seeds 0-2."""
+    return json.loads(reference_curves_path(dataset).read_text())
 
 
 def best_trajectory_score(dataset: str = DEFAULT_DATASET) -> float | None:
@@ -138,7 +139,7 @@ def load_policy(run_dir: str | Path):
     run_dir = Path(run_dir)
     config = json.loads((run_dir / "config.json").read_text())
     state = torch.load(run_dir / "policy.pt", weights_only=True)
-    obs_dim = len(config["normalizer"]["mean"])
-    policy = GaussianPolicy(obs_dim, state["log_std"].shape[0], config["config"]["hidden"], config["config"]["layers"])
+    inputs = state["mean_net.0.weight"].shape[1]  # the observation, and a return-conditioned policy's target
+    policy = GaussianPolicy(inputs, state["log_std"].shape[0], config["config"]["hidden"], config["config"]["layers"])
     policy.load_state_dict(state)
     return policy, config["normalizer"]

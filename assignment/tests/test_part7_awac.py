@@ -2,7 +2,6 @@
 
 import math
 
-import pytest
 import torch
 
 from conftest import random_batch
@@ -22,17 +21,14 @@ class ScriptedPolicy:
         return self.sampled_action.expand(obs.shape[0], -1).clone()
 
 
-@pytest.fixture
-def awac(student):
-    return student.module("awac")
-
 
 def _critics(seed=0, obs_dim=4, act_dim=2):
     torch.manual_seed(seed)
     return TwinQ(obs_dim, act_dim, hidden=16)
 
 
-def test_part7a_critic_target_samples_the_policy_at_s_next(awac):
+def test_part7a_critic_target_samples_the_policy_at_s_next(student):
+    awac = student.awac
     q_target, policy = _critics(), ScriptedPolicy([0.5, -0.5])
     next_obs = torch.randn(3, 4)
     rewards, terminals = torch.tensor([-1.0, -1.0, 0.0]), torch.tensor([0.0, 0.0, 1.0])
@@ -45,7 +41,8 @@ def test_part7a_critic_target_samples_the_policy_at_s_next(awac):
     assert not y.requires_grad, "the TD target must carry no gradient"
 
 
-def test_part7b_advantage_against_the_policys_own_actions(awac):
+def test_part7b_advantage_against_the_policys_own_actions(student):
+    awac = student.awac
     q, policy = _critics(1), ScriptedPolicy([-0.25, 0.75])
     obs, act = torch.randn(5, 4), torch.rand(5, 2) * 2 - 1
     adv = awac.awac_advantages(q, policy, obs, act, num_samples=3)
@@ -61,7 +58,8 @@ def _agent(awac, **config):
     return awac.AWAC(4, 2, awac.AWACConfig(hidden=16, **config))
 
 
-def test_part7c_update_trains_critics_and_policy_and_targets_slowly(awac):
+def test_part7c_update_trains_critics_and_policy_and_targets_slowly(student):
+    awac = student.awac
     agent = _agent(awac)
     start = {name: [p.clone() for p in getattr(agent, name).parameters()] for name in ("policy", "q", "q_target")}
     metrics = agent.update(random_batch())
@@ -74,7 +72,8 @@ def test_part7c_update_trains_critics_and_policy_and_targets_slowly(awac):
             "after the critic step, theta' <- (1 - tau) theta' + tau theta (tau = 0.005)"
 
 
-def test_part7c_policy_step_clones_the_datas_actions(awac):
+def test_part7c_policy_step_clones_the_datas_actions(student):
+    awac = student.awac
     """With every advantage the same the weights are all equal: the policy step is then BC on the batch."""
     agent = _agent(awac, temperature=1e6)
     batch = random_batch()

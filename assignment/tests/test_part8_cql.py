@@ -2,18 +2,13 @@
 
 import math
 
-import pytest
 import torch
 
 from conftest import random_batch
 
 
-@pytest.fixture
-def cql(student):
-    return student.module("cql")
-
-
-def test_part8a_penalty_by_hand(cql):
+def test_part8a_penalty_by_hand(student):
+    cql = student.cql
     q_data = torch.tensor([1.0, 0.0])
     q_sampled = torch.tensor([[1.0, 1.0], [0.0, 2.0]])
     log_proposal = torch.tensor([[0.0, 0.0], [0.0, 1.0]])
@@ -23,7 +18,8 @@ def test_part8a_penalty_by_hand(cql):
         "mean_b [ logsumexp_k (q_sampled[b, k] - log_proposal[b, k]) - q_data[b] ]"
 
 
-def test_part8a_penalty_pushes_sampled_q_down_and_data_q_up(cql):
+def test_part8a_penalty_pushes_sampled_q_down_and_data_q_up(student):
+    cql = student.cql
     q_data = torch.zeros(3, requires_grad=True)
     q_sampled = torch.zeros(3, 4, requires_grad=True)
     cql.cql_penalty(q_data, q_sampled, torch.zeros(3, 4)).backward()
@@ -37,7 +33,8 @@ def _agent(cql, **config):
     return cql.CQL(4, 2, cql.CQLConfig(hidden=16, **config))
 
 
-def test_part8b_update_trains_critics_and_policy_and_targets_slowly(cql):
+def test_part8b_update_trains_critics_and_policy_and_targets_slowly(student):
+    cql = student.cql
     agent = _agent(cql)
     start = {name: [p.clone() for p in getattr(agent, name).parameters()] for name in ("policy", "q", "q_target")}
     metrics = agent.update(random_batch())
@@ -51,7 +48,8 @@ def test_part8b_update_trains_critics_and_policy_and_targets_slowly(cql):
             "after the critic step, theta' <- (1 - tau) theta' + tau theta (tau = 0.005)"
 
 
-def test_part8b_alpha_pulls_q_of_other_actions_below_q_of_the_data(cql):
+def test_part8b_alpha_pulls_q_of_other_actions_below_q_of_the_data(student):
+    cql = student.cql
     """Many updates on one batch: with a large alpha the critics rate random actions well below the data's."""
     batch = random_batch()
     gaps = {}
