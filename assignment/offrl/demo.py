@@ -56,7 +56,7 @@ def run_dir(out: Path, datasets: list[str], dataset: str) -> Path:
 def run_all(algos, seeds, datasets, impl, steps, eval_every, eval_episodes, out: Path, jobs: int) -> list[dict]:
     runs = [{"algo": a, "seed": s, "dataset": d, "impl": impl, "steps": steps, "eval_every": eval_every,
              "eval_episodes": eval_episodes, "out": str(run_dir(out, datasets, d) / "runs" / a / f"seed{s}")}
-            for d in datasets for s in seeds for a in algos]
+            for a in algos for d in datasets for s in seeds]  # the longest method's runs first: the pool ends together
     return train_many(runs, jobs, desc="demo")
 
 
