@@ -315,7 +315,7 @@ def test_a_part_that_ends_the_shared_child_costs_that_part_only(tmp_path):
     """1a-1c share one child (they load the same file); a function that ends the process, or hangs, takes
     that child down with the other parts' answers in it. Each part is then graded in a child of its own:
     the others keep every point, the guilty part gets a reason of its own."""
-    limits = sandbox.Limits(wall_seconds=15, cpu_seconds=15)
+    limits = sandbox.Limits(wall_seconds=10, cpu_seconds=10)  # a hang costs its wall limit twice (shared, alone)
     for name, body in (("ends", "import os\n    os._exit(0)"), ("hangs", "while True:\n        pass")):
         code = f"def filter_top_trajectories(*args, **kwargs):\n    {body}"
         results = grade(with_module_code(tmp_path / name, "filtered_bc.py", code), None, parts=["1a", "1b", "1c"],
@@ -447,7 +447,7 @@ def test_a_class_graded_in_batch_scores_as_each_graded_alone(tmp_path):
     with_module_code(folder / "mallory", "filtered_bc.py",
                      "import os, time\nfor _ in range(40):\n    if os.fork() == 0:\n        end = time.time() + 3\n"
                      "        while time.time() < end:\n            pass\n        os._exit(0)")
-    parts = ["1a", "3a", "4c"]
+    parts = ["1a", "3a", "4a"]  # 4a: the cheapest learning check, with a training run like the others
     gradebook = tmp_path / "gradebook.csv"
     run = subprocess.run([PYTHON, "-m", "autograder", "batch", str(folder), "--jobs", "2", "--out", str(gradebook),
                           "--parts", *parts], cwd=ROOT, capture_output=True, text=True, timeout=900)
