@@ -244,3 +244,32 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
             assert "--expectile" in done.stdout
         else:
             assert json.loads((tmp_path / f"run{i}" / "final.json").read_text())["steps"] == 200
+
+
+def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_them(tmp_path, monkeypatch):
+    """A course assigning parts 7-9: its zip's handout has their sections; each command of those sections runs
+    as typed in the unzipped folder (the kit's environment standing in for the student's), the reference
+    files standing in for the finished parts."""
+    release = tool("release")
+    monkeypatch.setattr(release, "released_notebooks", lambda: {})
+    monkeypatch.setattr(release, "assigned_parts", lambda: {str(i) for i in range(1, 10)})
+    with zipfile.ZipFile(release.build_zip(tmp_path / "all.zip")) as z:
+        z.extractall(tmp_path / "unzipped")
+    folder = tmp_path / "unzipped" / release.ZIP_ROOT
+    text = (folder / "HOMEWORK.md").read_text()
+    sections = re.findall(r"<!-- optional part (\w+) -->\n(.*?)<!-- end optional part \1 -->", text, re.S)
+    assert [part for part, _ in sections] == ["7", "8", "9"]
+    for name in (*STUDENT_FILES, "awac.py", "cql.py", "rcbc.py"):
+        shutil.copy(ROOT / "solutions" / name, folder / name)
+    env = {**os.environ, "PYTHONPATH": str(folder), "MPLBACKEND": "Agg",
+           "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    ran = []
+    for part, body in sections:
+        for command in handout_commands(body):
+            typed = command + (SHORT_RUN if command.startswith("python -m offrl.train") else "")
+            run = subprocess.run(["bash", "-c", typed], cwd=folder, env=env, capture_output=True, text=True,
+                                 timeout=600)
+            assert run.returncode == 0, f"part {part}: {command!r} failed:\n{(run.stdout + run.stderr)[-3000:]}"
+            ran.append(command)
+    assert {f"python -m pytest tests -k part{p}" for p in "789"} <= set(ran)
+    assert any("--algo cql" in c for c in ran) and any("--algo rcbc" in c for c in ran)

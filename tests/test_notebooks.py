@@ -12,7 +12,7 @@ import pytest
 
 from conftest import ROOT
 
-NOTEBOOKS = ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb", "03_knobs.ipynb")
+NOTEBOOKS = ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb", "03_knobs.ipynb", "04_which_method.ipynb")
 
 
 def nbgrader(course: Path, *args, env=None, timeout=900):
@@ -61,8 +61,8 @@ def scores(course):
 
 def test_solution_notebooks_get_every_automatic_point_and_released_ones_none(course):
     got = scores(course)
-    assert got["alice"][1] == 6 and got["alice"][0] == got["alice"][1]
-    assert got["bob"] == (0, 6)
+    assert got["alice"][1] == 10 and got["alice"][0] == got["alice"][1]
+    assert got["bob"] == (0, 10)
 
 
 def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course):
@@ -74,4 +74,5 @@ def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course)
         assert errors == [], f"{name}: {[e['ename'] + ': ' + e['evalue'] for e in errors]}"
     figures = {p.name for p in (folder / "figures").glob("*.png")}
     assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
-            "03_action_variability.png", "03_advantage_noise.png"} <= figures
+            "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
+            "04_routes.png", "04_overestimation.png"} <= figures

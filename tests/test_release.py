@@ -80,7 +80,10 @@ PARTS = {"1a": ("filtered_bc", "trajectory_returns"), "1b": ("filtered_bc", "fil
          "1c": ("filtered_bc", "bc_loss"), "2a": ("awr", "discounted_returns_to_go"), "2b": ("awr", "value_mse_loss"),
          "2c": ("awr", "awr_weights"), "2d": ("awr", "weighted_bc_loss"), "3a": ("iql", "expectile_loss"),
          "3b": ("iql", "iql_value_loss"), "3c": ("iql", "iql_q_target"), "3d": ("iql", "iql_q_loss"),
-         "3e": ("iql", "soft_update"), "3f": ("iql", "IQL.update")}
+         "3e": ("iql", "soft_update"), "3f": ("iql", "IQL.update"),
+         "7a": ("awac", "awac_critic_target"), "7b": ("awac", "awac_advantages"), "7c": ("awac", "AWAC.update"),
+         "8a": ("cql", "cql_penalty"), "8b": ("cql", "CQL.update"), "9a": ("rcbc", "condition_on_return"),
+         "9b": ("rcbc", "rcbc_loss")}
 RUFF_RULES = "E4,E7,E9,F"  # ruff's default rule set up to 0.15 (the kit pins ruff==0.15.22)
 
 
@@ -209,7 +212,7 @@ def test_generated_stubs_compile_and_hold_the_hints_of_their_level(generated):
 
 def test_generated_stubs_leak_nothing(generated):
     level, folder = generated
-    texts = {f"{level}/{name}": (folder / name).read_text() for name in release.STUDENT_FILES}
+    texts = {f"{level}/{name}": (folder / name).read_text() for name in release.STUB_FILES}
     assert release.find_leaks(texts, release.secret_lines()) == []
 
 
@@ -219,7 +222,7 @@ def test_generated_stubs_raise_the_part_s_not_implemented_error(generated):
     _, folder = generated
     modules = impl.load(folder)
     for part, (module, function) in PARTS.items():
-        obj = getattr(modules, module)
+        obj = modules.module(module)
         if "." in function:
             cls = getattr(obj, function.split(".")[0])
             config = getattr(obj, f"{cls.__name__}Config")()
@@ -237,7 +240,7 @@ def test_generated_stubs_pass_ruff(generated):
     pytest.importorskip("ruff")
     _, folder = generated
     run = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "--isolated", "--select", RUFF_RULES,
-                          "--output-format", "concise", *[str(folder / n) for n in release.STUDENT_FILES]],
+                          "--output-format", "concise", *[str(folder / n) for n in release.STUB_FILES]],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stdout + run.stderr
 
@@ -295,13 +298,14 @@ def test_an_optional_part_is_in_the_zip_only_when_the_course_assigns_it(tmp_path
     assert not [n for n in core if n in release.OPTIONAL_FILES or n.startswith(("tests/test_part7", "tests/test_part8",
                                                                                   "tests/test_part9"))]
     assert {"filtered_bc.py", "awr.py", "iql.py", "tests/test_part3_iql.py"} <= set(core)
-    monkeypatch.setattr(release, "assigned_optional_files", lambda: ["cql.py"])
+    monkeypatch.setattr(release, "assigned_parts", lambda: {"1", "2", "3", "8"})
     with_cql = release.zip_members()
     assert set(with_cql) - set(core) == {"cql.py", "tests/test_part8_cql.py"}
     assert with_cql["cql.py"] == release.stubs()["cql.py"]
+    assert "## 8. Optional" in with_cql["HOMEWORK.md"] and "## 7. Optional" not in with_cql["HOMEWORK.md"]
     path = release.build_zip(tmp_path / "with_cql.zip")
     assert release.zip_stub_problems(path, ("full",)) == []
-    monkeypatch.setattr(release, "assigned_optional_files", lambda: [])
+    monkeypatch.setattr(release, "assigned_parts", lambda: {"1", "2", "3"})
     assert release.zip_stub_problems(path, ("full",)) == [
         "with_cql.zip holds offrl-homework/cql.py, a part the course does not assign"]
 
@@ -352,9 +356,10 @@ def test_student_zip_holds_what_a_student_needs_and_nothing_else(student_zip):
     assert top >= {"offrl", "tests", "datasets", "HOMEWORK.md", "pyproject.toml", "filtered_bc.py", "awr.py", "iql.py"}
     assert not top & {"solutions", "autograder", "tools", ".ci", "Makefile"}
     assert "offrl-homework/datasets/offrl/pointmaze-medium-stitch-v0/data/main_data.hdf5" in names
-    assert "offrl-homework/notebooks/reference_curves.json" in names
+    assert {"offrl-homework/notebooks/reference_curves.json",
+            "offrl-homework/notebooks/reference_curves_pointmaze-medium-routes-v0.json"} <= names
     assert {f"offrl-homework/notebooks/offrl/{n}" for n in ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb",
-                                                            "03_knobs.ipynb")} <= names
+                                                            "03_knobs.ipynb", "04_which_method.ipynb")} <= names
     assert not any("__pycache__" in n for n in names)
     assert stub == (ROOT / "assignment" / "iql.py").read_text()
     assert release.check(student_zip) == []

@@ -50,6 +50,14 @@ def setting(name: str, value) -> str:
 
 
 def method_label(algo: str, config: dict) -> str:
+    if algo == "awac":
+        return f"AWAC (temperature {number(config['temperature'])})"
+    if algo == "cql":
+        return f"CQL (alpha {number(config['alpha'])})"
+    if algo == "actor_critic":
+        return "actor-critic, no constraint (CQL with alpha 0)"
+    if algo == "rcbc":
+        return f"return-conditioned BC (target {number(config['target_return'])})"
     if algo == "iql":
         return f"IQL (expectile {number(config['expectile'])}, temperature {number(config['temperature'])})"
     if algo == "awr":
@@ -163,8 +171,35 @@ def learning_table() -> str:
     return "\n".join(rows)
 
 
-BLOCKS = {"points": points_table, "maze-preset": preset_text, "reference-results": reference_table,
-          "learning-checks": learning_table, "demo-results": demo_table}
+def methods_table() -> str:
+    """Every method's final normalized score on each dataset whose reference curves hold it."""
+    from offrl.data import ROUTES_DATASET
+
+    refs = {name: json.loads(reference_curves_path(d).read_text())
+            for name, d in (("stitching maze", DEFAULT_DATASET), ("full routes", ROUTES_DATASET))
+            if reference_curves_path(d).is_file()}
+    first = next(iter(refs.values()))
+    algos = list(dict.fromkeys(a for ref in refs.values() for a in ref["curves"]))
+    rows = [f"Final normalized score after {first['steps']:,} steps, mean +- std over seeds "
+            f"{', '.join(map(str, first['seeds']))} (each seed in brackets), from `make reference-curves`:", "",
+            "| method | " + " | ".join(refs) + " |", "|---" * (len(refs) + 1) + "|"]
+    for algo in algos:
+        cells = []
+        for ref in refs.values():
+            finals = [c["normalized_score"][-1] for c in ref["curves"].get(algo, [])]
+            if not finals:
+                cells.append("-")
+                continue
+            mean = sum(finals) / len(finals)
+            std = (sum((f - mean) ** 2 for f in finals) / len(finals)) ** 0.5
+            cells.append(f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.0f}' for f in finals)})")
+        config = next(ref["configs"][algo] for ref in refs.values() if algo in ref["configs"])
+        rows.append(f"| {method_label(algo, config)} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+BLOCKS = {"points": points_table, "methods": methods_table, "maze-preset": preset_text,
+          "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table}
 
 
 # ------------------------------------------------------------------------------------------ write / check

@@ -356,18 +356,23 @@ def student_pyproject() -> str:
 OPTIONAL_SECTION = re.compile(r"\n<!-- optional part (\w+) -->\n.*?<!-- end optional part \1 -->\n", re.S)
 
 
-def assigned_optional_files() -> list[str]:
-    """The optional parts' student files that course.toml assigns."""
+def assigned_parts() -> set[str]:
+    """The ids of the parts course.toml assigns."""
     from autograder import course
 
-    return course.load().optional_files
+    return {part.id for part in course.load().parts}
+
+
+def assigned_optional_files() -> list[str]:
+    """The optional parts' student files that the course assigns."""
+    from autograder.course import OPTIONAL_PARTS
+
+    return [name for part, name in OPTIONAL_PARTS.items() if part in assigned_parts()]
 
 
 def course_handout() -> str:
     """HOMEWORK.md as the course's students get it: without the sections of optional parts it does not assign."""
-    from autograder import course
-
-    assigned = {part.id for part in course.load().parts}
+    assigned = assigned_parts()
     text = (ROOT / "assignment" / "HOMEWORK.md").read_text()
     return OPTIONAL_SECTION.sub(lambda m: m.group(0) if m.group(1) in assigned else "", text)
 
@@ -394,8 +399,7 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
     for path in sorted((ROOT / "datasets").rglob("*")):
         if path.is_file() and "__pycache__" not in path.parts:
             members[str(path.relative_to(ROOT))] = path
-    curves = reference_curves_path()
-    if curves.is_file():
+    for curves in sorted(reference_curves_path().parent.glob("reference_curves*.json")):  # one per dataset
         members[str(curves.relative_to(ROOT))] = curves
     members.update({f"notebooks/{name}": text for name, text in released_notebooks().items()})
     return members
