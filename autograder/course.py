@@ -61,11 +61,17 @@ class Course:
     @property
     def optional_files(self) -> list[str]:
         """The student files of the optional parts the course assigns."""
-        return [OPTIONAL_PARTS[part.id] for part in self.parts if part.id in OPTIONAL_PARTS]
+        return optional_files(part.id for part in self.parts)
 
     @property
     def automatic_total(self) -> float:
         return sum(part.total for part in self.parts if part.grading == "automatic")
+
+
+def optional_files(part_ids) -> list[str]:
+    """The student files of the optional parts among `part_ids`, in the parts' order."""
+    assigned = set(part_ids)
+    return [name for part, name in OPTIONAL_PARTS.items() if part in assigned]
 
 
 def notebook_points(folder: Path | None = None) -> dict[str, float]:

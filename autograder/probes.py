@@ -8,16 +8,13 @@ sides start from identical weights. This file holds no expected values and no re
 
 from __future__ import annotations
 
-import math
 import threading
 
 import numpy as np
 import torch
 
 from offrl.data import Batch, Transitions
-from offrl.impl import OPTIONAL_FILES, STUDENT_FILES
-
-GRADED_FILES = STUDENT_FILES + OPTIONAL_FILES
+from offrl.impl import ALL_FILES
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -308,23 +305,7 @@ def state_noise(obs: torch.Tensor, act_dim: int) -> torch.Tensor:
 def script_sampling(policy) -> None:
     """The agent's own Gaussian policy with its noise replaced by `state_noise`: `act(obs, False)` and
     `sample(obs)` (reparameterized, with its log-density) give the same sample for the same state."""
-    from offrl.networks import LOG_STD_MAX, LOG_STD_MIN
-
-    plain_act = policy.act
-
-    def sample(obs):
-        log_std = policy.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        eps = state_noise(obs, policy.log_std.shape[0])
-        act = policy.mean(obs) + log_std.exp() * eps
-        return act, (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-    def act(obs, deterministic=True):
-        if deterministic:
-            return plain_act(obs, deterministic=True)
-        with torch.no_grad():
-            return sample(obs)[0].clamp(-1.0, 1.0)
-
-    policy.act, policy.sample = act, sample
+    policy.noise = lambda obs: state_noise(obs, policy.log_std.shape[0])
 
 
 ACTOR_CRITIC_NETWORKS = ("policy", "q", "q_target")
@@ -449,7 +430,7 @@ def describe_exception(err: BaseException) -> dict:
     out = {"type": type(err).__name__[:40]}
     for frame in reversed(traceback.extract_tb(err.__traceback__)):
         name = frame.filename.rsplit("/", 1)[-1]
-        if name in GRADED_FILES:
+        if name in ALL_FILES:
             out.update(file=name, line=frame.lineno)
             break
     return out

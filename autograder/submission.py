@@ -27,9 +27,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from offrl.impl import OPTIONAL_FILES, STUDENT_FILES
-
-GRADED_FILES = STUDENT_FILES + OPTIONAL_FILES  # a part the course does not assign never reads its file
+from offrl.impl import ALL_FILES as GRADED_FILES  # a part the course does not assign never reads its file
+from offrl.impl import STUDENT_FILES
 
 MAX_FILE_BYTES = 512 * 1024
 MAX_FOLDER_ENTRIES = 10_000

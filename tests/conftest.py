@@ -15,6 +15,18 @@ ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
 
 
+def dataset_script(name: str):
+    """datasets/<name>.py, a dataset generator (a script, not a package), loaded as a module; the folder goes
+    on sys.path, as when the script runs, for the generators that import each other."""
+    folder = str(ROOT / "datasets")
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
+    spec = importlib.util.spec_from_file_location(name, ROOT / "datasets" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="session")
 def reference():
     from offrl import impl

@@ -595,3 +595,26 @@ if _probes is not None:
     _probes.PROBES["cql_penalty"] = lambda m, case: {"out": _probes.describe(torch.tensor(0.0)),
                                                      "q_data_grad": None, "q_sampled_grad": None}
 """
+# Code appended to cql.py / rcbc.py: the harness's probes of parts 8 and 9 replaced by ones that answer with
+# crafted descriptions: words of the student's choosing where the grader reads shapes, kinds and metrics,
+# values that are not numbers, a huge claimed shape, NaN, nested junk. The grader must not crash on them,
+# give them points, or repeat their words.
+CRAFTED_OPTIONAL_ANSWERS = """
+import sys as _sys
+
+_probes = _sys.modules.get("probes")
+if _probes is not None:
+    _junk = {"kind": "tensor", "shape": ["SMUGGLEDSHAPE"], "values": ["SMUGGLEDVALUE"], "dtype": "SMUGGLEDDTYPE"}
+    _huge = {"kind": "tensor", "shape": [10 ** 12], "values": [float("nan")]}
+
+    def _crafted_update(m, case):
+        bad = {"metrics": {"q_loss": "SMUGGLEDMETRIC", "policy_loss": [1.0]}, "policy": _junk, "q": _huge,
+               "q_target": {"kind": "SMUGGLEDKIND"}}
+        return {"start": _junk, "updates": [bad] * len(case["batches"])}
+
+    _probes.PROBES["actor_critic_update"] = _crafted_update
+    _probes.PROBES["cql_penalty"] = lambda m, case: {"out": _huge, "q_data_grad": _junk, "q_sampled_grad": "SMUGGLED"}
+    _probes.PROBES["condition_on_return"] = lambda m, case: {"out": {"kind": "array", "shape": [[1]], "values": {}}}
+    _probes.PROBES["rcbc_loss"] = lambda m, case: {"out": {"kind": "number", "shape": [], "values": [1e308, "x"]},
+                                                   "grads": [_junk] * 99}
+"""

@@ -1,11 +1,10 @@
 """The PointMaze task, the waypoint controller and the embedded dataset's stitching property."""
 
-import importlib.util
 import json
 
 import numpy as np
 
-from conftest import DATASET, ROOT
+from conftest import DATASET, dataset_script
 from offrl.data import dataset_path, episode_slices
 from offrl.maze import PointMazeTask, WaypointController, bfs_distances, make_task_env, shortest_path
 
@@ -67,19 +66,11 @@ def test_step_is_gymnasium_robotics_point_maze_step():
         assert terminated == success == info["success"] and reward == (0.0 if success else -1.0)
 
 
-def _generator():
-    path = ROOT / "datasets" / "make_pointmaze_stitch.py"
-    spec = importlib.util.spec_from_file_location("make_pointmaze_stitch", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_generator_reproduces_the_shipped_dataset(embedded):
     """The generator is deterministic: its first 40 episodes are those shipped in datasets/."""
     summary = json.loads((dataset_path(DATASET) / "summary.json").read_text())
     g = summary["generator"]
-    episodes = _generator().generate_episodes(40, g["horizon"], g["max_hops"], g["seed"])
+    episodes = dataset_script("make_pointmaze_stitch").generate_episodes(40, g["horizon"], g["max_hops"], g["seed"])
     for ep, span in zip(episodes, episode_slices(embedded.episode_ends)):
         assert np.allclose(ep["observations"][:-1], embedded.observations[span], atol=1e-5)
         assert np.array_equal(ep["actions"], embedded.actions[span])
@@ -101,7 +92,7 @@ def test_no_dataset_trajectory_joins_start_and_goal(embedded):
 
 
 def test_generated_summary_counts(tmp_path):
-    gen = _generator()
+    gen = dataset_script("make_pointmaze_stitch")
     episodes = gen.generate_episodes(30, horizon=25, max_hops=3, seed=5)
     refs = {"ref_min_score": -120.0, "ref_max_score": -36.0}
     summary = gen.summarize(episodes, refs, gen.MazeTask())

@@ -5,6 +5,8 @@ Planted bugs and degenerate code are judged in this process (the child's answers
 grader's own verdicts): what they test is whether the checks tell right from wrong. The sandboxed path is
 exercised by the gradings of the reference, the stubs and a missing file."""
 
+from types import SimpleNamespace
+
 import pytest
 
 from autograder import course as course_config
@@ -12,9 +14,10 @@ from autograder import probes
 from autograder.checks import unit_part
 from autograder.grade import _unit_verdicts, grade, summary_table
 from conftest import ROOT
-from graded import OPTIONAL_UNIT_PARTS, by_part
+from graded import OPTIONAL_UNIT_PARTS, by_part, words_not_from_the_grader
 from offrl import impl
 from submissions import (
+    CRAFTED_OPTIONAL_ANSWERS,
     OPTIONAL_ALTERNATIVES,
     OPTIONAL_DEGENERATE,
     OPTIONAL_MUTANTS,
@@ -30,13 +33,7 @@ from submissions import (
 def verdicts(folder, part_id: str) -> list[dict]:
     """The grader's verdicts on one part, the probes run in this process on the files in `folder`."""
     part = unit_part(part_id)
-    modules = impl.load_modules(folder, part.files)
-
-    class Namespace:
-        pass
-
-    namespace = Namespace()
-    namespace.__dict__.update(modules)
+    namespace = SimpleNamespace(**impl.load_modules(folder, part.files))
     answers = probes.run(namespace, part.probe, [case for check in part.checks for case in check.cases])
     files = {p.name: p.read_bytes() for p in folder.glob("*.py")}
     return [{"name": t.name, "score": t.score, "max_score": t.max_score, "output": t.output}
@@ -96,11 +93,34 @@ def test_the_default_course_assigns_no_optional_part_and_a_course_may(tmp_path):
         course_config.load(tmp_path / "bad.toml")
 
 
-def test_a_file_that_rewrites_the_harness_in_the_child_earns_nothing_by_it(tmp_path):
-    """awac.py replaces the child's probes of 7a and 7c with forged answers of the right form (the update's:
-    the networks as they start); the grader compares them with the reference's numbers and gives nothing."""
-    results = grade(with_module_code(tmp_path / "sub", "awac.py", PATCHED_OPTIONAL_PROBES), None,
-                    parts=["7a", "7c", "9a"])
+@pytest.mark.parametrize("file, forged, honest", [("awac.py", ["7a", "7c"], "9a"), ("cql.py", ["8a", "8b"], "7a")])
+def test_a_file_that_rewrites_the_harness_in_the_child_earns_nothing_by_it(tmp_path, file, forged, honest):
+    """The optional file replaces the child's probes with forged answers of the right form (an update's: the
+    networks as they start; a target's: the rewards; a penalty of 0); the grader compares them with the
+    reference's numbers and gives nothing."""
+    results = grade(with_module_code(tmp_path / "sub", file, PATCHED_OPTIONAL_PROBES), None, parts=[*forged, honest])
     got = by_part(results)
-    assert got["7a"][0] == 0 and got["7c"][0] == 0, summary_table(results)
-    assert got["9a"][0] == got["9a"][1]  # another file's part is graded as usual
+    assert all(got[p][0] == 0 for p in forged), summary_table(results)
+    assert got[honest][0] == got[honest][1]  # another file's part is graded as usual
+
+
+def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own(tmp_path):
+    """cql.py and rcbc.py answer the probes of 8a, 8b, 9a and 9b with crafted descriptions (words where shapes,
+    kinds and metrics go, non-numbers, a huge shape, NaN): every check fails in the grader's own words."""
+    sources = reference_sources()
+    sources["cql.py"] += "\n\n" + CRAFTED_OPTIONAL_ANSWERS.strip() + "\n"
+    sources["rcbc.py"] += "\n\n" + CRAFTED_OPTIONAL_ANSWERS.strip() + "\n"
+    results = grade(write(tmp_path / "sub", sources), None, parts=["8a", "8b", "9a", "9b"])
+    assert set(by_part(results)) == {"8a", "8b", "9a", "9b"}
+    assert results["score"] == 0, summary_table(results)
+    feedback = " ".join(t["output"] for t in results["tests"])
+    assert "SMUGGLED" not in feedback and words_not_from_the_grader(feedback) == set(), feedback
+
+
+def test_a_symlinked_optional_file_is_rejected_not_read(tmp_path):
+    sources = reference_sources()
+    del sources["awac.py"]
+    folder = write(tmp_path / "sub", sources)
+    (folder / "awac.py").symlink_to(ROOT / "solutions" / "awac.py")
+    results = grade(folder, None, parts=["7a", "9a"])
+    assert results["score"] == 0 and "awac.py is a symbolic link" in results["output"]

@@ -1,26 +1,15 @@
 """The full-routes dataset (every episode from the task's start, of mixed quality) and the demo over several
 datasets and methods."""
 
-import importlib.util
 import json
-import sys
 
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import dataset_script
 from offrl.data import ROUTES_DATASET, dataset_path, episode_slices, load_transitions
 from offrl.demo import dataset_claim
 from offrl.maze import PointMazeTask
-
-
-def _generator():
-    sys.path.insert(0, str(ROOT / "datasets"))
-    path = ROOT / "datasets" / "make_pointmaze_routes.py"
-    spec = importlib.util.spec_from_file_location("make_pointmaze_routes", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +19,7 @@ def routes():
 
 def test_the_generator_reproduces_the_shipped_routes(routes):
     summary = json.loads((dataset_path(ROUTES_DATASET) / "summary.json").read_text())
-    episodes = _generator().generate_routes(12, summary["generator"]["seed"])
+    episodes = dataset_script("make_pointmaze_routes").generate_routes(12, summary["generator"]["seed"])
     for ep, span in zip(episodes, episode_slices(routes.episode_ends)):
         assert np.allclose(ep["observations"][:-1], routes.observations[span], atol=1e-5)
         assert np.array_equal(ep["actions"], routes.actions[span])

@@ -102,6 +102,12 @@ def preset_text() -> str:
     return f"On the maze (`{where}`, read by the CLI, the notebooks and the grader): " + "; ".join(parts) + "."
 
 
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """The mean and the (population) standard deviation over seeds."""
+    mean = sum(values) / len(values)
+    return mean, (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
+
+
 def _first_full_success(curve: dict) -> int | None:
     for step, rate in zip(curve["step"], curve["success_rate"]):
         if rate >= 1.0:
@@ -121,8 +127,7 @@ def reference_table() -> str:
     for algo in ALGO_ORDER:
         curves = ref["curves"][algo]
         finals = [c["normalized_score"][-1] for c in curves]
-        mean = sum(finals) / len(finals)
-        std = (sum((f - mean) ** 2 for f in finals) / len(finals)) ** 0.5
+        mean, std = mean_std(finals)
         score = f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.1f}' for f in finals)})" if max(finals) > 0 else "0.0"
         success = [c["success_rate"][-1] for c in curves]
         success_text = (f"{100 * success[0]:.0f}% on every seed" if len(set(success)) == 1
@@ -190,8 +195,7 @@ def methods_table() -> str:
             if not finals:
                 cells.append("-")
                 continue
-            mean = sum(finals) / len(finals)
-            std = (sum((f - mean) ** 2 for f in finals) / len(finals)) ** 0.5
+            mean, std = mean_std(finals)
             cells.append(f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.0f}' for f in finals)})")
         config = next(ref["configs"][algo] for ref in refs.values() if algo in ref["configs"])
         rows.append(f"| {method_label(algo, config)} | " + " | ".join(cells) + " |")

@@ -48,9 +48,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "assignment"))  # the kit's package, installed or not
 from offrl.data import reference_curves_path  # noqa: E402
+from offrl.impl import ALL_FILES as STUB_FILES  # noqa: E402  (every file generated from solutions/)
 from offrl.impl import OPTIONAL_FILES, STUDENT_FILES  # noqa: E402
-
-STUB_FILES = STUDENT_FILES + OPTIONAL_FILES  # every file generated from solutions/
 
 BEGIN, END = "# BEGIN SOLUTION", "# END SOLUTION"
 SCAFFOLD_BEGIN, SCAFFOLD_END = "# BEGIN SCAFFOLD", "# END SCAFFOLD"
@@ -365,9 +364,9 @@ def assigned_parts() -> set[str]:
 
 def assigned_optional_files() -> list[str]:
     """The optional parts' student files that the course assigns."""
-    from autograder.course import OPTIONAL_PARTS
+    from autograder.course import optional_files
 
-    return [name for part, name in OPTIONAL_PARTS.items() if part in assigned_parts()]
+    return optional_files(assigned_parts())
 
 
 def course_handout() -> str:

@@ -15,6 +15,7 @@ STUDENT_FILES = tuple(f"{name}.py" for name in STUDENT_MODULES)
 OPTIONAL_MODULES = ("awac", "cql", "rcbc")  # the optional parts' files: loaded only when an algorithm needs one
 OPTIONAL_FILES = tuple(f"{name}.py" for name in OPTIONAL_MODULES)
 ALL_MODULES = STUDENT_MODULES + OPTIONAL_MODULES
+ALL_FILES = STUDENT_FILES + OPTIONAL_FILES
 
 
 class ImplementationError(ImportError):

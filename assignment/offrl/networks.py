@@ -36,23 +36,29 @@ class GaussianPolicy(nn.Module):
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """log pi(a|s), summed over action dimensions: [B]."""
         log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        z = (act - self.mean(obs)) / log_std.exp()
-        return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return _standard_log_density((act - self.mean(obs)) / log_std.exp(), log_std)
+
+    def noise(self, obs: torch.Tensor) -> torch.Tensor:
+        """eps ~ N(0, I), [B, A]: every sampled action's randomness (the grader swaps it for known values)."""
+        return torch.randn(obs.shape[0], self.log_std.shape[0], device=obs.device, dtype=obs.dtype)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """a ~ pi(.|s) by reparameterization, a = mean(s) + std * eps (gradient flows into the policy), and
         log pi(a|s): ([B, A], [B]). Not clipped to [-1, 1], so that log pi is the density of a itself."""
         log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        eps = torch.randn(obs.shape[0], self.log_std.shape[0], device=obs.device, dtype=obs.dtype)
-        act = self.mean(obs) + log_std.exp() * eps
-        return act, (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        eps = self.noise(obs)
+        return self.mean(obs) + log_std.exp() * eps, _standard_log_density(eps, log_std)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
-        mean = self.mean(obs)
         if deterministic:
-            return mean
-        return (mean + self.std() * torch.randn_like(mean)).clamp(-1.0, 1.0)
+            return self.mean(obs)
+        return self.sample(obs)[0].clamp(-1.0, 1.0)
+
+
+def _standard_log_density(z: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log N(a; mu, diag(std^2)) summed over the action's dimensions, from z = (a - mu) / std: [B]."""
+    return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
 class ValueNet(nn.Module):
