@@ -75,4 +75,4 @@ def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course)
     figures = {p.name for p in (folder / "figures").glob("*.png")}
     assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
             "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
-            "04_routes.png", "04_overestimation.png"} <= figures
+            "04_routes.png", "04_overestimation.png", "04_target_sweep.png"} <= figures

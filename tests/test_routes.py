@@ -56,7 +56,7 @@ def test_each_dataset_has_its_claim_checked_on_every_seed():
 
 
 def test_the_demo_runs_methods_on_several_datasets(tmp_path):
-    from offrl.demo import main
+    from offrl.demo import TARGET_RETURNS, main
 
     code = main(["--algos", "rcbc", "bc", "filtered_bc", "--datasets", "offrl/pointmaze-medium-stitch-v0",
                  ROUTES_DATASET, "--steps", "60", "--eval-every", "30", "--eval-episodes", "2", "--jobs", "1",
@@ -71,3 +71,6 @@ def test_the_demo_runs_methods_on_several_datasets(tmp_path):
     for name in ("pointmaze-medium-stitch-v0", "pointmaze-medium-routes-v0"):
         curves = json.loads((tmp_path / name / "curves.json").read_text())
         assert curves["dataset"].endswith(name) and len(curves["curves"]["rcbc"][0]["step"]) == 3
+        sweep = curves["target_sweep"]  # each seed's final RCBC policy at every target return
+        assert sweep["target_returns"] == list(TARGET_RETURNS) and [r["seed"] for r in sweep["runs"]] == [0]
+        assert all(len(r["normalized_score"]) == len(TARGET_RETURNS) for r in sweep["runs"])

@@ -4,12 +4,13 @@ import csv
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from conftest import DATASET, ROOT
 from offrl import impl
 from offrl.data import PRESET_FILE, DatasetError, dataset_path
-from offrl.train import ALGOS, main, make_config, train, train_many
+from offrl.train import ALGOS, evaluate_run, main, make_config, train, train_many
 
 SHORT = dict(steps=60, eval_every=30, eval_episodes=2)
 
@@ -31,6 +32,18 @@ def test_each_algorithm_trains_and_writes_its_logs(algo, tmp_path):
     if algo == "bc":
         assert config["config"]["top_percent"] == 100.0
     assert 0.0 <= final["success_rate"] <= 1.0 and final["steps"] == 60
+
+
+def test_a_saved_run_evaluated_again_gives_its_final_result_and_takes_test_time_settings(tmp_path):
+    final = train("rcbc", out=tmp_path, seed=0, progress=False, steps=200, eval_every=200, eval_episodes=4)
+    again = evaluate_run(tmp_path, episodes=4)
+    assert again.mean_return == final["return"] and again.success_rate == final["success_rate"]
+    saved = np.load(tmp_path / "rollouts.npz")
+    assert all(np.array_equal(path, saved[f"arr_{i}"]) for i, path in enumerate(again.paths))
+    low, high = (evaluate_run(tmp_path, episodes=4, target_return=t).paths for t in (-120.0, 0.0))
+    assert not all(np.array_equal(a, b) for a, b in zip(low, high))  # the target reaches the policy's input
+    with pytest.raises(ValueError, match="no field"):
+        evaluate_run(tmp_path, episodes=4, expectile=0.7)
 
 
 def test_same_seed_same_run_other_seed_other_run(tmp_path):

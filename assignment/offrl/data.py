@@ -281,6 +281,10 @@ class Normalizer:
     def to_json(self) -> dict:
         return {"mean": self.mean.tolist(), "std": self.std.tolist()}
 
+    @classmethod
+    def from_json(cls, values: dict) -> "Normalizer":
+        return cls(np.asarray(values["mean"], dtype=np.float32), np.asarray(values["std"], dtype=np.float32))
+
 
 # ---------------------------------------------------------------------------------------- sampling
 

@@ -25,10 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from offrl.data import DEFAULT_DATASET, dataset_path, load_metadata, reference_curves_path
-from offrl.train import default_workers, train_many
+from offrl.evaluation import normalized_score
+from offrl.train import default_workers, evaluate_run, train_many
 
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # the demo's claim; longest first, so the pool finishes together
 ALL_ALGOS = ("cql", "actor_critic", "awac", "iql", "awr", "rcbc", "bc", "filtered_bc")  # every method, longest first
+# the test-time target returns at which each return-conditioned BC run is evaluated again (the lecture's "pass in
+# a high return at test time"): from a return no episode beats to the goal reached at once
+TARGET_RETURNS = (-120.0, -90.0, -60.0, -45.0, -30.0, -20.0, -10.0, 0.0)
 
 
 def read_curve(run_dir: Path) -> dict:
@@ -169,11 +173,11 @@ def main(argv=None) -> int:
         out = run_dir(args.out, args.datasets, dataset)
         mine = [f for f in finals if Path(f["out"]).is_relative_to(out / "runs")]
         summary = summarize(mine, args.algos, args.seeds, dataset_summary(dataset), time.time() - t0)
-        write_curves(args, dataset, out, out / "curves.json")
         dataset_holds = summary["claim"] is None or summary["claim"]["holds_on_every_seed"]
         holds &= dataset_holds
-        if args.save_reference and dataset_holds:
-            write_curves(args, dataset, out, reference_curves_path(dataset))
+        save_reference = args.save_reference and dataset_holds
+        write_curves(args, dataset, out, [out / "curves.json"] + [reference_curves_path(dataset)] * save_reference)
+        if save_reference:
             print(f"wrote the reference curves {reference_curves_path(dataset)}")
         if not args.no_plots:
             make_figures(args, dataset, out, summary)
@@ -204,15 +208,29 @@ def git_commit() -> str | None:
         return None
 
 
-def write_curves(args, dataset: str, out: Path, path: Path) -> None:
+def write_curves(args, dataset: str, out: Path, paths: list[Path]) -> None:
     """Every run's evaluation curve as data, with what produced it (the reference curves' format)."""
     curves = {a: [{"seed": s, **read_curve(out / "runs" / a / f"seed{s}")} for s in args.seeds] for a in args.algos}
     configs = {a: json.loads((out / "runs" / a / f"seed{args.seeds[0]}" / "config.json").read_text())["config"]
                for a in args.algos}
-    path.write_text(json.dumps({"commit": git_commit(), "dataset": dataset, "impl": args.impl,
-                                "steps": args.steps, "eval_every": args.eval_every,
-                                "eval_episodes": args.eval_episodes, "seeds": list(args.seeds),
-                                "configs": configs, "curves": curves}, indent=1) + "\n")
+    extra = {"target_sweep": target_sweep(out, args.seeds, args.eval_episodes)} if "rcbc" in args.algos else {}
+    text = json.dumps({"commit": git_commit(), "dataset": dataset, "impl": args.impl, "steps": args.steps,
+                       "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "seeds": list(args.seeds),
+                       "configs": configs, "curves": curves, **extra}, indent=1) + "\n"
+    for path in paths:
+        path.write_text(text)
+
+
+def target_sweep(out: Path, seeds, episodes: int) -> dict:
+    """Each seed's final return-conditioned BC policy evaluated at every target return of TARGET_RETURNS."""
+    runs = []
+    for seed in seeds:
+        run = out / "runs" / "rcbc" / f"seed{seed}"
+        metadata = load_metadata(json.loads((run / "config.json").read_text())["dataset"])
+        results = [evaluate_run(run, episodes, target_return=t) for t in TARGET_RETURNS]
+        runs.append({"seed": seed, "success_rate": [r.success_rate for r in results], "normalized_score": [
+            normalized_score(r.mean_return, metadata["ref_min_score"], metadata["ref_max_score"]) for r in results]})
+    return {"target_returns": list(TARGET_RETURNS), "runs": runs}
 
 
 def make_figures(args, dataset: str, out: Path, summary: dict) -> None:

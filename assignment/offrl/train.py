@@ -181,6 +181,22 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         return final
 
 
+def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
+    """A finished run's final policy (policy.pt) evaluated again as in training, with fields of its config
+    changed that act only at test time (return-conditioned BC's `target_return`); returns the Evaluation."""
+    run_dir = Path(run_dir)
+    saved = json.loads((run_dir / "config.json").read_text())
+    algo, dataset = saved["algo"], saved["dataset"]
+    module = impl_loader.load(saved["impl"]).module(ALGOS[algo][0])
+    config = make_config(algo, module, dataset, {**saved["config"], **test_time})
+    state = torch.load(run_dir / "policy.pt", weights_only=True)
+    agent = getattr(module, ALGOS[algo][1])(len(saved["normalizer"]["mean"]), state["log_std"].shape[0], config, "cpu")
+    agent.policy.load_state_dict(state)
+    return evaluate_policy(agent.policy, make_eval_envs(load_metadata(dataset), episodes),
+                           Normalizer.from_json(saved["normalizer"]), episodes, EVAL_SEED, "cpu",
+                           getattr(agent, "policy_input", None))
+
+
 @torch.no_grad()
 def initial_q(agent, normalizer: Normalizer, result, device) -> dict:
     """For an agent with critics: min(Q1, Q2)(s_0, pi(s_0)) averaged over the evaluation's initial states, the
