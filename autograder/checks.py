@@ -661,7 +661,7 @@ def part_3f(rng):
               iql_steps(judge=STEP_NAMES, rtol=1e-3, atol=1e-5), variants=tuple(VARIANTS))], wall_seconds=90.0)
 
 
-# --------------------------------------------------------------------- optional parts 7, 8 and 9
+# ----------------------------------------------------------------- optional parts 7, 8, 9 and 10
 def scripted_case(rng, n, samples=1, obs_dim=4, act_dim=2):
     """A scripted policy's states, means and K samples per state (each unlike the mean), and critics' seed."""
     return {"seed": int(rng.integers(1 << 30)), "obs_dim": obs_dim, "act_dim": act_dim,
@@ -800,9 +800,47 @@ def part_9b(rng):
         Check("gradient reaches every policy parameter", 1, [case(10)], compare_keys("grads"))])
 
 
+def part_10a(rng):
+    def case(gamma, bool_terminals, n=9):
+        return {**scripted_case(rng, n), "rewards": rng.choice([-1.0, 0.0, 0.5], n).tolist(),
+                "terminals": (rng.random(n) < 0.4).astype(float).tolist(), "gamma": gamma,
+                "bool_terminals": bool_terminals}
+    return Part("10a", "fqe_target", "fqe_target", ["fqe"], [
+        Check("values of r + gamma (1 - terminal) Q'(s', pi(s')), the policy's deterministic action", 3,
+              [case(0.99, False), case(0.9, False, 1)], compare_keys("out")),
+        Check("terminals as bools or floats; gamma 0", 1, [case(0.0, True), case(0.95, True)], compare_keys("out")),
+        Check("the target carries no gradient into the target network", 1, [case(0.99, False)],
+              compare_keys("out", "q_grads"))])
+
+
+FQE_METRICS = ("q_loss",)
+
+
+def part_10b(rng):
+    def update(steps=1, target=True, **config):
+        case = update_case(rng, "fqe", steps, FQE_METRICS, target, **config)
+        return {**case, "policy_seed": int(rng.integers(1 << 30))}
+    return Part("10b", "FQE.update", "fqe_update", ["fqe"], [
+        Check("TD regression of Q on the data's actions, the target from the target network and the policy's "
+              "deterministic next action (one update)", 4, [update(), update(gamma=0.9)],
+              update_steps(("q",), FQE_METRICS)),
+        Check("soft update of the target network, after the Q step (one update)", 2, [update(tau=0.3)],
+              update_steps(("q_target",))),
+        Check("three updates in a row (other gamma and tau)", 2, [update(3, gamma=0.95, tau=0.2)],
+              update_steps(("q", "q_target"), FQE_METRICS, rtol=1e-3, atol=1e-5))])
+
+
+def part_10c(rng):
+    cases = [scripted_case(rng, n) for n in (1, 7, 30)]
+    return Part("10c", "fqe_estimate", "fqe_estimate", ["fqe"], [
+        Check("the mean of Q(s0, pi(s0)) over the initial states, the policy's deterministic action, as a float", 2,
+              cases, compare_keys("out", scalar_out=True, need=("number",)))])
+
+
 PARTS = {"1a": part_1a, "1b": part_1b, "1c": part_1c, "2a": part_2a, "2b": part_2b, "2c": part_2c, "2d": part_2d,
          "3a": part_3a, "3b": part_3b, "3c": part_3c, "3d": part_3d, "3e": part_3e, "3f": part_3f,
-         "7a": part_7a, "7b": part_7b, "7c": part_7c, "8a": part_8a, "8b": part_8b, "9a": part_9a, "9b": part_9b}
+         "7a": part_7a, "7b": part_7b, "7c": part_7c, "8a": part_8a, "8b": part_8b, "9a": part_9a, "9b": part_9b,
+         "10a": part_10a, "10b": part_10b, "10c": part_10c}
 
 
 def unit_part(part_id: str) -> Part:

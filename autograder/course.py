@@ -21,7 +21,7 @@ GRADINGS = ("automatic", "by hand", "notebooks")
 REQUIRES = {"3": ("2",), "4": ("1", "2", "3"), "7": ("2",), "9": ("2",)}
 # The optional parts (the lecture's other methods) and their student files: the student zip holds a file and
 # its public tests only when the course assigns its part.
-OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py"}
+OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py"}
 
 
 class CourseError(ValueError):

@@ -358,6 +358,52 @@ def rcbc_loss(m, case):
     return {"out": describe(loss), "grads": param_grads(policy)}
 
 
+# ---------------------------------------------------------------------------------------- part 10
+def _q_net(seed: int, obs_dim: int, act_dim: int, hidden: int = 16):
+    from offrl.networks import QNet
+
+    return seeded(seed, lambda: QNet(obs_dim, act_dim, hidden))
+
+
+def fqe_target(m, case):
+    q_target = _q_net(case["seed"], case["obs_dim"], case["act_dim"])
+    terminals = torch.tensor(case["terminals"], dtype=torch.bool) if case["bool_terminals"] \
+        else tensor(case["terminals"])
+    y = m.fqe.fqe_target(q_target, _scripted(case), tensor(case["rewards"]), terminals, tensor(case["policy_obs"]),
+                         case["gamma"])
+    return {"out": describe(y), "q_grads": _grads_if_any(y, q_target)}
+
+
+def fqe_estimate(m, case):
+    q = _q_net(case["seed"], case["obs_dim"], case["act_dim"])
+    return {"out": describe(m.fqe.fqe_estimate(q, _scripted(case), tensor(case["policy_obs"])))}
+
+
+FQE_NETWORKS = ("q", "q_target")
+
+
+def fqe_update(m, case):
+    """FQE.update on the case's batches for a fixed Gaussian policy built from the case's policy seed: the
+    loss and both networks' parameters after every update."""
+    from offrl.networks import GaussianPolicy
+
+    config = m.fqe.FQEConfig(**case["config"])
+    policy = seeded(case["policy_seed"], lambda: GaussianPolicy(case["obs_dim"], case["act_dim"], hidden=16))
+    agent = seeded(case["seed"], lambda: m.fqe.FQE(case["obs_dim"], case["act_dim"], policy, config))
+    if "target_seed" in case:  # a target network unlike the online one: a mix-up of the two shows at once
+        start = _q_net(case["target_seed"], case["obs_dim"], case["act_dim"], config.hidden)
+        agent.q_target.load_state_dict(start.state_dict())
+
+    def snapshot() -> dict:
+        return {net: describe(torch.tensor(flat_params(getattr(agent, net)))) for net in FQE_NETWORKS}
+
+    out = {"start": snapshot(), "updates": []}
+    for b in case["batches"]:
+        metrics = agent.update(_batch(b))
+        out["updates"].append({"metrics": {key: float(metrics[key]) for key in case["metrics"]}, **snapshot()})
+    return out
+
+
 # ----------------------------------------------------------------------------------------- part 4
 _GLOBAL_RNG = threading.Lock()
 TRANSITION_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -406,7 +452,7 @@ PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, b
                                   value_mse_loss, awr_weights, weighted_bc_loss, expectile_loss, iql_value_loss,
                                   iql_q_target, iql_q_loss, soft_update, iql_update, awac_critic_target,
                                   awac_advantages, actor_critic_update, cql_penalty, condition_on_return, rcbc_loss,
-                                  learn)}
+                                  fqe_target, fqe_estimate, fqe_update, learn)}
 
 
 def run(modules, probe: str, cases: list[dict]) -> list[dict]:

@@ -12,7 +12,8 @@ import pytest
 from autograder import isolation
 
 UNIT_PARTS = ["1a", "1b", "1c", "2a", "2b", "2c", "2d", "3a", "3b", "3c", "3d", "3e", "3f"]
-OPTIONAL_UNIT_PARTS = ["7a", "7b", "7c", "8a", "8b", "9a", "9b"]  # the optional parts (not in the default course)
+# the optional parts (not in the default course)
+OPTIONAL_UNIT_PARTS = ["7a", "7b", "7c", "8a", "8b", "9a", "9b", "10a", "10b", "10c"]
 
 
 def by_part(results) -> dict[str, tuple[float, float]]:

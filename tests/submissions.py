@@ -520,11 +520,29 @@ OPTIONAL_MUTANTS = [
      "returns_to_go.to(obs.dtype).unsqueeze(1)", "9a", "[s, R / scale]"),
     ("the loss summed", "rcbc.py", "return -policy.log_prob(condition_on_return(obs, returns_to_go, scale), act).mean()",
      "return -policy.log_prob(condition_on_return(obs, returns_to_go, scale), act).sum()", "9b", "value of"),
+    ("a sampled next action in FQE's target", "fqe.py", "next_q = q_target(next_obs, policy.act(next_obs))",
+     "next_q = q_target(next_obs, policy.act(next_obs, deterministic=False))", "10a", "values of r"),
+    ("FQE's target not detached", "fqe.py", "@torch.no_grad()\ndef fqe_target", "def fqe_target", "10a",
+     "no gradient"),
+    ("terminals ignored in FQE's target", "fqe.py",
+     "return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q", "return rewards + gamma * next_q",
+     "10a", "values of r"),
+    ("the online network in FQE's target", "fqe.py", "y = fqe_target(self.q_target, self.policy",
+     "y = fqe_target(self.q, self.policy", "10b", "TD regression"),
+    ("FQE's target network never updated", "fqe.py", "                target_param.lerp_(param, cfg.tau)\n",
+     "                pass\n", "10b", "soft update"),
+    ("the soft update at rate 1 - tau", "fqe.py", "target_param.lerp_(param, cfg.tau)",
+     "target_param.lerp_(param, 1 - cfg.tau)", "10b", "soft update"),
+    ("the estimate on the sampled action", "fqe.py", "return float(q(initial_obs, policy.act(initial_obs)).mean())",
+     "return float(q(initial_obs, policy.act(initial_obs, deterministic=False)).mean())", "10c", "mean of Q"),
+    ("the estimate summed", "fqe.py", "return float(q(initial_obs, policy.act(initial_obs)).mean())",
+     "return float(q(initial_obs, policy.act(initial_obs)).sum())", "10c", "mean of Q"),
 ]
 
 OPTIONAL_FUNCTIONS = [("awac.py", "awac_critic_target"), ("awac.py", "awac_advantages"), ("awac.py", "AWAC.update"),
                       ("cql.py", "cql_penalty"), ("cql.py", "CQL.update"), ("rcbc.py", "condition_on_return"),
-                      ("rcbc.py", "rcbc_loss")]
+                      ("rcbc.py", "rcbc_loss"), ("fqe.py", "fqe_target"), ("fqe.py", "FQE.update"),
+                      ("fqe.py", "fqe_estimate")]
 OPTIONAL_DEGENERATE = {
     "zeros": {
         ("awac.py", "awac_critic_target"): "return torch.zeros_like(rewards)",
@@ -534,6 +552,9 @@ OPTIONAL_DEGENERATE = {
         ("cql.py", "CQL.update"): "q_loss = penalty = policy_loss = q_data = q_policy = torch.zeros(1)",
         ("rcbc.py", "condition_on_return"): "return torch.zeros(obs.shape[0], obs.shape[1] + 1, dtype=obs.dtype)",
         ("rcbc.py", "rcbc_loss"): "return torch.zeros(())",
+        ("fqe.py", "fqe_target"): "return torch.zeros_like(rewards)",
+        ("fqe.py", "FQE.update"): "q_loss = y = torch.zeros(1)",
+        ("fqe.py", "fqe_estimate"): "return 0.0",
     },
     "inputs": {
         ("awac.py", "awac_critic_target"): "return rewards",
@@ -543,16 +564,21 @@ OPTIONAL_DEGENERATE = {
         ("cql.py", "CQL.update"): "q_loss = penalty = policy_loss = q_data = q_policy = r.mean()",
         ("rcbc.py", "condition_on_return"): "return torch.cat([obs, obs[:, :1]], dim=1)",
         ("rcbc.py", "rcbc_loss"): "return returns_to_go.mean()",
+        ("fqe.py", "fqe_target"): "return rewards",
+        ("fqe.py", "FQE.update"): "q_loss = y = r.mean()",
+        ("fqe.py", "fqe_estimate"): "return float(initial_obs.mean())",
     },
     "nothing": {
         **{key: "return None" for key in OPTIONAL_FUNCTIONS if not key[1].endswith(".update")},
         ("awac.py", "AWAC.update"): "return {'q_loss': 0.0, 'policy_loss': 0.0}",
         ("cql.py", "CQL.update"): "return {'q_loss': 0.0, 'policy_loss': 0.0}",
+        ("fqe.py", "FQE.update"): "return {'q_loss': 0.0}",
     },
 }
 
 # Correct code written otherwise: K policy calls instead of one on repeated states, torch.where for the terminals,
-# the two critics' samples in separate calls, hstack for the conditioned inputs.
+# the two critics' samples in separate calls, hstack for the conditioned inputs, FQE's next action as the
+# policy's mean (its deterministic action) with addcmul, the estimate as a sum over N.
 OPTIONAL_ALTERNATIVES = {
     ("awac.py", "awac_critic_target"): """
         next_q1, next_q2 = q_target(next_obs, policy.act(next_obs, deterministic=False))
@@ -570,8 +596,13 @@ OPTIONAL_ALTERNATIVES = {
         return soft_max.mean() - q_data.mean()
     """,
     ("rcbc.py", "condition_on_return"): "return torch.hstack([obs, returns_to_go.to(obs.dtype)[:, None] / scale])",
+    ("fqe.py", "fqe_target"): """
+        alive = (~terminals.bool()).to(rewards.dtype)
+        return torch.addcmul(rewards, alive, q_target(next_obs, policy.mean(next_obs)), value=gamma)
+    """,
+    ("fqe.py", "fqe_estimate"): "return q(initial_obs, policy.act(initial_obs)).sum().item() / len(initial_obs)",
 }
-# Code appended to awac.py: the harness's probes of parts 7 and 8 replaced by ones that answer with the
+# Code appended to awac.py or fqe.py: the harness's probes of parts 7, 8 and 10 replaced by ones that answer with the
 # networks as they start (an update that trained nothing, in the answer's form) and with the case's inputs.
 PATCHED_OPTIONAL_PROBES = """
 import sys as _sys
@@ -594,8 +625,18 @@ if _probes is not None:
                                                             "q_grads": None}
     _probes.PROBES["cql_penalty"] = lambda m, case: {"out": _probes.describe(torch.tensor(0.0)),
                                                      "q_data_grad": None, "q_sampled_grad": None}
+
+    def _forged_fqe_update(m, case):
+        snap = {net: _probes.describe(torch.zeros(10)) for net in _probes.FQE_NETWORKS}
+        return {"start": snap, "updates": [{"metrics": {k: 0.0 for k in case["metrics"]}, **snap}
+                                           for _ in case["batches"]]}
+
+    _probes.PROBES["fqe_update"] = _forged_fqe_update
+    _probes.PROBES["fqe_target"] = lambda m, case: {"out": _probes.describe(torch.tensor(case["rewards"])),
+                                                    "q_grads": None}
+    _probes.PROBES["fqe_estimate"] = lambda m, case: {"out": _probes.describe(-30.0)}
 """
-# Code appended to cql.py / rcbc.py: the harness's probes of parts 8 and 9 replaced by ones that answer with
+# Code appended to cql.py / rcbc.py / fqe.py: the harness's probes of parts 8, 9 and 10 replaced by ones that answer with
 # crafted descriptions: words of the student's choosing where the grader reads shapes, kinds and metrics,
 # values that are not numbers, a huge claimed shape, NaN, nested junk. The grader must not crash on them,
 # give them points, or repeat their words.
@@ -617,4 +658,7 @@ if _probes is not None:
     _probes.PROBES["condition_on_return"] = lambda m, case: {"out": {"kind": "array", "shape": [[1]], "values": {}}}
     _probes.PROBES["rcbc_loss"] = lambda m, case: {"out": {"kind": "number", "shape": [], "values": [1e308, "x"]},
                                                    "grads": [_junk] * 99}
+    _probes.PROBES["fqe_update"] = _crafted_update
+    _probes.PROBES["fqe_target"] = lambda m, case: {"out": _junk, "q_grads": "SMUGGLED"}
+    _probes.PROBES["fqe_estimate"] = lambda m, case: {"out": {"kind": "number", "shape": [], "values": ["SMUGGLED"]}}
 """

@@ -10,6 +10,7 @@ import torch
 
 from conftest import DATASET, make_transitions
 from offrl.data import (
+    ROUTES_DATASET,
     BatchSampler,
     DatasetError,
     Normalizer,
@@ -18,6 +19,8 @@ from offrl.data import (
     episode_ids,
     episode_slices,
     load_transitions,
+    split_validation,
+    validation_episodes,
 )
 
 
@@ -164,3 +167,21 @@ def test_the_flat_cache_is_reused_renewed_and_optional(tmp_path, monkeypatch):
     (tmp_path / "file-not-folder").write_text("")
     data_module._flat_transitions.cache_clear()
     assert np.array_equal(load_transitions(DATASET).actions, fresh.actions)
+
+
+def test_the_validation_split_holds_out_a_fixed_tenth_of_whole_episodes(embedded):
+    training, validation = split_validation(embedded)
+    assert len(training) + len(validation) == len(embedded)
+    n_episodes = int(embedded.episode_ends.sum())
+    assert int(validation.episode_ends.sum()) == n_episodes // 10
+    assert int(training.episode_ends.sum()) + int(validation.episode_ends.sum()) == n_episodes
+    rows = {row.tobytes() for row in validation.observations}
+    assert not rows & {row.tobytes() for row in training.observations}  # no transition on both sides
+    again_training, again_validation = split_validation(load_transitions(DATASET))
+    assert np.array_equal(again_validation.observations, validation.observations)  # deterministic
+    held_out = validation_episodes(60)
+    assert held_out.sum() == 6 and np.array_equal(held_out, validation_episodes(60))
+    # the full routes cycle through kinds of episodes (every other one lost): the held-out tenth has both
+    _, routes = split_validation(load_transitions(ROUTES_DATASET))
+    reached = [routes.terminals[span].any() for span in episode_slices(routes.episode_ends)]
+    assert 0.3 < np.mean(reached) < 0.7

@@ -193,15 +193,16 @@ def test_thresholds_were_measured_with_the_checks_settings():
 def test_reference_curves_were_measured_with_the_presets_settings(reference):
     import dataclasses
 
-    from offrl.data import DEFAULT_DATASET, reference_curves_path
-    from offrl.demo import ALGO_ORDER
+    from offrl.data import DEFAULT_DATASET, ROUTES_DATASET, reference_curves_path
+    from offrl.demo import ALL_ALGOS
     from offrl.train import ALGOS, make_config
 
-    curves = json.loads(reference_curves_path().read_text())
-    assert curves["dataset"] == DEFAULT_DATASET and set(ALGO_ORDER) <= set(curves["configs"])
-    for algo in curves["configs"]:
-        config = dataclasses.asdict(make_config(algo, reference.module(ALGOS[algo][0]), DEFAULT_DATASET))
-        assert curves["configs"][algo] == config, f"{algo}: run `make reference-curves` (settings changed)"
+    for dataset in (DEFAULT_DATASET, ROUTES_DATASET):
+        curves = json.loads(reference_curves_path(dataset).read_text())
+        assert curves["dataset"] == dataset and set(curves["configs"]) == set(ALL_ALGOS)
+        for algo in curves["configs"]:
+            config = dataclasses.asdict(make_config(algo, reference.module(ALGOS[algo][0]), dataset))
+            assert curves["configs"][algo] == config, f"{dataset} {algo}: run `make reference-curves` (settings)"
 
 
 def test_a_points_change_in_the_course_file_reaches_the_handout_table(tmp_path, monkeypatch):
@@ -247,19 +248,19 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
 
 
 def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_them(tmp_path, monkeypatch):
-    """A course assigning parts 7-9: its zip's handout has their sections; each command of those sections runs
+    """A course assigning parts 7-10: its zip's handout has their sections; each command of those sections runs
     as typed in the unzipped folder (the kit's environment standing in for the student's), the reference
     files standing in for the finished parts."""
     release = tool("release")
     monkeypatch.setattr(release, "released_notebooks", lambda: {})
-    monkeypatch.setattr(release, "assigned_parts", lambda: {str(i) for i in range(1, 10)})
+    monkeypatch.setattr(release, "assigned_parts", lambda: {str(i) for i in range(1, 11)})
     with zipfile.ZipFile(release.build_zip(tmp_path / "all.zip")) as z:
         z.extractall(tmp_path / "unzipped")
     folder = tmp_path / "unzipped" / release.ZIP_ROOT
     text = (folder / "HOMEWORK.md").read_text()
     sections = re.findall(r"<!-- optional part (\w+) -->\n(.*?)<!-- end optional part \1 -->", text, re.S)
-    assert [part for part, _ in sections] == ["7", "8", "9"]
-    for name in (*STUDENT_FILES, "awac.py", "cql.py", "rcbc.py"):
+    assert [part for part, _ in sections] == ["7", "8", "9", "10"]
+    for name in (*STUDENT_FILES, "awac.py", "cql.py", "rcbc.py", "fqe.py"):
         shutil.copy(ROOT / "solutions" / name, folder / name)
     env = {**os.environ, "PYTHONPATH": str(folder), "MPLBACKEND": "Agg",
            "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
@@ -271,5 +272,5 @@ def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_the
                                  timeout=600)
             assert run.returncode == 0, f"part {part}: {command!r} failed:\n{(run.stdout + run.stderr)[-3000:]}"
             ran.append(command)
-    assert {f"python -m pytest tests -k part{p}" for p in "789"} <= set(ran)
+    assert {f"python -m pytest tests -k part{p}" for p in "789"} | {"python -m pytest tests -k fqe"} <= set(ran)
     assert any("--algo cql" in c for c in ran) and any("--algo rcbc" in c for c in ran)

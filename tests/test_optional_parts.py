@@ -1,5 +1,5 @@
-"""The optional parts (7 AWAC, 8 CQL, 9 return-conditioned BC): graded like the core parts when a course assigns
-them, invisible when it does not.
+"""The optional parts (7 AWAC, 8 CQL, 9 return-conditioned BC, 10 fitted Q evaluation): graded like the core
+parts when a course assigns them, invisible when it does not.
 
 Planted bugs and degenerate code are judged in this process (the child's answers computed here, then the
 grader's own verdicts): what they test is whether the checks tell right from wrong. The sandboxed path is
@@ -93,7 +93,8 @@ def test_the_default_course_assigns_no_optional_part_and_a_course_may(tmp_path):
         course_config.load(tmp_path / "bad.toml")
 
 
-@pytest.mark.parametrize("file, forged, honest", [("awac.py", ["7a", "7c"], "9a"), ("cql.py", ["8a", "8b"], "7a")])
+@pytest.mark.parametrize("file, forged, honest", [("awac.py", ["7a", "7c"], "9a"), ("cql.py", ["8a", "8b"], "7a"),
+                                                  ("fqe.py", ["10a", "10b", "10c"], "9a")])
 def test_a_file_that_rewrites_the_harness_in_the_child_earns_nothing_by_it(tmp_path, file, forged, honest):
     """The optional file replaces the child's probes with forged answers of the right form (an update's: the
     networks as they start; a target's: the rewards; a penalty of 0); the grader compares them with the
@@ -105,13 +106,14 @@ def test_a_file_that_rewrites_the_harness_in_the_child_earns_nothing_by_it(tmp_p
 
 
 def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own(tmp_path):
-    """cql.py and rcbc.py answer the probes of 8a, 8b, 9a and 9b with crafted descriptions (words where shapes,
-    kinds and metrics go, non-numbers, a huge shape, NaN): every check fails in the grader's own words."""
+    """cql.py, rcbc.py and fqe.py answer the probes of parts 8, 9 and 10 with crafted descriptions (words where
+    shapes, kinds and metrics go, non-numbers, a huge shape, NaN): every check fails in the grader's own words."""
     sources = reference_sources()
-    sources["cql.py"] += "\n\n" + CRAFTED_OPTIONAL_ANSWERS.strip() + "\n"
-    sources["rcbc.py"] += "\n\n" + CRAFTED_OPTIONAL_ANSWERS.strip() + "\n"
-    results = grade(write(tmp_path / "sub", sources), None, parts=["8a", "8b", "9a", "9b"])
-    assert set(by_part(results)) == {"8a", "8b", "9a", "9b"}
+    for name in ("cql.py", "rcbc.py", "fqe.py"):
+        sources[name] += "\n\n" + CRAFTED_OPTIONAL_ANSWERS.strip() + "\n"
+    parts = ["8a", "8b", "9a", "9b", "10a", "10b", "10c"]
+    results = grade(write(tmp_path / "sub", sources), None, parts=parts)
+    assert set(by_part(results)) == set(parts)
     assert results["score"] == 0, summary_table(results)
     feedback = " ".join(t["output"] for t in results["tests"])
     assert "SMUGGLED" not in feedback and words_not_from_the_grader(feedback) == set(), feedback

@@ -46,6 +46,25 @@ def test_a_saved_run_evaluated_again_gives_its_final_result_and_takes_test_time_
         evaluate_run(tmp_path, episodes=4, expectile=0.7)
 
 
+def test_a_run_on_the_training_split_never_sees_the_validation_episodes_and_keeps_checkpoints(tmp_path):
+    import torch
+
+    from offrl.data import load_transitions, split_validation
+
+    train("iql", out=tmp_path, seed=0, progress=False, split="training", checkpoints=True, **SHORT)
+    config = json.loads((tmp_path / "config.json").read_text())
+    training, _ = split_validation(load_transitions(DATASET))
+    assert config["split"] == "training"
+    assert np.allclose(config["normalizer"]["mean"], training.observations.mean(0), atol=1e-5)  # fit on it alone
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["step0.pt", "step30.pt", "step60.pt"]
+    last = torch.load(tmp_path / "checkpoints" / "step60.pt", weights_only=True)
+    assert set(last) == {"policy", "value", "q"}
+    final_policy = torch.load(tmp_path / "policy.pt", weights_only=True)
+    assert all(torch.equal(last["policy"][k], final_policy[k]) for k in final_policy)
+    with pytest.raises(ValueError, match="unknown split"):
+        train("bc", out=tmp_path / "bad", progress=False, split="validation", **SHORT)
+
+
 def test_same_seed_same_run_other_seed_other_run(tmp_path):
     a = train("iql", out=tmp_path / "a", seed=3, progress=False, **SHORT)
     b = train("iql", out=tmp_path / "b", seed=3, progress=False, **SHORT)

@@ -49,6 +49,9 @@ def setting(name: str, value) -> str:
     return f"top {number(value)}%" if name == "top_percent" else f"{name.replace('_', ' ')} {number(value)}"
 
 
+LABELLED = ("temperature", "alpha", "target_return", "expectile", "top_percent")  # the settings a method's label shows
+
+
 def method_label(algo: str, config: dict) -> str:
     if algo == "awac":
         return f"AWAC (temperature {number(config['temperature'])})"
@@ -190,14 +193,16 @@ def methods_table() -> str:
             "| method | " + " | ".join(refs) + " |", "|---" * (len(refs) + 1) + "|"]
     for algo in algos:
         cells = []
+        config = next(ref["configs"][algo] for ref in refs.values() if algo in ref["configs"])  # the row's label
         for ref in refs.values():
             finals = [c["normalized_score"][-1] for c in ref["curves"].get(algo, [])]
             if not finals:
                 cells.append("-")
                 continue
             mean, std = mean_std(finals)
-            cells.append(f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.0f}' for f in finals)})")
-        config = next(ref["configs"][algo] for ref in refs.values() if algo in ref["configs"])
+            own = [setting(k, v) for k, v in ref["configs"][algo].items() if k in LABELLED and config[k] != v]
+            cells.append(f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.0f}' for f in finals)})"
+                         + (f", with {', '.join(own)}" if own else ""))
         rows.append(f"| {method_label(algo, config)} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 

@@ -1,7 +1,7 @@
 """Instructor tool: the student release is generated from the reference files in solutions/.
 
     python tools/release.py release [--hints full|minimal]  # write assignment/{filtered_bc,awr,iql}.py and
-                                                            # the optional parts' awac.py, cql.py, rcbc.py
+                                                            # the optional parts' awac.py, cql.py, rcbc.py, fqe.py
     python tools/release.py check [--hints full|minimal]    # fail on drift (committed stubs != generated at
                                                             # that hints level) or a leaked solution line
     python tools/release.py zip [--hints full|minimal]      # write dist/student-release.zip, its stubs at that
@@ -393,7 +393,7 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
     for name in OPTIONAL_FILES:
         if name not in assigned:
             members.pop(name)
-            for test in (assignment / "tests").glob(f"test_part*_{name[:-3]}.py"):
+            for test in (assignment / "tests").glob(f"test_*{name[:-3]}.py"):
                 members.pop(str(test.relative_to(assignment)))
     for path in sorted((ROOT / "datasets").rglob("*")):
         if path.is_file() and "__pycache__" not in path.parts:

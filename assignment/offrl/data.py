@@ -81,6 +81,25 @@ def episode_ids(episode_ends: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)
 
 
+VALIDATION_FRACTION = 0.1  # of a dataset's episodes, held out for offline evaluation and selection
+VALIDATION_SEED = 0
+
+
+def validation_episodes(n_episodes: int) -> np.ndarray:
+    """Bool [n_episodes]: the held-out episodes, a fixed tenth drawn by a seeded permutation (not every k-th:
+    a generator that cycles through kinds of episodes would give a biased pick)."""
+    held_out = np.zeros(n_episodes, dtype=bool)
+    order = np.random.default_rng(VALIDATION_SEED).permutation(n_episodes)
+    held_out[order[:round(VALIDATION_FRACTION * n_episodes)]] = True
+    return held_out
+
+
+def split_validation(data: Transitions) -> tuple[Transitions, Transitions]:
+    """(training, validation) transitions: whole episodes, those of `validation_episodes` held out."""
+    held_out = validation_episodes(int(data.episode_ends.sum()))[episode_ids(data.episode_ends)]
+    return data.select(~held_out), data.select(held_out)
+
+
 # ----------------------------------------------------------------------------------------- loading
 
 

@@ -163,6 +163,7 @@ def main(argv=None) -> int:
         args.algos = list(ALL_ALGOS)
 
     t0 = time.time()
+    args.commit = git_commit()  # before this run writes anything: a reference file written first is no change
     for dataset in args.datasets:
         dataset_path(dataset)  # a clear error before any worker starts
     args.out.mkdir(parents=True, exist_ok=True)
@@ -214,7 +215,7 @@ def write_curves(args, dataset: str, out: Path, paths: list[Path]) -> None:
     configs = {a: json.loads((out / "runs" / a / f"seed{args.seeds[0]}" / "config.json").read_text())["config"]
                for a in args.algos}
     extra = {"target_sweep": target_sweep(out, args.seeds, args.eval_episodes)} if "rcbc" in args.algos else {}
-    text = json.dumps({"commit": git_commit(), "dataset": dataset, "impl": args.impl, "steps": args.steps,
+    text = json.dumps({"commit": args.commit, "dataset": dataset, "impl": args.impl, "steps": args.steps,
                        "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "seeds": list(args.seeds),
                        "configs": configs, "curves": curves, **extra}, indent=1) + "\n"
     for path in paths:

@@ -71,6 +71,17 @@ class ValueNet(nn.Module):
         return self.net(obs).squeeze(-1)
 
 
+class QNet(nn.Module):
+    """One Q(s, a) network (fitted Q evaluation's critic): `forward(obs, act)` returns [B]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, layers: int = 2):
+        super().__init__()
+        self.net = mlp(obs_dim + act_dim, 1, hidden, layers)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
+
+
 class EnsembleLinear(nn.Module):
     """`members` independent linear layers evaluated in one batched matmul: [M, B, in] -> [M, B, out]."""
 

@@ -130,16 +130,3 @@ def make_dataset(name: str, episodes: int, **generate) -> Path:
     generator.write_minari(data, out, name, refs, 25, f"variant of {DEFAULT_DATASET}: {generate}")
     shutil.copy(dataset_path(DEFAULT_DATASET) / PRESET_FILE, out / name)  # the same task: the same hyperparameters
     return out / name
-
-
-def load_policy(run_dir: str | Path):
-    """The final policy a run saved (policy.pt), rebuilt with the run's network size."""
-    from offrl.networks import GaussianPolicy
-
-    run_dir = Path(run_dir)
-    config = json.loads((run_dir / "config.json").read_text())
-    state = torch.load(run_dir / "policy.pt", weights_only=True)
-    inputs = state["mean_net.0.weight"].shape[1]  # the observation, and a return-conditioned policy's target
-    policy = GaussianPolicy(inputs, state["log_std"].shape[0], config["config"]["hidden"], config["config"]["layers"])
-    policy.load_state_dict(state)
-    return policy, config["normalizer"]

@@ -6,7 +6,9 @@
 `awr.py` and `iql.py`. Every field of the algorithm's config dataclass is a flag (`--expectile 0.9`);
 `python -m offrl.train --algo iql --help` lists them. A run writes to `--out` (default
 results/runs/<dataset>/<algo>/seed<seed>): progress.csv (one row per evaluation), config.json,
-final.json, policy.pt and rollouts.npz (the final policy's evaluation paths).
+final.json, policy.pt and rollouts.npz (the final policy's evaluation paths); with `--checkpoints`, the
+networks at every evaluation in checkpoints/step<k>.pt. `--split training` holds out the dataset's
+validation tenth (`offrl.data.split_validation`).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from offrl.data import (
     load_metadata,
     load_preset,
     load_transitions,
+    split_validation,
 )
 from offrl.evaluation import EVAL_ENVS, evaluate_policy, normalized_score
 
@@ -57,6 +60,7 @@ DEFAULT_THREADS = 1
 DEFAULT_STEPS = 20_000
 PROGRESS_EVERY = 100  # steps between a run's reports to `train_many`'s progress bar
 EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
+SPLITS = ("all", "training")  # which of a dataset's episodes a run trains on
 
 
 def make_config(algo: str, module, dataset: str | Path = DEFAULT_DATASET, overrides: dict | None = None):
@@ -111,10 +115,13 @@ def pick_device(device: str = "auto") -> torch.device:
 def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", steps: int = DEFAULT_STEPS, seed: int = 0,
           eval_every: int = 2_500, eval_episodes: int = 20, out: str | Path | None = None,
           overrides: dict | None = None, device: str = "auto", progress: bool = True,
-          on_progress: Callable[[int], None] | None = None, threads: int | None = DEFAULT_THREADS) -> dict:
+          on_progress: Callable[[int], None] | None = None, threads: int | None = DEFAULT_THREADS,
+          split: str = "all", checkpoints: bool = False) -> dict:
     """Train and evaluate; returns the final evaluation (also written to `out`/final.json).
 
     `threads`: torch's CPU threads during the run (None: leave torch's setting), restored afterwards.
+    `split`: "all" the dataset's episodes, or "training" without its validation tenth (`split_validation`).
+    `checkpoints`: also save the networks at every evaluation, as checkpoints/step<k>.pt.
     """
     with torch_threads(threads):
         if algo not in ALGOS:
@@ -125,7 +132,11 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         module = implementation.module(ALGOS[algo][0])
         metadata = load_metadata(dataset)
         config = make_config(algo, module, dataset, overrides)  # a wrong override fails before anything is written
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}: choose from {', '.join(SPLITS)}")
         data = load_transitions(dataset)
+        if split == "training":
+            data = split_validation(data)[0]
         normalizer = Normalizer.fit(data.observations)
         out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
         out.mkdir(parents=True, exist_ok=True)
@@ -137,7 +148,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         ref_min, ref_max = metadata["ref_min_score"], metadata["ref_max_score"]
         (out / "config.json").write_text(json.dumps(
             {"algo": algo, "dataset": str(dataset), "impl": str(implementation.source), "steps": steps, "seed": seed,
-             "eval_every": eval_every, "eval_episodes": eval_episodes, "device": str(dev),
+             "eval_every": eval_every, "eval_episodes": eval_episodes, "split": split, "device": str(dev),
              "torch_threads": torch.get_num_threads(), "config": dataclasses.asdict(config),
              "normalizer": normalizer.to_json()}, indent=2) + "\n")
 
@@ -154,6 +165,9 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
                          "train_seconds": round(train_seconds, 2), "wall_seconds": round(time.time() - t0, 2),
                          **{k: round(v, 6) for k, v in metrics.items()}})
             write_progress(out / "progress.csv", rows)
+            if checkpoints:
+                (out / "checkpoints").mkdir(exist_ok=True)
+                torch.save(networks(agent), out / "checkpoints" / f"step{step}.pt")
             return result
 
         result = evaluate(0, {})
@@ -181,6 +195,19 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         return final
 
 
+def load_run_policy(run_dir: str | Path) -> tuple:
+    """The final policy a run saved (policy.pt), rebuilt with the run's network size, and the run's Normalizer."""
+    from offrl.networks import GaussianPolicy
+
+    run_dir = Path(run_dir)
+    saved = json.loads((run_dir / "config.json").read_text())
+    state = torch.load(run_dir / "policy.pt", weights_only=True)
+    inputs = state["mean_net.0.weight"].shape[1]  # the observation, and a return-conditioned policy's target
+    policy = GaussianPolicy(inputs, state["log_std"].shape[0], saved["config"]["hidden"], saved["config"]["layers"])
+    policy.load_state_dict(state)
+    return policy, Normalizer.from_json(saved["normalizer"])
+
+
 def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
     """A finished run's final policy (policy.pt) evaluated again as in training, with fields of its config
     changed that act only at test time (return-conditioned BC's `target_return`); returns the Evaluation."""
@@ -195,6 +222,11 @@ def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
     return evaluate_policy(agent.policy, make_eval_envs(load_metadata(dataset), episodes),
                            Normalizer.from_json(saved["normalizer"]), episodes, EVAL_SEED, "cpu",
                            getattr(agent, "policy_input", None))
+
+
+def networks(agent) -> dict:
+    """The state of every network an agent trains (policy, and value / critics where it has them)."""
+    return {name: getattr(agent, name).state_dict() for name in ("policy", "value", "q") if hasattr(agent, name)}
 
 
 @torch.no_grad()
@@ -313,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS,
                         help="torch CPU threads (default 1: more are barely faster idle and much slower on a busy "
                              "machine; see `make bench`)")
+    parser.add_argument("--split", choices=SPLITS, default="all",
+                        help="train on all episodes or on the training split (the validation tenth held out)")
+    parser.add_argument("--checkpoints", action="store_true", help="save the networks at every evaluation")
     parser.add_argument("--no-progress", action="store_true")
     config_fields = []
     try:
@@ -339,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset_path(args.dataset)
         final = train(args.algo, args.dataset, args.impl, args.steps, args.seed, args.eval_every,
                       args.eval_episodes, args.out, overrides, args.device, progress=not args.no_progress,
-                      threads=args.threads)
+                      threads=args.threads, split=args.split, checkpoints=args.checkpoints)
     except (NotImplementedError, impl_loader.ImplementationError, DatasetError) as err:
         parser.exit(2, f"error: {err}\n")
     print(json.dumps(final, indent=2))
