@@ -41,7 +41,8 @@ demo-all: setup
 
 # Test files spread over one pytest-xdist worker per core (TEST_JOBS=1: one after another), handed out in
 # collection order (tests/conftest.py puts the longest first); a file's tests stay together, so its module
-# fixtures are built once.
+# fixtures are built once. (A third worker on 2 cores, to use the cores while the fresh install's test waits
+# on the package indexes, made the whole run slower: 978 s against 916 s.)
 TEST_JOBS ?= auto
 test: setup
 	$(PY) -m pytest $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)

@@ -23,7 +23,8 @@ def test_a_wrong_course_file_is_named_clearly(tmp_path, edit, message):
 
 def test_the_course_gives_points_to_every_graded_entry():
     loaded = course.load()
-    assert loaded.graded == [e for e in course.graded_entries() if e[0] not in "789"]  # 7-9 optional
+    optional = {f"{part}{letter}" for part in course.OPTIONAL_PARTS for letter in "abcdefgh"}
+    assert loaded.graded == [e for e in course.graded_entries() if e not in optional]  # parts 7-10 optional
     assert course.notebook_points()["autograded"] > 0
 
 

@@ -490,8 +490,14 @@ def test_the_fallback_without_bubblewrap_grades_and_contains(tmp_path, without_b
         assert leftover_children() == []
     from autograder import isolation
 
-    owned = [p for p in Path("/tmp").iterdir()
-             if isolation.CHILD_UID_BASE <= p.lstat().st_uid < isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT]
+    def owner(path: Path) -> int | None:
+        try:
+            return path.lstat().st_uid
+        except FileNotFoundError:  # a file that another test's process made and removed meanwhile: not left here
+            return None
+
+    children = range(isolation.CHILD_UID_BASE, isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT)
+    owned = [p for p in Path("/tmp").iterdir() if owner(p) in children]
     assert owned == []
     if sandbox.is_root():
         assert "leased unprivileged uid" in reference["output"]

@@ -1,5 +1,5 @@
-"""The nbgrader notebooks: release strips solutions and hidden tests; autograde gives the solution notebooks
-every automatic point and the untouched released ones none; each notebook runs top to bottom (quick mode)."""
+"""The nbgrader notebooks: autograde gives the solution notebooks every automatic point, and each runs top to
+bottom (quick mode) and saves its figures. The released notebooks: tests/test_notebooks_released.py."""
 
 import json
 import os
@@ -21,48 +21,39 @@ def nbgrader(course: Path, *args, env=None, timeout=900):
                           text=True, timeout=timeout)
 
 
-@pytest.fixture(scope="module")
-def course(tmp_path_factory):
-    """A scratch copy of the course, released and autograded for two students."""
-    course = tmp_path_factory.mktemp("course")
-    shutil.copy(ROOT / "notebooks" / "nbgrader_config.py", course)
-    shutil.copytree(ROOT / "notebooks" / "source", course / "source")
-    release = nbgrader(course, "generate_assignment", "offrl", "--force")
+def autograded_course(folder: Path, student: str, impl: Path) -> Path:
+    """A scratch copy of the course in `folder`, released, and one student autograded (quick mode) with the
+    student files `impl`: alice submits the source notebooks, bob the released ones unchanged."""
+    shutil.copy(ROOT / "notebooks" / "nbgrader_config.py", folder)
+    shutil.copytree(ROOT / "notebooks" / "source", folder / "source")
+    release = nbgrader(folder, "generate_assignment", "offrl", "--force")
     assert release.returncode == 0 and "ERROR" not in release.stderr, release.stderr[-3000:]
-    (course / "submitted" / "alice").mkdir(parents=True)
-    (course / "submitted" / "bob").mkdir(parents=True)
-    shutil.copytree(course / "source" / "offrl", course / "submitted" / "alice" / "offrl")
-    shutil.copytree(course / "release" / "offrl", course / "submitted" / "bob" / "offrl")
-    # alice's notebooks use the reference student files; bob, who changed nothing, the stubs
-    for student, impl in (("alice", ROOT / "solutions"), ("bob", ROOT / "assignment")):
-        grade = nbgrader(course, "autograde", "offrl", "--student", student, "--create", "--force",
-                         env={"OFFRL_QUICK": "1", "OFFRL_IMPL": str(impl)}, timeout=1800)
-        assert grade.returncode == 0, grade.stderr[-3000:]
-        assert "[AutogradeApp | ERROR]" not in grade.stderr, grade.stderr[-3000:]
-    return course
+    notebooks = folder / ("source" if student == "alice" else "release") / "offrl"
+    shutil.copytree(notebooks, folder / "submitted" / student / "offrl")
+    grade = nbgrader(folder, "autograde", "offrl", "--student", student, "--create", "--force",
+                     env={"OFFRL_QUICK": "1", "OFFRL_IMPL": str(impl)}, timeout=1800)
+    assert grade.returncode == 0, grade.stderr[-3000:]
+    assert "[AutogradeApp | ERROR]" not in grade.stderr, grade.stderr[-3000:]
+    return folder
 
 
-def test_released_notebooks_hold_no_solution_and_no_hidden_test(course):
-    for name in NOTEBOOKS:
-        text = (course / "release" / "offrl" / name).read_text()
-        source = (course / "source" / "offrl" / name).read_text()
-        assert "BEGIN SOLUTION" not in text and "BEGIN HIDDEN TESTS" not in text
-        assert "raise NotImplementedError()" in text and "YOUR ANSWER HERE" in text
-        assert "BEGIN HIDDEN TESTS" in source  # the source has them: the check above can fail
-
-
-def scores(course):
+def score(course: Path, student: str) -> tuple[float, float]:
     from nbgrader.api import Gradebook
 
     with Gradebook(f"sqlite:///{course / 'gradebook.db'}", "offrl") as gb:
-        return {s: (gb.find_submission("offrl", s).code_score, gb.find_submission("offrl", s).max_code_score)
-                for s in ("alice", "bob")}
+        submission = gb.find_submission("offrl", student)
+        return submission.code_score, submission.max_code_score
 
 
-def test_solution_notebooks_get_every_automatic_point_and_released_ones_none(course):
-    got = scores(course)
-    assert got["alice"][1] == 10 and got["alice"][0] == got["alice"][1]
-    assert got["bob"] == (0, 10)
+@pytest.fixture(scope="module")
+def course(tmp_path_factory):
+    """The course with alice's notebooks (the source, solutions and all) run on the reference student files."""
+    return autograded_course(tmp_path_factory.mktemp("course"), "alice", ROOT / "solutions")
+
+
+def test_solution_notebooks_get_every_automatic_point(course):
+    got = score(course, "alice")
+    assert got[1] == 10 and got[0] == got[1]
 
 
 def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course):
