@@ -100,6 +100,17 @@ def split_validation(data: Transitions) -> tuple[Transitions, Transitions]:
     return data.select(~held_out), data.select(held_out)
 
 
+SPLITS = ("all", "training")  # which of a dataset's episodes a run or an offline evaluation uses
+
+
+def load_split(dataset: str | os.PathLike, split: str = "all") -> Transitions:
+    """The dataset's transitions: all of them, or the training split (the validation tenth held out)."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}: choose from {', '.join(SPLITS)}")
+    data = load_transitions(dataset)
+    return split_validation(data)[0] if split == "training" else data
+
+
 # ----------------------------------------------------------------------------------------- loading
 
 

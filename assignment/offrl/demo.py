@@ -214,7 +214,8 @@ def write_curves(args, dataset: str, out: Path, paths: list[Path]) -> None:
     curves = {a: [{"seed": s, **read_curve(out / "runs" / a / f"seed{s}")} for s in args.seeds] for a in args.algos}
     configs = {a: json.loads((out / "runs" / a / f"seed{args.seeds[0]}" / "config.json").read_text())["config"]
                for a in args.algos}
-    extra = {"target_sweep": target_sweep(out, args.seeds, args.eval_episodes)} if "rcbc" in args.algos else {}
+    extra = {"target_sweep": target_sweep(out, dataset, args.seeds, args.eval_episodes)} if "rcbc" in args.algos \
+        else {}
     text = json.dumps({"commit": args.commit, "dataset": dataset, "impl": args.impl, "steps": args.steps,
                        "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "seeds": list(args.seeds),
                        "configs": configs, "curves": curves, **extra}, indent=1) + "\n"
@@ -222,13 +223,12 @@ def write_curves(args, dataset: str, out: Path, paths: list[Path]) -> None:
         path.write_text(text)
 
 
-def target_sweep(out: Path, seeds, episodes: int) -> dict:
+def target_sweep(out: Path, dataset: str, seeds, episodes: int) -> dict:
     """Each seed's final return-conditioned BC policy evaluated at every target return of TARGET_RETURNS."""
-    runs = []
+    metadata, runs = load_metadata(dataset), []
     for seed in seeds:
-        run = out / "runs" / "rcbc" / f"seed{seed}"
-        metadata = load_metadata(json.loads((run / "config.json").read_text())["dataset"])
-        results = [evaluate_run(run, episodes, target_return=t) for t in TARGET_RETURNS]
+        results = [evaluate_run(out / "runs" / "rcbc" / f"seed{seed}", episodes, target_return=t)
+                   for t in TARGET_RETURNS]
         runs.append({"seed": seed, "success_rate": [r.success_rate for r in results], "normalized_score": [
             normalized_score(r.mean_return, metadata["ref_min_score"], metadata["ref_max_score"]) for r in results]})
     return {"target_returns": list(TARGET_RETURNS), "runs": runs}

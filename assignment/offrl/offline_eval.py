@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from offrl import impl as impl_loader
-from offrl.data import Normalizer, Transitions, load_metadata, load_transitions, split_validation
+from offrl.data import SPLITS, Normalizer, Transitions, load_metadata, load_split
 from offrl.train import EVAL_SEED, load_run_policy, make_eval_env, seed_everything, torch_threads
 
 DEFAULT_FQE_STEPS = 10_000
@@ -60,9 +60,7 @@ def estimate_run(run_dir: str | Path, impl: str = "solutions", steps: int = DEFA
         raise ValueError("a return-conditioned policy also takes a target return: FQE here evaluates policies of s")
     with torch_threads(threads):
         policy, normalizer = load_run_policy(run_dir)
-        data = load_transitions(saved["dataset"])
-        if split == "training":
-            data = split_validation(data)[0]
+        data = load_split(saved["dataset"], split)
         module = impl_loader.load(impl).module("fqe")
         gamma = saved["config"].get("gamma", 0.99)
         t0 = time.time()
@@ -82,7 +80,7 @@ def main(argv=None) -> int:
     parser.add_argument("--impl", default="solutions", help="whose fqe.py: solutions, assignment or a folder")
     parser.add_argument("--steps", type=int, default=DEFAULT_FQE_STEPS)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--split", choices=("all", "training"), default="all")
+    parser.add_argument("--split", choices=SPLITS, default="all")
     args = parser.parse_args(argv)
     for name in ("config.json", "policy.pt", "progress.csv"):
         if not (args.run / name).is_file():

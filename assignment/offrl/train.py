@@ -32,13 +32,13 @@ from tqdm import tqdm
 from offrl import impl as impl_loader
 from offrl.data import (
     DEFAULT_DATASET,
+    SPLITS,
     DatasetError,
     Normalizer,
     dataset_path,
     load_metadata,
     load_preset,
-    load_transitions,
-    split_validation,
+    load_split,
 )
 from offrl.evaluation import EVAL_ENVS, evaluate_policy, normalized_score
 
@@ -60,7 +60,6 @@ DEFAULT_THREADS = 1
 DEFAULT_STEPS = 20_000
 PROGRESS_EVERY = 100  # steps between a run's reports to `train_many`'s progress bar
 EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
-SPLITS = ("all", "training")  # which of a dataset's episodes a run trains on
 
 
 def make_config(algo: str, module, dataset: str | Path = DEFAULT_DATASET, overrides: dict | None = None):
@@ -132,11 +131,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         module = implementation.module(ALGOS[algo][0])
         metadata = load_metadata(dataset)
         config = make_config(algo, module, dataset, overrides)  # a wrong override fails before anything is written
-        if split not in SPLITS:
-            raise ValueError(f"unknown split {split!r}: choose from {', '.join(SPLITS)}")
-        data = load_transitions(dataset)
-        if split == "training":
-            data = split_validation(data)[0]
+        data = load_split(dataset, split)
         normalizer = Normalizer.fit(data.observations)
         out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
         out.mkdir(parents=True, exist_ok=True)
