@@ -119,10 +119,11 @@ def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own
     assert "SMUGGLED" not in feedback and words_not_from_the_grader(feedback) == set(), feedback
 
 
-def test_a_symlinked_optional_file_is_rejected_not_read(tmp_path):
+@pytest.mark.parametrize("file, part", [("awac.py", "7a"), ("fqe.py", "10a")])
+def test_a_symlinked_optional_file_is_rejected_not_read(tmp_path, file, part):
     sources = reference_sources()
-    del sources["awac.py"]
+    del sources[file]
     folder = write(tmp_path / "sub", sources)
-    (folder / "awac.py").symlink_to(ROOT / "solutions" / "awac.py")
-    results = grade(folder, None, parts=["7a", "9a"])
-    assert results["score"] == 0 and "awac.py is a symbolic link" in results["output"]
+    (folder / file).symlink_to(ROOT / "solutions" / file)
+    results = grade(folder, None, parts=[part, "9a"])
+    assert results["score"] == 0 and f"{file} is a symbolic link" in results["output"]
