@@ -2,7 +2,7 @@
 
     python -m autograder grade SUBMISSION --out results.json     one submission (folder or zip)
     python -m autograder batch FOLDER --jobs 2 --out gradebook.csv   a class: one folder or zip per student
-    python -m autograder calibrate                               part 4 thresholds from the reference (10 seeds)
+    python -m autograder calibrate [--parts 10d]                 learning checks' thresholds from the reference
     python -m autograder gradescope --out dist/gradescope-autograder.zip
 """
 
@@ -28,11 +28,13 @@ def main(argv=None) -> int:
     b.add_argument("--out", type=Path, default=Path("gradebook.csv"))
     b.add_argument("--results-dir", type=Path, default=None, help="also keep each student's results.json here")
     b.add_argument("--parts", nargs="+", default=None, help="only these parts")
-    c = sub.add_parser("calibrate", help="measure part 4 with the reference over seeds and write thresholds.json")
+    c = sub.add_parser("calibrate", help="measure the learning checks (4a-4c, 10d) with the reference over seeds "
+                       "and write thresholds.json")
     c.add_argument("--seeds", nargs="+", type=int, default=list(range(10)), help="seeds the thresholds come from")
     c.add_argument("--check-seeds", nargs="+", type=int, default=list(range(10, 20)),
                    help="other seeds on which the reference's pass rate is measured")
     c.add_argument("--jobs", type=int, default=2, help="reference runs in parallel (sandboxed children)")
+    c.add_argument("--parts", nargs="+", default=None, help="only these checks (the others keep their thresholds)")
     z = sub.add_parser("gradescope", help="build the Gradescope autograder zip")
     z.add_argument("--out", type=Path, default=Path("dist/gradescope-autograder.zip"))
     args = parser.parse_args(argv)
@@ -51,7 +53,7 @@ def main(argv=None) -> int:
     if args.command == "calibrate":
         from autograder.calibrate import calibrate
 
-        return calibrate(args.seeds, args.check_seeds, args.jobs)
+        return calibrate(args.seeds, args.check_seeds, args.jobs, args.parts)
     from autograder.gradescope import build
 
     print(f"wrote {build(args.out)}")

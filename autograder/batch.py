@@ -14,19 +14,29 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-PARTS = ("1", "2", "3", "4")
+
+def graded_parts() -> list[str]:
+    """The gradebook's part columns: every part the course grades automatically, in order."""
+    from autograder import course
+
+    parts = []
+    for entry in course.load().graded:
+        part = entry.rstrip("abcdefghijklmnopqrstuvwxyz")
+        if part not in parts:
+            parts.append(part)
+    return parts
 
 
 def submissions(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_dir() or p.suffix == ".zip")
 
 
-def _grade_one(path: str, results_dir: str | None, parts: list[str] | None) -> dict:
+def _grade_one(path: str, results_dir: str | None, parts: list[str] | None, columns: list[str]) -> dict:
     from autograder.grade import grade, part_scores
 
     out = Path(results_dir) / f"{Path(path).stem}.json" if results_dir else None
     results = grade(Path(path), out, jobs=1, parts=parts)
-    return {"student": Path(path).stem, **{f"part{p}": part_scores(results).get(p, 0.0) for p in PARTS},
+    return {"student": Path(path).stem, **{f"part{p}": part_scores(results).get(p, 0.0) for p in columns},
             "total": results["score"], "note": results.get("output", "")[:200]}
 
 
@@ -37,20 +47,22 @@ def batch(folder: Path, out: Path, jobs: int, results_dir: Path | None = None, p
     paths = submissions(folder)
     if results_dir:
         results_dir.mkdir(parents=True, exist_ok=True)
+    columns = graded_parts()
     rows = []
     with ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_grade_one, str(p), str(results_dir) if results_dir else None, parts): p for p in paths}
+        results = str(results_dir) if results_dir else None
+        futures = {pool.submit(_grade_one, str(p), results, parts, columns): p for p in paths}
         for future in tqdm(as_completed(futures), total=len(futures), desc="grading", unit="submission"):
             path = futures[future]
             try:
                 rows.append(future.result())
             except Exception as err:  # noqa: BLE001 - the grader process itself died: the row says so
-                rows.append({"student": path.stem, **{f"part{p}": 0.0 for p in PARTS}, "total": 0.0,
+                rows.append({"student": path.stem, **{f"part{p}": 0.0 for p in columns}, "total": 0.0,
                              "note": f"grading failed: {type(err).__name__}"})
     rows.sort(key=lambda r: r["student"])
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["student", *[f"part{p}" for p in PARTS], "total", "note"])
+        writer = csv.DictWriter(f, fieldnames=["student", *[f"part{p}" for p in columns], "total", "note"])
         writer.writeheader()
         writer.writerows(rows)
     print(json.dumps({"graded": len(rows), "gradebook": str(out)}))

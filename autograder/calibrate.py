@@ -14,9 +14,9 @@ from tqdm import tqdm
 
 from autograder import learning, sandbox
 from autograder.grade import run_learning
-from offrl.impl import STUDENT_FILES
+from offrl.impl import ALL_FILES
 
-MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25}  # x for "max" metrics, - for "min" metrics
+MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25, "10d": 0.25}  # x for "max" metrics, - for "min" metrics
 
 
 def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str, int], float]:
@@ -24,9 +24,9 @@ def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str,
     thread, the same value whichever runs beside it), under one progress bar."""
     from offrl.data import kit_root
 
-    files = {name: (kit_root() / "solutions" / name).read_bytes() for name in STUDENT_FILES}
+    files = {name: (kit_root() / "solutions" / name).read_bytes() for name in ALL_FILES}  # fqe.py for 10d
     limits = sandbox.Limits(wall_seconds=300, cpu_seconds=300)
-    learning.learning_inputs()  # made once, before the threads (each would otherwise make its own folder)
+    learning.prepare({part_id for part_id, _ in runs})  # made once, before the threads
 
     def measure(run: tuple[str, int]) -> float:
         part_id, seed = run
@@ -55,11 +55,17 @@ def threshold_for(part_id: str, measured: list[float], trivial: float) -> dict:
             "margin": f"x{margin}" if check.direction == "max" else f"-{margin}", "or": "halfway to trivial"}
 
 
-def calibrate(seeds: list[int], check_seeds: list[int], jobs: int = 2) -> int:
-    measured = measure_reference([(part_id, seed) for part_id in learning.CHECKS for seed in seeds + check_seeds],
-                                 jobs)
-    out = {}
-    for part_id, check in learning.CHECKS.items():
+def calibrate(seeds: list[int], check_seeds: list[int], jobs: int = 2, parts: list[str] | None = None) -> int:
+    """Every learning check's threshold, or those of `parts` (the others' entries are kept as they are)."""
+    parts = list(learning.CHECKS) if parts is None else parts
+    unknown = set(parts) - set(learning.CHECKS)
+    if unknown:
+        print(f"error: no learning check {', '.join(sorted(unknown))}: choose from {', '.join(learning.CHECKS)}")
+        return 2
+    measured = measure_reference([(part_id, seed) for part_id in parts for seed in seeds + check_seeds], jobs)
+    out = learning.thresholds() if learning.THRESHOLDS.is_file() else {}
+    for part_id in parts:
+        check = learning.CHECKS[part_id]
         values = [measured[part_id, seed] for seed in seeds]
         limit = threshold_for(part_id, values, learning.trivial_value(part_id))
         limit.update(seeds=seeds, steps=check.steps, config=check.config)
@@ -70,6 +76,7 @@ def calibrate(seeds: list[int], check_seeds: list[int], jobs: int = 2) -> int:
         print(f"{part_id}: reference {[round(v, 4) for v in values]}, threshold {limit['threshold']}; "
               f"passes {passed} of {len(check_seeds)} other seeds", flush=True)
         out[part_id] = limit
+    out = {part_id: out[part_id] for part_id in learning.CHECKS if part_id in out}
     learning.THRESHOLDS.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {learning.THRESHOLDS}")
     return 0

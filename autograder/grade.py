@@ -345,7 +345,7 @@ def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | Non
             notice = "No student files found: submit filtered_bc.py, awr.py and iql.py at the top level. "
         broken = syntax_errors(files)
         planned = []
-        for kind, prepare in (("learning", lambda jobs: learning.learning_inputs()),
+        for kind, prepare in (("learning", lambda jobs: learning.prepare([job[1] for job in jobs])),
                               ("unit", lambda jobs: [reference_answers(p.id) for _, group, _ in jobs for p in group])):
             jobs_of_kind = [job for job in _planned(parts, course) if job[0] == kind]
             try:
@@ -409,9 +409,9 @@ def summary_table(results: dict) -> str:
 
 
 def part_scores(results: dict) -> dict[str, float]:
-    """Points per part (1, 2, 3, 4) from the tests' part ids."""
+    """Points per part ("1" ... "10") from the tests' ids ("3f" and "10b" are parts 3 and 10)."""
     scores: dict[str, float] = {}
     for t in results.get("tests", []):
-        part = t["number"][0]
+        part = t["number"].rstrip("abcdefghijklmnopqrstuvwxyz")
         scores[part] = scores.get(part, 0.0) + t["score"]
     return scores

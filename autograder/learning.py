@@ -12,6 +12,13 @@ loads them into the kit's own network classes and measures them here, on states 
   line by its distance along the corridor, both over the whole corridor and over the far arm alone, where
   the straight-line distance gets the order backwards: a value that ignores the wall scores -1 there.
   The data are short random walks: only TD backups across them reach the far arm (stitching, in small).
+- 10d FQE (optional part 10), on the full routes: the child fits the student's FQE to each of the grader's
+  own candidate policies (autograder/candidates/, made by tools/make_candidates.py --hidden: other seeds and
+  settings than the public set) on the training split. Here, with the kit's networks: each Q's estimate
+  mean Q(s0, pi(s0)) from the task's start states, ranked against the candidates' true discounted returns
+  (Spearman), and the estimates' mean absolute error to those returns must stay within FQE_ERROR_LIMIT: a
+  Q that never bootstraps or whose target never moves ranks eight policies by chance now and then, but its
+  estimates sit near -1. The child gets the policies' weights under anonymous names, never their returns.
 
 Every network must also have moved from its initial weights: a submission whose algorithm never updates
 its networks gets nothing. No metric is computed by code that ran in the child.
@@ -26,6 +33,7 @@ import math
 import os
 import shutil
 import tempfile
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -35,7 +43,7 @@ import torch
 
 from autograder.checks import one_digit, shape_of, spearman, values
 from autograder.probes import TRANSITION_FIELDS, initial_networks
-from offrl.data import DEFAULT_DATASET, load_preset
+from offrl.data import DEFAULT_DATASET, ROUTES_DATASET, load_preset
 
 HERE = Path(__file__).resolve().parent
 THRESHOLDS = HERE / "thresholds.json"
@@ -44,6 +52,12 @@ HOLDOUT_SEED = 90_417       # which maze episodes the child never gets
 HOLDOUT_FRACTION = 0.1
 PROBE_STATES = 512
 NETWORK_LABELS = {"policy": "policy", "value": "value network", "q": "Q networks"}
+HIDDEN_CANDIDATES = HERE / "candidates" / Path(ROUTES_DATASET).name
+CANDIDATE_ORDER_SEED = 4_127  # the order (and so the anonymous names) the child gets the candidates in
+# 10d's second condition, in discounted return: the reference's mean absolute error was 5.4 and 6.0 on seeds 0
+# and 1; without bootstrapping, with a target network that never moves, with pi's action at s in the target, or
+# without the terminal mask it was 45, 45, 19-24 and 16-17
+FQE_ERROR_LIMIT = 12.0
 
 
 class AnswerError(ValueError):
@@ -85,6 +99,10 @@ CHECKS = {
                         "corridor", ("policy", "value", "q"), 1500, 5,
                         "rank correlation of V with minus the distance along the corridor (the lower of whole "
                         "corridor and far arm)", "min"),
+    # FQE of each hidden candidate, a faster target and step size than FQEConfig's defaults: 1000 steps a policy
+    "10d": LearningCheck("10d", "your FQE ranks policies it has never seen by their true returns", "fqe", "FQE",
+                         "FQEConfig", {"hidden": 128, "tau": 0.1, "lr": 1e-3}, "candidates", ("q",), 1000, 5,
+                         "rank correlation of your FQE's estimates with the true discounted returns", "min"),
 }
 
 
@@ -146,6 +164,59 @@ def corridor_probe() -> tuple[np.ndarray, np.ndarray, slice]:
     return points, along, slice(2 * len(up) - 1, None)
 
 
+_CANDIDATES = threading.Lock()
+
+
+def candidate_inputs() -> tuple[dict, dict]:
+    """Made once, on first use (only a course that grades 10d pays for it)."""
+    with _CANDIDATES:
+        if not hasattr(candidate_inputs, "made"):
+            candidate_inputs.made = _make_candidate_inputs(learning_inputs()[0])
+        return candidate_inputs.made
+
+
+def prepare(part_ids) -> None:
+    """The inputs of these learning checks, made before grading threads start."""
+    learning_inputs()
+    if "10d" in part_ids:
+        candidate_inputs()
+
+
+def _make_candidate_inputs(folder: Path) -> tuple[dict, dict]:
+    """The hidden candidates for 10d: the child's task (the routes' training split, the candidates' policy
+    files under anonymous names in a fixed shuffled order) and the trusted side's probe (their true returns,
+    their policies and the task's start states)."""
+    from offrl.data import Normalizer, load_metadata, load_transitions, split_validation
+    from offrl.networks import GaussianPolicy
+    from offrl.offline_eval import initial_observations
+
+    listing = json.loads((HIDDEN_CANDIDATES / "candidates.json").read_text())
+    training = split_validation(load_transitions(listing["dataset"], cache=False))[0]  # no cache: as maze_split
+    norm = Normalizer.from_json(listing["normalizer"])
+    obs_dim, act_dim = training.observations.shape[1], training.actions.shape[1]
+    path = folder / "candidates.npz"
+    np.savez(path, **{k: getattr(training, k) for k in TRANSITION_FIELDS})
+    order = np.random.default_rng(CANDIDATE_ORDER_SEED).permutation(len(listing["candidates"]))
+    sizes = {(c["hidden"], c["layers"]) for c in listing["candidates"]}
+    assert len(sizes) == 1, "the hidden candidates share one network size"
+    policies, files = [], []
+    for i, index in enumerate(order):
+        weights = torch.load(HIDDEN_CANDIDATES / f"{listing['candidates'][index]['name']}.pt",
+                             weights_only=True)["policy"]
+        policy = GaussianPolicy(obs_dim, act_dim, *next(iter(sizes)))
+        policy.load_state_dict(weights)
+        policies.append(policy.eval().requires_grad_(False))
+        files.append(folder / f"policy{i}.pt")
+        torch.save(weights, files[-1])
+    for file in [path, *files]:
+        os.chmod(file, 0o644)
+    task = {"data_file": str(path), "mean": norm.mean.tolist(), "std": norm.std.tolist(), "obs_dim": obs_dim,
+            "act_dim": act_dim, "policies": [str(f) for f in files], "policy_size": list(next(iter(sizes)))}
+    trusted = {"targets": np.array([listing["candidates"][i]["discounted_return"] for i in order]),
+               "policies": policies, "states": initial_observations(load_metadata(listing["dataset"]))}
+    return task, trusted
+
+
 @lru_cache(maxsize=1)
 def learning_inputs() -> tuple[Path, dict]:
     """The files the children read (training data only) and, per check, the trusted side's probe."""
@@ -185,7 +256,7 @@ def learning_inputs() -> tuple[Path, dict]:
 def learning_case(part_id: str, seed: int = LEARNING_SEED) -> dict:
     """What the child gets: the training file, the normalization, the class, config, steps and seed."""
     check = CHECKS[part_id]
-    task = learning_inputs()[1]["tasks"][check.task]
+    task = candidate_inputs()[0] if check.task == "candidates" else learning_inputs()[1]["tasks"][check.task]
     return {**task, "file": check.file, "class": check.cls, "config_class": check.config_class,
             "config": check.config, "steps": check.steps, "seed": seed, "networks": list(check.networks)}
 
@@ -232,6 +303,8 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
     networks = answer.get("networks") if isinstance(answer, dict) else None
     if not isinstance(networks, dict):
         raise AnswerError("no trained networks came back")
+    if part_id == "10d":
+        return measure_fqe(check, case, networks.get("q"), seed)
     hidden, layers = check.config.get("hidden", 256), check.config.get("layers", 2)
     start = initial_networks(seed, case["obs_dim"], case["act_dim"], hidden, layers, list(check.networks))
     nets = {name: load_network(name, networks.get(name), start[name]) for name in check.networks}
@@ -253,11 +326,38 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
     return min(spearman(v, probe["targets"]), spearman(v[far], probe["targets"][far]))
 
 
+def measure_fqe(check: LearningCheck, case: dict, answers, seed: int) -> float:
+    """10d: the Spearman correlation of the estimates (computed here) with the true returns, once every Q
+    came back as the kit's network and moved from its start, and the estimates lie near the true returns."""
+    from autograder.probes import initial_fqe_q
+
+    probe = candidate_inputs()[1]
+    if not isinstance(answers, list) or len(answers) != len(probe["policies"]):
+        raise AnswerError("not one trained Q network per policy came back")
+    start = initial_fqe_q(seed, case["obs_dim"], case["act_dim"], check.config["hidden"], check.config.get("layers", 2))
+    mean, std = np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32)
+    initial = torch.as_tensor((np.asarray(probe["states"], np.float32) - mean) / std)
+    estimates = []
+    for plain, policy in zip(answers, probe["policies"]):
+        q = load_network("q", plain, start)
+        if not moved(q, start):
+            raise AnswerError("a Q network never changed from its initial weights: FQE did not update it")
+        with torch.no_grad():
+            estimates.append(float(q(initial, policy.act(initial)).mean()))
+    error = float(np.mean(np.abs(np.asarray(estimates) - probe["targets"])))
+    if not error <= FQE_ERROR_LIMIT:
+        raise AnswerError(f"your FQE's estimates are off the policies' true discounted returns by about "
+                          f"{one_digit(error)} on average, more than {FQE_ERROR_LIMIT:g}")
+    return spearman(estimates, probe["targets"])
+
+
 def trivial_value(part_id: str) -> float:
     """What a learner without the algorithm reaches, by trusted code: the best constant action (4a), the best
     constant V (4b), V = minus the straight-line distance to the goal, which ignores the wall (4c)."""
-    probe = learning_inputs()[1]["trusted"][part_id]
+    probe = candidate_inputs()[1] if part_id == "10d" else learning_inputs()[1]["trusted"][part_id]
     targets = np.asarray(probe["targets"], np.float64)
+    if part_id == "10d":
+        return spearman(np.zeros_like(targets), targets)
     if part_id == "4a":
         return float(np.mean((targets - targets.mean(0)) ** 2))
     if part_id == "4b":
@@ -268,7 +368,8 @@ def trivial_value(part_id: str) -> float:
 
 
 TRIVIAL = {"4a": "the best constant action", "4b": "the best constant V",
-           "4c": "V = minus the straight-line distance, which ignores the wall"}
+           "4c": "V = minus the straight-line distance, which ignores the wall",
+           "10d": "one estimate for every policy"}
 
 
 def passes(part_id: str, value: float, limit: dict) -> bool:

@@ -425,6 +425,15 @@ def plain_state(module: torch.nn.Module) -> dict:
             for key, t in module.state_dict().items()}
 
 
+def initial_fqe_q(seed: int, obs_dim: int, act_dim: int, hidden: int, layers: int):
+    """The QNet a fitted Q evaluation of the learning check starts from, built from one seed on both sides."""
+    from offrl.networks import QNet
+
+    with _GLOBAL_RNG:
+        torch.manual_seed(seed)
+        return QNet(obs_dim, act_dim, hidden, layers)
+
+
 def learn(m, case):
     """Train the student's class from the shared initial networks; answer with the trained parameters."""
     from offrl.data import Normalizer
@@ -434,6 +443,9 @@ def learn(m, case):
     norm = Normalizer(np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32))
     module = getattr(m, case["file"])
     config = getattr(module, case["config_class"])(**case["config"])
+    if case["file"] == "fqe":
+        return {"networks": {"q": [_fit_fqe(module, config, case, norm.apply(data), path)
+                                   for path in case["policies"]]}}
     torch.manual_seed(case["seed"])
     agent = getattr(module, case["class"])(case["obs_dim"], case["act_dim"], config)
     start = initial_networks(case["seed"], case["obs_dim"], case["act_dim"], config.hidden, config.layers,
@@ -446,6 +458,23 @@ def learn(m, case):
     for _ in range(case["steps"]):
         agent.update(sampler.sample())
     return {"networks": {name: plain_state(getattr(agent, name)) for name in case["networks"]}}
+
+
+def _fit_fqe(module, config, case: dict, data: Transitions, policy_file: str) -> dict:
+    """The student's FQE of one policy (the kit's network, the grader's weights) from the shared start."""
+    from offrl.networks import GaussianPolicy
+
+    policy = GaussianPolicy(case["obs_dim"], case["act_dim"], *case["policy_size"])
+    policy.load_state_dict(torch.load(policy_file, weights_only=True))
+    torch.manual_seed(case["seed"])
+    agent = module.FQE(case["obs_dim"], case["act_dim"], policy, config)
+    start = initial_fqe_q(case["seed"], case["obs_dim"], case["act_dim"], config.hidden, config.layers)
+    agent.q.load_state_dict(start.state_dict())
+    agent.q_target.load_state_dict(start.state_dict())
+    sampler = agent.sampler(data, case["seed"])
+    for _ in range(case["steps"]):
+        agent.update(sampler.sample())
+    return plain_state(agent.q)
 
 
 PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, bc_loss, discounted_returns_to_go,

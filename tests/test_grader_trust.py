@@ -445,7 +445,7 @@ def test_a_class_graded_in_batch_scores_as_each_graded_alone(tmp_path):
     write(folder / "alice", reference_sources())
     with_text(folder / "bob", "iql.py", "torch.abs(expectile - (diff < 0)", "torch.abs((1 - expectile) - (diff < 0)")
     with_module_code(folder / "mallory", "filtered_bc.py",
-                     "import os, time\nfor _ in range(40):\n    if os.fork() == 0:\n        end = time.time() + 3\n"
+                     "import os, time\nfor _ in range(40):\n    if os.fork() == 0:\n        end = time.time() + 1\n"
                      "        while time.time() < end:\n            pass\n        os._exit(0)")
     parts = ["1a", "3a", "4a"]  # 4a: the cheapest learning check, with a training run like the others
     gradebook = tmp_path / "gradebook.csv"

@@ -158,7 +158,8 @@ def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_the
     for part, body in sections:
         for command in handout_commands(body):
             typed = command + (SHORT_RUN if command.startswith("python -m offrl.train") else
-                               " --steps 200" if command.startswith("python -m offrl.offline_eval") else "")
+                               " --steps 200" if command.startswith("python -m offrl.offline_eval") else
+                               " --fqe-steps 100" if command.startswith("python -m offrl.selection") else "")
             run = subprocess.run(["bash", "-c", typed], cwd=folder, env=env, capture_output=True, text=True,
                                  timeout=600)
             assert run.returncode == 0, f"part {part}: {command!r} failed:\n{(run.stdout + run.stderr)[-3000:]}"
@@ -166,3 +167,4 @@ def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_the
     assert {f"python -m pytest tests -k part{p}" for p in "789"} | {"python -m pytest tests -k fqe"} <= set(ran)
     assert any("--algo cql" in c for c in ran) and any("--algo rcbc" in c for c in ran)
     assert any(c.startswith("python -m offrl.offline_eval") for c in ran)
+    assert any(c.startswith("python -m offrl.selection") for c in ran)

@@ -12,7 +12,8 @@ import pytest
 
 from conftest import ROOT
 
-NOTEBOOKS = ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb", "03_knobs.ipynb", "04_which_method.ipynb")
+NOTEBOOKS = ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb", "03_knobs.ipynb", "04_which_method.ipynb",
+             "05_tuning_without_rollouts.ipynb")
 
 
 def nbgrader(course: Path, *args, env=None, timeout=900):
@@ -53,7 +54,7 @@ def course(tmp_path_factory):
 
 def test_solution_notebooks_get_every_automatic_point(course):
     got = score(course, "alice")
-    assert got[1] == 10 and got[0] == got[1]
+    assert got[1] == 16 and got[0] == got[1]
 
 
 def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course):
@@ -66,4 +67,5 @@ def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course)
     figures = {p.name for p in (folder / "figures").glob("*.png")}
     assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
             "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
-            "04_routes.png", "04_overestimation.png", "04_target_sweep.png"} <= figures
+            "04_routes.png", "04_overestimation.png", "04_target_sweep.png", "05_criteria_scatter.png",
+            "05_criteria_bars.png", "05_fqe_error.png", "05_q_peak.png"} <= figures

@@ -24,4 +24,4 @@ def test_released_notebooks_hold_no_solution_and_no_hidden_test(course):
 
 
 def test_released_notebooks_get_no_automatic_point(course):
-    assert score(course, "bob") == (0, 10)
+    assert score(course, "bob") == (0, 16)

@@ -5,12 +5,15 @@ Planted bugs and degenerate code are judged in this process (the child's answers
 grader's own verdicts): what they test is whether the checks tell right from wrong. The sandboxed path is
 exercised by the gradings of the reference, the stubs and a missing file."""
 
+import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+import torch
 
 from autograder import course as course_config
-from autograder import probes
+from autograder import learning, probes
 from autograder.checks import unit_part
 from autograder.grade import _unit_verdicts, grade, summary_table
 from conftest import ROOT
@@ -41,9 +44,9 @@ def verdicts(folder, part_id: str) -> list[dict]:
 
 
 def test_the_reference_scores_every_optional_point_and_the_stubs_none(tmp_path):
-    reference = grade(ROOT / "solutions", None, parts=OPTIONAL_UNIT_PARTS)
+    reference = grade(ROOT / "solutions", None, parts=[*OPTIONAL_UNIT_PARTS, "10d"])
     assert reference["score"] == sum(t["max_score"] for t in reference["tests"]) > 0, summary_table(reference)
-    assert set(by_part(reference)) == set(OPTIONAL_UNIT_PARTS)
+    assert set(by_part(reference)) == {*OPTIONAL_UNIT_PARTS, "10d"}
     stubs = grade(ROOT / "assignment", None, parts=OPTIONAL_UNIT_PARTS)
     assert stubs["score"] == 0 and all("not implemented" in t["output"] for t in stubs["tests"]), summary_table(stubs)
 
@@ -127,3 +130,64 @@ def test_a_symlinked_optional_file_is_rejected_not_read(tmp_path, file, part):
     (folder / file).symlink_to(ROOT / "solutions" / file)
     results = grade(folder, None, parts=[part, "9a"])
     assert results["score"] == 0 and f"{file} is a symbolic link" in results["output"]
+
+
+# --------------------------------------------------------------------- 10d: FQE ranks the grader's policies
+def learned_10d(folder):
+    """10d's verdict on the fqe.py in `folder`, its training run in this process (as the child would)."""
+    namespace = SimpleNamespace(**impl.load_modules(folder, ("fqe",)))
+    answer = probes.learn(namespace, learning.learning_case("10d"))
+    try:
+        return learning.measure("10d", answer)
+    except learning.AnswerError as err:
+        return str(err)
+
+
+@pytest.mark.parametrize("name, old, new, verdict", [
+    ("no bootstrap", "return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q",
+     "return rewards + 0.0 * next_q", "off the policies' true discounted returns"),
+    ("a target network that never moves", "target_param.lerp_(param, cfg.tau)", "pass",
+     "off the policies' true discounted returns"),
+    ("no step of the optimizer", "self.q_optimizer.step()", "pass", "never changed from its initial weights"),
+])
+def test_fqe_that_does_not_evaluate_fails_10d(tmp_path, name, old, new, verdict):
+    """Each of these ranks eight policies by chance on some seed (no bootstrap: 0.57 on seed 0, above the
+    threshold): the estimates' distance to the true returns is what fails them."""
+    got = learned_10d(with_text(tmp_path / "sub", "fqe.py", old, new))
+    assert isinstance(got, str) and verdict in got, f"{name}: {got}"
+
+
+def test_10d_gives_the_child_the_policies_not_their_returns():
+    task, trusted = learning.candidate_inputs()
+    case = learning.learning_case("10d")
+    listing = json.loads((learning.HIDDEN_CANDIDATES / "candidates.json").read_text())
+    assert [Path(p).name for p in case["policies"]] == [f"policy{i}.pt" for i in range(len(listing["candidates"]))]
+    assert sorted(trusted["targets"]) == sorted(c["discounted_return"] for c in listing["candidates"])
+    text = json.dumps(case)
+    assert not any(c["name"] in text or f"{c['discounted_return']:.3f}"[:-1] in text for c in listing["candidates"])
+    folder = Path(case["data_file"]).parent
+    assert "candidates.json" not in {p.name for p in folder.iterdir()}
+    for path in case["policies"]:  # a policy's weights and nothing else
+        assert set(torch.load(path, weights_only=True)) == {"mean_net.0.weight", "mean_net.0.bias", "mean_net.2.weight",
+                                                           "mean_net.2.bias", "mean_net.4.weight", "mean_net.4.bias",
+                                                           "log_std"}
+
+
+@pytest.mark.parametrize("answer, says", [
+    ({"networks": {"q": []}}, "not one trained Q network per policy"),
+    ({"networks": {"q": {"net.0.weight": 1}}}, "not one trained Q network per policy"),
+    ({"networks": {"q": ["SMUGGLED"] * 8}}, "is not the kit's network"),
+    ({"networks": "SMUGGLED"}, "no trained networks came back"),
+])
+def test_crafted_10d_answers_are_refused_in_the_graders_words(answer, says):
+    with pytest.raises(learning.AnswerError, match=says) as refused:
+        learning.measure("10d", answer)
+    assert "SMUGGLED" not in str(refused.value)
+
+
+def test_a_nan_q_is_refused():
+    start = probes.initial_fqe_q(0, 4, 2, 128, 2)
+    plain = probes.plain_state(start)
+    plain["net.0.bias"]["values"][0] = float("nan")
+    with pytest.raises(learning.AnswerError, match="NaN or infinite"):
+        learning.measure("10d", {"networks": {"q": [plain] * len(learning.candidate_inputs()[1]["policies"])}})

@@ -359,7 +359,8 @@ def test_student_zip_holds_what_a_student_needs_and_nothing_else(student_zip):
     assert {"offrl-homework/notebooks/reference_curves.json",
             "offrl-homework/notebooks/reference_curves_pointmaze-medium-routes-v0.json"} <= names
     assert {f"offrl-homework/notebooks/offrl/{n}" for n in ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb",
-                                                            "03_knobs.ipynb", "04_which_method.ipynb")} <= names
+                                                            "03_knobs.ipynb", "04_which_method.ipynb",
+                                                            "05_tuning_without_rollouts.ipynb")} <= names
     assert not any("__pycache__" in n for n in names)
     assert stub == (ROOT / "assignment" / "iql.py").read_text()
     assert release.check(student_zip) == []

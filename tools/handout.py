@@ -33,7 +33,7 @@ DOCUMENTS = (ROOT / "assignment" / "HOMEWORK.md", ROOT / "README.md")
 BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end generated: (?P=name) -->)",
                    re.DOTALL)
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")
-NAMES = {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC"}
+NAMES = {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC", "fqe": "FQE"}
 
 
 def kilo(steps: int) -> str:
@@ -156,16 +156,21 @@ def demo_table() -> str:
     return "\n".join(rows)
 
 
-def learning_table() -> str:
+def learning_table(part: str = "4") -> str:
+    """The learning checks of one part (4, or 10's ranking check) with their calibrated thresholds."""
     course = course_config.load()
     limits = learning.thresholds()
+    checks = {part_id: check for part_id, check in learning.CHECKS.items() if part_id[:-1] == part}
+    first = limits[next(iter(checks))]
     rows = ["| part | run (seed 0) | measured | pass if | reference, seeds "
-            f"{limits['4a']['seeds'][0]}-{limits['4a']['seeds'][-1]} | reference passes, other seeds |",
+            f"{first['seeds'][0]}-{first['seeds'][-1]} | reference passes, other seeds |",
             "|---|---|---|---|---|---|"]
-    for part_id, check in learning.CHECKS.items():
+    for part_id, check in checks.items():
         limit = limits[part_id]
         settings = ", ".join(setting(k, v) for k, v in check.config.items() if k not in ("hidden", "layers"))
-        where = "the maze" if check.task == "maze" else "a small U-shaped corridor of short random walks"
+        where = {"maze": "the maze", "corridor": "a small U-shaped corridor of short random walks",
+                 "candidates": f"each of the grader's {len(learning.candidate_inputs()[1]['policies'])} policies "
+                               "on the full routes' training split"}[check.task]
         run = (f"{NAMES[check.file]} ({settings}), 2x{check.config.get('hidden', 256)} networks, "
                f"{check.steps:,} steps on {where}")
         bound = "at most" if check.direction == "max" else "at least"
@@ -173,8 +178,11 @@ def learning_table() -> str:
         spread = (f"{min(reference):.3g} to {max(reference):.3g}" if min(reference) != max(reference)
                   else f"{reference[0]:.3g} on every seed")
         passed = round(limit["reference_pass_rate"] * len(limit["check_seeds"]))
-        rows.append(f"| {part_id} ({number(course.points(part_id))} pts) | {run} | {check.metric} | "
-                    f"{bound} {limit['threshold']:.3g} | {spread} ({learning.TRIVIAL[part_id]}: "
+        points = course.points(part_id) if part_id in course.graded else check.points  # as the grader's
+        extra = (f", and a mean absolute error to the true returns of at most {learning.FQE_ERROR_LIMIT:g}"
+                 if part_id == "10d" else "")
+        rows.append(f"| {part_id} ({number(points)} pts) | {run} | {check.metric} | "
+                    f"{bound} {limit['threshold']:.3g}{extra} | {spread} ({learning.TRIVIAL[part_id]}: "
                     f"{limit['trivial']:.3g}) | {passed} of {len(limit['check_seeds'])} |")
     return "\n".join(rows)
 
@@ -208,7 +216,8 @@ def methods_table() -> str:
 
 
 BLOCKS = {"points": points_table, "methods": methods_table, "maze-preset": preset_text,
-          "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table}
+          "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table,
+          "fqe-ranking-check": lambda: learning_table("10")}
 
 
 # ------------------------------------------------------------------------------------------ write / check
