@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate candidates selection q-peak constraints lint
 
 setup: $(STAMP)
 
@@ -83,9 +83,24 @@ batch: setup
 gradescope: setup
 	$(PY) -m autograder gradescope --out dist/gradescope-autograder.zip
 
-# Part 4's thresholds from the reference over seeds 0-9, its pass rate on seeds 10-19 (writes autograder/thresholds.json).
+# The learning checks' thresholds (4a-4c, 10d) from the reference over seeds 0-9, its pass rate on seeds 10-19
+# (writes autograder/thresholds.json; `$(PY) -m autograder calibrate --parts 10d` redoes one).
 calibrate: setup
 	$(PY) -m autograder calibrate
+
+# Offline selection (HOMEWORK.md section 10, notebook 5). candidates: the public set of the full routes and the
+# grader's hidden one (about 9 minutes); selection: every criterion of the public set, FQE with the reference
+# (about 3 minutes; candidates/criteria.json); q-peak: CQL's Q-peak study (about 25 minutes;
+# notebooks/cql_q_peak.json).
+candidates: setup
+	$(PY) tools/make_candidates.py
+	$(PY) tools/make_candidates.py --hidden
+
+selection: setup
+	$(PY) -m offrl.selection --out datasets/offrl/pointmaze-medium-routes-v0/candidates/criteria.json
+
+q-peak: setup
+	$(PY) tools/cql_q_peak.py
 
 # nbgrader: the student notebooks (no solutions, no hidden tests) in notebooks/release/offrl/.
 notebooks-release: setup

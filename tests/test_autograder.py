@@ -201,6 +201,16 @@ def test_batch_grades_a_class_and_survives_broken_submissions(tmp_path):
     assert float(rows["dave"][5]) == 7.0  # its filtered_bc.py dies at import: part 1 only
 
 
+def test_the_gradebook_counts_each_test_in_its_own_part():
+    from autograder.batch import graded_parts
+    from autograder.grade import part_scores
+
+    tests = [{"number": "1a", "score": 3.0}, {"number": "10a", "score": 2.0}, {"number": "10d", "score": 5.0},
+             {"number": "4c", "score": 1.0}]
+    assert part_scores({"tests": tests}) == {"1": 3.0, "10": 7.0, "4": 1.0}
+    assert graded_parts() == ["1", "2", "3", "4"]  # the default course's automatic parts, the gradebook's columns
+
+
 def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
     from autograder.gradescope import build
 
@@ -208,7 +218,8 @@ def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
     with zipfile.ZipFile(archive) as z:
         names = set(z.namelist())
         assert {"setup.sh", "run_autograder", "pyproject.toml", "solutions/iql.py", "autograder/checks.py",
-                "assignment/offrl/train.py", "datasets/offrl/pointmaze-medium-stitch-v0/data/main_data.hdf5"} <= names
+                "assignment/offrl/train.py", "datasets/offrl/pointmaze-medium-stitch-v0/data/main_data.hdf5",
+                "autograder/candidates/pointmaze-medium-routes-v0/candidates.json"} <= names  # 10d's hidden policies
         assert z.getinfo("run_autograder").external_attr >> 16 & 0o111
         root = tmp_path / "autograder"
         z.extractall(root / "source")

@@ -142,6 +142,18 @@ def test_the_q_peak_study_marks_each_runs_peak_and_best_checkpoint():
     assert {(r["alpha"], r["seed"]) for r in study["runs"]} == {(a, s) for a in (1.0, 5.0, 20.0) for s in (0, 1, 2)}
     for run in study["runs"]:
         assert len(run["step"]) == len(run["q_data"]) == len(run["discounted_return"])
-        assert run["peak_step"] == run["step"][int(np.argmax(run["q_data"]))]
+        after_start = [i for i, step in enumerate(run["step"]) if step > 0]
+        assert run["peak_step"] == run["step"][max(after_start, key=lambda i: run["q_data"][i])]
         assert run["best_step"] == run["step"][int(np.argmax(run["discounted_return"]))]
         assert run["best_return"] == max(run["discounted_return"])
+
+
+def test_a_short_q_peak_study_reads_each_checkpoints_critics_on_held_out_data():
+    from test_handout import tool
+
+    q_peak = tool("cql_q_peak")
+    study = q_peak.study(ROUTES_DATASET, [5.0], [0], steps=200, workers=1, eval_every=100, eval_episodes=2)
+    (run,) = study["runs"]
+    assert run["step"] == [0, 100, 200] and run["alpha"] == 5.0 and study["split"] == "training"
+    assert run["peak_step"] == run["step"][1 + int(np.argmax(run["q_data"][1:]))]  # after step 0
+    assert len(set(run["q_data"])) == 3  # the critics change as they train: each checkpoint read on its own

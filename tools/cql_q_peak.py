@@ -6,7 +6,7 @@ Trains CQL on the full routes' training split (the validation tenth held out) at
 saving the critics every EVAL_EVERY steps. For every checkpoint: the average of min(Q1, Q2)(s, a) over the
 held-out (s, a), the heuristic's signal, computed from the data alone; and the discounted return the policy
 got in EVAL_EPISODES rollouts, the truth it stands in for. Per run it records the checkpoint where the
-average Q peaks and the checkpoint with the best true return.
+average Q peaks (after step 0, `mark`) and the checkpoint with the best true return.
 """
 
 from __future__ import annotations
@@ -47,11 +47,22 @@ def mean_q_on_data(run_dir: Path, step: int, held) -> float:
     return float(torch.min(*q(torch.as_tensor(held.observations), torch.as_tensor(held.actions))).mean())
 
 
-def study(dataset: str, alphas, seeds, steps: int, workers: int | None) -> dict:
+def mark(run: dict) -> dict:
+    """The run's Q peak, among the checkpoints after step 0 (untrained critics output about 0, above any return
+    of -1 rewards: no estimate), and its best checkpoint by true return."""
+    trained = [i for i, step in enumerate(run["step"]) if step > 0]
+    peak = max(trained, key=lambda i: run["q_data"][i])
+    best = int(np.argmax(run["discounted_return"]))
+    return {**run, "peak_step": run["step"][peak], "best_step": run["step"][best],
+            "return_at_peak": run["discounted_return"][peak], "best_return": run["discounted_return"][best]}
+
+
+def study(dataset: str, alphas, seeds, steps: int, workers: int | None, eval_every: int = EVAL_EVERY,
+          eval_episodes: int = EVAL_EPISODES) -> dict:
     commit = git_commit()
     with tempfile.TemporaryDirectory(prefix="offrl-q-peak-") as scratch:
-        runs = [{"algo": "cql", "dataset": dataset, "steps": steps, "seed": seed, "eval_every": EVAL_EVERY,
-                 "eval_episodes": EVAL_EPISODES, "overrides": {"alpha": alpha}, "split": "training",
+        runs = [{"algo": "cql", "dataset": dataset, "steps": steps, "seed": seed, "eval_every": eval_every,
+                 "eval_episodes": eval_episodes, "overrides": {"alpha": alpha}, "split": "training",
                  "checkpoints": True, "out": str(Path(scratch) / f"alpha{alpha:g}_seed{seed}")}
                 for alpha in alphas for seed in seeds]
         train_many(runs, workers, desc="CQL Q-peak study")
@@ -62,19 +73,15 @@ def study(dataset: str, alphas, seeds, steps: int, workers: int | None) -> dict:
             held = Normalizer.from_json(json.loads((out / "config.json").read_text())["normalizer"]).apply(validation)
             curve = read_curve(out)
             q_data = [mean_q_on_data(out, int(step), held) for step in curve["step"]]
-            peak, best = int(np.argmax(q_data)), int(np.argmax(curve["discounted_return"]))
-            results.append({"alpha": run["overrides"]["alpha"], "seed": run["seed"], "step": curve["step"],
-                            "q_data": [round(v, 4) for v in q_data],
-                            "discounted_return": curve["discounted_return"],
-                            "normalized_score": curve["normalized_score"],
-                            "peak_step": curve["step"][peak], "best_step": curve["step"][best],
-                            "return_at_peak": curve["discounted_return"][peak],
-                            "best_return": curve["discounted_return"][best]})
+            results.append(mark({"alpha": run["overrides"]["alpha"], "seed": run["seed"], "step": curve["step"],
+                                 "q_data": [round(v, 4) for v in q_data],
+                                 "discounted_return": curve["discounted_return"],
+                                 "normalized_score": curve["normalized_score"]}))
             r = results[-1]
             print(f"alpha {r['alpha']:g} seed {r['seed']}: Q peaks at {r['peak_step']} (true return "
                   f"{r['return_at_peak']:.1f}); best checkpoint {r['best_step']} ({r['best_return']:.1f})", flush=True)
-    return {"commit": commit, "dataset": dataset, "split": "training", "steps": steps, "eval_every": EVAL_EVERY,
-            "eval_episodes": EVAL_EPISODES, "runs": results}
+    return {"commit": commit, "dataset": dataset, "split": "training", "steps": steps, "eval_every": eval_every,
+            "eval_episodes": eval_episodes, "runs": results}
 
 
 def main(argv=None) -> int:

@@ -156,6 +156,55 @@ def demo_table() -> str:
     return "\n".join(rows)
 
 
+CRITERION_TEXT = {"fqe": "FQE's estimate of J(pi) from S", "q_data": "own critics: mean Q(s, a) on held-out data",
+                  "q_policy": "own critics: mean Q(s, pi(s)) on held-out states",
+                  "td_error": "own critics: minus their Bellman error for pi on held-out data",
+                  "log_likelihood": "mean log pi(a \\| s) of held-out actions"}
+
+
+def selection_table() -> str:
+    """The criteria over the full routes' public candidates (`make selection`), and FQE's error per candidate."""
+    from offrl.data import ROUTES_DATASET
+    from offrl.selection import candidates_folder
+
+    written = json.loads((candidates_folder(ROUTES_DATASET) / "criteria.json").read_text())
+    rows, table = written["rows"], written["table"]
+    best = max(rows, key=lambda r: r["discounted_return"])
+    out = [f"{len(rows)} candidates; true discounted returns from {min(r['discounted_return'] for r in rows):.1f} "
+           f"to {best['discounted_return']:.1f} ({best['name']}); FQE with the reference, {written['fqe_steps']:,} "
+           "steps, fitted on the training split (`make selection`):", "",
+           "| criterion | candidates it scores | Spearman with the true return | regret of its pick | it picks |",
+           "|---|---|---|---|---|"]
+    for criterion, verdict in table.items():
+        out.append(f"| {CRITERION_TEXT[criterion]} | {verdict['candidates']} | {verdict['spearman']:.2f} | "
+                   f"{verdict['regret']:.1f} | {verdict['picked']} |")
+    from offrl.selection import judge, read_listing
+
+    algos = {c["name"]: c["algo"] for c in read_listing(candidates_folder(ROUTES_DATASET))["candidates"]}
+    imitating = judge([r for r in rows if algos[r["name"]] in ("awr", "bc", "filtered_bc")], "fqe")
+    out.append(f"| FQE, only the candidates that weight or filter the data's actions (AWR, BC, filtered BC) | "
+               f"{imitating['candidates']} | {imitating['spearman']:.2f} | {imitating['regret']:.1f} | "
+               f"{imitating['picked']} |")
+    out += ["", "| candidate | true discounted return | FQE estimate | FQE error |", "|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['name']} | {r['discounted_return']:.1f} | {r['fqe']:.1f} | "
+                   f"{r['fqe'] - r['discounted_return']:+.1f} |")
+    return "\n".join(out)
+
+
+def q_peak_table() -> str:
+    """CQL's Q-peak heuristic against the best checkpoint (`make q-peak`)."""
+    study = json.loads((ROOT / "notebooks" / "cql_q_peak.json").read_text())
+    out = [f"CQL on the full routes' training split, {study['steps']:,} steps, an evaluation ({study['eval_episodes']} "
+           f"episodes) every {study['eval_every']:,} (`make q-peak`):", "",
+           "| alpha | seed | Q peaks at step | true return there | best checkpoint | its true return "
+           "| cost of stopping at the peak |", "|---|---|---|---|---|---|---|"]
+    for r in study["runs"]:
+        out.append(f"| {r['alpha']:g} | {r['seed']} | {r['peak_step']:,} | {r['return_at_peak']:.1f} | "
+                   f"{r['best_step']:,} | {r['best_return']:.1f} | {r['best_return'] - r['return_at_peak']:.1f} |")
+    return "\n".join(out)
+
+
 def learning_table(part: str = "4") -> str:
     """The learning checks of one part (4, or 10's ranking check) with their calibrated thresholds."""
     course = course_config.load()
@@ -217,7 +266,8 @@ def methods_table() -> str:
 
 BLOCKS = {"points": points_table, "methods": methods_table, "maze-preset": preset_text,
           "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table,
-          "fqe-ranking-check": lambda: learning_table("10")}
+          "fqe-ranking-check": lambda: learning_table("10"), "selection-results": selection_table,
+          "q-peak-results": q_peak_table}
 
 
 # ------------------------------------------------------------------------------------------ write / check
