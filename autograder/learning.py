@@ -164,15 +164,17 @@ def corridor_probe() -> tuple[np.ndarray, np.ndarray, slice]:
     return points, along, slice(2 * len(up) - 1, None)
 
 
-_CANDIDATES = threading.Lock()
+_CANDIDATES_LOCK = threading.Lock()
+_candidates: tuple[dict, dict] | None = None
 
 
 def candidate_inputs() -> tuple[dict, dict]:
-    """Made once, on first use (only a course that grades 10d pays for it)."""
-    with _CANDIDATES:
-        if not hasattr(candidate_inputs, "made"):
-            candidate_inputs.made = _make_candidate_inputs(learning_inputs()[0])
-        return candidate_inputs.made
+    """10d's inputs, made once on first use (only a course that grades 10d pays for them)."""
+    global _candidates
+    with _CANDIDATES_LOCK:
+        if _candidates is None:
+            _candidates = _make_candidate_inputs(learning_inputs()[0])
+        return _candidates
 
 
 def prepare(part_ids) -> None:
