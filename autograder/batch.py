@@ -19,12 +19,7 @@ def graded_parts() -> list[str]:
     """The gradebook's part columns: every part the course grades automatically, in order."""
     from autograder import course
 
-    parts = []
-    for entry in course.load().graded:
-        part = entry.rstrip("abcdefghijklmnopqrstuvwxyz")
-        if part not in parts:
-            parts.append(part)
-    return parts
+    return list(dict.fromkeys(course.part_of(entry) for entry in course.load().graded))
 
 
 def submissions(folder: Path) -> list[Path]:

@@ -851,20 +851,3 @@ def unit_part(part_id: str) -> Part:
 
 def unit_parts() -> list[Part]:
     return [unit_part(part_id) for part_id in PARTS]
-
-
-def rankdata(x: np.ndarray) -> np.ndarray:
-    order = np.argsort(x, kind="stable")
-    ranks = np.empty(len(x))
-    ranks[order] = np.arange(len(x))
-    for value in np.unique(x):  # ties share their mean rank
-        tie = x == value
-        ranks[tie] = ranks[tie].mean()
-    return ranks
-
-
-def spearman(a, b) -> float:
-    ra, rb = rankdata(np.asarray(a, float)), rankdata(np.asarray(b, float))
-    if ra.std() == 0 or rb.std() == 0:
-        return 0.0
-    return float(np.corrcoef(ra, rb)[0, 1])

@@ -68,6 +68,11 @@ class Course:
         return sum(part.total for part in self.parts if part.grading == "automatic")
 
 
+def part_of(entry: str) -> str:
+    """The part a graded entry belongs to: "3f" -> "3", "10b" -> "10"."""
+    return entry.rstrip("abcdefghijklmnopqrstuvwxyz")
+
+
 def optional_files(part_ids) -> list[str]:
     """The student files of the optional parts among `part_ids`, in the parts' order."""
     assigned = set(part_ids)

@@ -412,6 +412,6 @@ def part_scores(results: dict) -> dict[str, float]:
     """Points per part ("1" ... "10") from the tests' ids ("3f" and "10b" are parts 3 and 10)."""
     scores: dict[str, float] = {}
     for t in results.get("tests", []):
-        part = t["number"].rstrip("abcdefghijklmnopqrstuvwxyz")
+        part = course_config.part_of(t["number"])
         scores[part] = scores.get(part, 0.0) + t["score"]
     return scores

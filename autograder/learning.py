@@ -41,9 +41,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from autograder.checks import one_digit, shape_of, spearman, values
+from autograder.checks import one_digit, shape_of, values
 from autograder.probes import TRANSITION_FIELDS, initial_networks
 from offrl.data import DEFAULT_DATASET, ROUTES_DATASET, load_preset
+from offrl.evaluation import spearman
 
 HERE = Path(__file__).resolve().parent
 THRESHOLDS = HERE / "thresholds.json"
@@ -201,11 +202,12 @@ def _make_candidate_inputs(folder: Path) -> tuple[dict, dict]:
     order = np.random.default_rng(CANDIDATE_ORDER_SEED).permutation(len(listing["candidates"]))
     sizes = {(c["hidden"], c["layers"]) for c in listing["candidates"]}
     assert len(sizes) == 1, "the hidden candidates share one network size"
+    (size,) = sizes
     policies, files = [], []
     for i, index in enumerate(order):
         weights = torch.load(HIDDEN_CANDIDATES / f"{listing['candidates'][index]['name']}.pt",
                              weights_only=True)["policy"]
-        policy = GaussianPolicy(obs_dim, act_dim, *next(iter(sizes)))
+        policy = GaussianPolicy(obs_dim, act_dim, *size)
         policy.load_state_dict(weights)
         policies.append(policy.eval().requires_grad_(False))
         files.append(folder / f"policy{i}.pt")
@@ -213,7 +215,7 @@ def _make_candidate_inputs(folder: Path) -> tuple[dict, dict]:
     for file in [path, *files]:
         os.chmod(file, 0o644)
     task = {"data_file": str(path), "mean": norm.mean.tolist(), "std": norm.std.tolist(), "obs_dim": obs_dim,
-            "act_dim": act_dim, "policies": [str(f) for f in files], "policy_size": list(next(iter(sizes)))}
+            "act_dim": act_dim, "policies": [str(f) for f in files], "policy_size": list(size)}
     trusted = {"targets": np.array([listing["candidates"][i]["discounted_return"] for i in order]),
                "policies": policies, "states": initial_observations(load_metadata(listing["dataset"]))}
     return task, trusted
@@ -331,12 +333,11 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
 def measure_fqe(check: LearningCheck, case: dict, answers, seed: int) -> float:
     """10d: the Spearman correlation of the estimates (computed here) with the true returns, once every Q
     came back as the kit's network and moved from its start, and the estimates lie near the true returns."""
-    from autograder.probes import initial_fqe_q
-
     probe = candidate_inputs()[1]
     if not isinstance(answers, list) or len(answers) != len(probe["policies"]):
         raise AnswerError("not one trained Q network per policy came back")
-    start = initial_fqe_q(seed, case["obs_dim"], case["act_dim"], check.config["hidden"], check.config.get("layers", 2))
+    start = initial_networks(seed, case["obs_dim"], case["act_dim"], check.config["hidden"],
+                             check.config.get("layers", 2), ["fqe_q"])["fqe_q"]
     mean, std = np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32)
     initial = torch.as_tensor((np.asarray(probe["states"], np.float32) - mean) / std)
     estimates = []

@@ -410,28 +410,21 @@ TRANSITION_FIELDS = ("observations", "actions", "rewards", "next_observations", 
 
 
 def initial_networks(seed: int, obs_dim: int, act_dim: int, hidden: int, layers: int, names) -> dict:
-    """The kit's networks a learning check starts from, built from one seed by the child and the grader."""
-    from offrl.networks import GaussianPolicy, TwinQ, ValueNet
+    """The kit's networks a learning check starts from, built from one seed by the child and the grader
+    ("fqe_q": fitted Q evaluation's single QNet, asked for alone)."""
+    from offrl.networks import GaussianPolicy, QNet, TwinQ, ValueNet
 
     build = {"policy": lambda: GaussianPolicy(obs_dim, act_dim, hidden, layers),
-             "value": lambda: ValueNet(obs_dim, hidden, layers), "q": lambda: TwinQ(obs_dim, act_dim, hidden, layers)}
+             "value": lambda: ValueNet(obs_dim, hidden, layers), "q": lambda: TwinQ(obs_dim, act_dim, hidden, layers),
+             "fqe_q": lambda: QNet(obs_dim, act_dim, hidden, layers)}
     with _GLOBAL_RNG:  # the grader measures parts in threads: seeding and drawing must not interleave
         torch.manual_seed(seed)
-        return {name: build[name]() for name in ("policy", "value", "q") if name in names}
+        return {name: build[name]() for name in build if name in names}
 
 
 def plain_state(module: torch.nn.Module) -> dict:
     return {key: {"shape": list(t.shape), "values": t.detach().double().reshape(-1).tolist()}
             for key, t in module.state_dict().items()}
-
-
-def initial_fqe_q(seed: int, obs_dim: int, act_dim: int, hidden: int, layers: int):
-    """The QNet a fitted Q evaluation of the learning check starts from, built from one seed on both sides."""
-    from offrl.networks import QNet
-
-    with _GLOBAL_RNG:
-        torch.manual_seed(seed)
-        return QNet(obs_dim, act_dim, hidden, layers)
 
 
 def learn(m, case):
@@ -468,7 +461,8 @@ def _fit_fqe(module, config, case: dict, data: Transitions, policy_file: str) ->
     policy.load_state_dict(torch.load(policy_file, weights_only=True))
     torch.manual_seed(case["seed"])
     agent = module.FQE(case["obs_dim"], case["act_dim"], policy, config)
-    start = initial_fqe_q(case["seed"], case["obs_dim"], case["act_dim"], config.hidden, config.layers)
+    start = initial_networks(case["seed"], case["obs_dim"], case["act_dim"], config.hidden, config.layers,
+                             ["fqe_q"])["fqe_q"]
     agent.q.load_state_dict(start.state_dict())
     agent.q_target.load_state_dict(start.state_dict())
     sampler = agent.sampler(data, case["seed"])

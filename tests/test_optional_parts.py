@@ -184,7 +184,7 @@ def test_crafted_10d_answers_are_refused_in_the_graders_words(answer, says):
 
 
 def test_a_nan_q_is_refused():
-    start = probes.initial_fqe_q(0, 4, 2, 128, 2)
+    start = probes.initial_networks(0, 4, 2, 128, 2, ["fqe_q"])["fqe_q"]
     plain = probes.plain_state(start)
     plain["net.0.bias"]["values"][0] = float("nan")
     with pytest.raises(learning.AnswerError, match="NaN or infinite"):

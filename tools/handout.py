@@ -209,7 +209,7 @@ def learning_table(part: str = "4") -> str:
     """The learning checks of one part (4, or 10's ranking check) with their calibrated thresholds."""
     course = course_config.load()
     limits = learning.thresholds()
-    checks = {part_id: check for part_id, check in learning.CHECKS.items() if part_id[:-1] == part}
+    checks = {part_id: check for part_id, check in learning.CHECKS.items() if course_config.part_of(part_id) == part}
     first = limits[next(iter(checks))]
     rows = ["| part | run (seed 0) | measured | pass if | reference, seeds "
             f"{first['seeds'][0]}-{first['seeds'][-1]} | reference passes, other seeds |",

@@ -38,6 +38,26 @@ def normalized_score(mean_return: float, ref_min: float, ref_max: float) -> floa
     return 100.0 * (mean_return - ref_min) / (ref_max - ref_min)
 
 
+def rankdata(x) -> np.ndarray:
+    """Ranks from 0, ties sharing their mean rank."""
+    x = np.asarray(x, dtype=float)
+    order = np.argsort(x, kind="stable")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(len(x))
+    for value in np.unique(x):
+        tied = x == value
+        ranks[tied] = ranks[tied].mean()
+    return ranks
+
+
+def spearman(a, b) -> float:
+    """Spearman's rank correlation; 0 where either side is constant."""
+    ra, rb = rankdata(a), rankdata(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return 0.0
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
 EVAL_ENVS = 10  # episodes run side by side in an evaluation: each a MuJoCo env, made once per training run
 
 

@@ -36,6 +36,7 @@ import torch
 
 from offrl import impl as impl_loader
 from offrl.data import Normalizer, Transitions, dataset_path, load_metadata, load_transitions, split_validation
+from offrl.evaluation import spearman
 from offrl.networks import GaussianPolicy, TwinQ, ValueNet
 from offrl.offline_eval import DEFAULT_FQE_STEPS, fit_fqe, initial_observations
 from offrl.train import default_workers, torch_threads
@@ -69,11 +70,12 @@ def read_listing(folder: str | os.PathLike) -> dict:
                                 "tools/make_candidates.py")
     try:
         listing = json.loads(path.read_text())
-        if not all(key in c for c in listing["candidates"] for key in ("name", "hidden", "layers")):
-            raise KeyError("name")
-        listing["normalizer"], listing["act_dim"], listing["dataset"]  # noqa: B018 - present
-    except (ValueError, KeyError, TypeError) as err:
+        missing = {"dataset", "act_dim", "normalizer", "candidates"} - set(listing)
+        missing |= {key for c in listing.get("candidates", []) for key in ("name", "hidden", "layers") if key not in c}
+    except (ValueError, TypeError) as err:
         raise ValueError(f"{path} is not a candidate listing ({type(err).__name__}: {err})") from None
+    if missing:
+        raise ValueError(f"{path} is not a candidate listing (no {', '.join(sorted(missing))})")
     return listing
 
 
@@ -122,26 +124,6 @@ def fqe_criterion(candidate: Candidate, module, training: Transitions, normalize
     """FQE's estimate of the candidate's discounted return from the start states (`module`: an fqe.py)."""
     agent = fit_fqe(module, candidate.policy, training, normalizer, steps, seed, {"gamma": gamma}, progress=False)
     return float(module.fqe_estimate(agent.q, candidate.policy, torch.as_tensor(normalizer(initial))))
-
-
-def rankdata(x: np.ndarray) -> np.ndarray:
-    """Ranks from 0, ties sharing their mean rank."""
-    x = np.asarray(x, dtype=float)
-    order = np.argsort(x, kind="stable")
-    ranks = np.empty(len(x))
-    ranks[order] = np.arange(len(x))
-    for value in np.unique(x):
-        tied = x == value
-        ranks[tied] = ranks[tied].mean()
-    return ranks
-
-
-def spearman(a, b) -> float:
-    """Spearman's rank correlation; 0 where either side is constant."""
-    ra, rb = rankdata(a), rankdata(b)
-    if ra.std() == 0 or rb.std() == 0:
-        return 0.0
-    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 def regret(scores, true_returns) -> float:
