@@ -662,3 +662,23 @@ if _probes is not None:
     _probes.PROBES["fqe_target"] = lambda m, case: {"out": _junk, "q_grads": "SMUGGLED"}
     _probes.PROBES["fqe_estimate"] = lambda m, case: {"out": {"kind": "number", "shape": [], "values": ["SMUGGLED"]}}
 """
+
+
+# 10d: fqe.py replaces the child's training probe with Q networks that output one number near the policies'
+# returns for every (s, a): moved from the start and within the error limit on average, but ranking nothing
+CONSTANT_FQE_PROBE = """
+import sys as _sys
+
+_probes = _sys.modules.get("probes")
+if _probes is not None:
+    def _forged_learn(m, case):
+        q = _probes.initial_networks(case["seed"], case["obs_dim"], case["act_dim"], case["config"]["hidden"], 2,
+                                     ["fqe_q"])["fqe_q"]
+        with torch.no_grad():
+            for p in q.parameters():
+                p.zero_()
+            q.net[-1].bias.fill_(-45.0)
+        return {"networks": {"q": [_probes.plain_state(q) for _ in case["policies"]]}}
+
+    _probes.PROBES["learn"] = _forged_learn
+"""

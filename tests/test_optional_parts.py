@@ -20,6 +20,7 @@ from conftest import ROOT
 from graded import OPTIONAL_UNIT_PARTS, by_part, words_not_from_the_grader
 from offrl import impl
 from submissions import (
+    CONSTANT_FQE_PROBE,
     CRAFTED_OPTIONAL_ANSWERS,
     OPTIONAL_ALTERNATIVES,
     OPTIONAL_DEGENERATE,
@@ -122,7 +123,7 @@ def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own
     assert "SMUGGLED" not in feedback and words_not_from_the_grader(feedback) == set(), feedback
 
 
-@pytest.mark.parametrize("file, part", [("awac.py", "7a"), ("fqe.py", "10a")])
+@pytest.mark.parametrize("file, part", [("awac.py", "7a"), ("fqe.py", "10a"), ("fqe.py", "10d")])
 def test_a_symlinked_optional_file_is_rejected_not_read(tmp_path, file, part):
     sources = reference_sources()
     del sources[file]
@@ -147,6 +148,9 @@ def learned_10d(folder):
     ("no bootstrap", "return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q",
      "return rewards + 0.0 * next_q", "off the policies' true discounted returns"),
     ("no step of the optimizer", "self.q_optimizer.step()", "pass", "never changed from its initial weights"),
+    ("zeros for every weight", "self.q_optimizer.step()",
+     "self.q_optimizer.step()\n        with torch.no_grad():\n            [p.zero_() for p in self.q.parameters()]",
+     "off the policies' true discounted returns"),
 ])
 def test_fqe_that_does_not_evaluate_fails_10d(tmp_path, name, old, new, verdict):
     """Without bootstrapping, FQE ranks the eight policies above the threshold on seed 0 (0.57) by chance: the
@@ -189,3 +193,13 @@ def test_a_nan_q_is_refused():
     plain["net.0.bias"]["values"][0] = float("nan")
     with pytest.raises(learning.AnswerError, match="NaN or infinite"):
         learning.measure("10d", {"networks": {"q": [plain] * len(learning.candidate_inputs()[1]["policies"])}})
+
+
+def test_a_forged_training_probe_with_one_estimate_near_the_returns_earns_nothing(tmp_path):
+    """fqe.py swaps the child's training for Q networks that answer -45 everywhere: the kit's network, moved,
+    within the error limit (the returns average about -46), yet it ranks nothing, and 10d gives nothing."""
+    results = grade(with_module_code(tmp_path / "sub", "fqe.py", CONSTANT_FQE_PROBE), None, parts=["10d", "10a"])
+    got = by_part(results)
+    assert got["10d"][0] == 0 and got["10a"][0] == got["10a"][1], summary_table(results)
+    (test,) = [t for t in results["tests"] if t["number"] == "10d"]
+    assert test["output"].startswith("failed: rank correlation"), test["output"]
