@@ -184,12 +184,13 @@ def _probe_answers(child: sandbox.ChildResult, files: dict[str, bytes], probes: 
 
 
 def _unit_child(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str]):
-    """One sandboxed child running each part's probe on its cases (the parts load the same student files):
+    """One sandboxed child loading every file the parts need and running each part's probe on its cases:
     (one answer list per part, why there are none, the child or None when none could run)."""
-    failure = _precondition(parts[0].files, files, broken)
+    needed = list(dict.fromkeys(f for part in parts for f in part.files))
+    failure = _precondition(needed, files, broken)
     if failure:
         return [], failure, None
-    request = {"files": parts[0].files, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
+    request = {"files": needed, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
     wall = min(limits.wall_seconds, max(part.wall_seconds for part in parts))
     child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=wall))
     answers, failure = _probe_answers(child, files, len(parts))
@@ -216,6 +217,31 @@ def grade_unit_group(parts: list[Part], files: dict[str, bytes], limits: sandbox
     seconds = child.wall_seconds / len(parts) if child else 0.0  # the child's time, shared out evenly
     return {part.id: _unit_verdicts(part, failure, answers[i] if answers else [], seconds, files)
             for i, part in enumerate(parts)}
+
+
+def grade_unit_groups(groups: list[list[Part]], files: dict[str, bytes], limits: sandbox.Limits,
+                      broken: dict[str, str]) -> dict[str, PartResult]:
+    """Every group of unit parts in one sandboxed child first, when each group's files are there and compile:
+    one interpreter start and one torch import for a whole grading's unit parts. A group keeps those verdicts
+    only when every one of its checks passed; any other group (a failed check, or that child failing as a
+    whole) is graded in a child of its own, as if alone, so that what another file does at import time
+    cannot cost it a point, and every failure's feedback comes from the group's own child."""
+    ready = [group for group in groups if _precondition(group[0].files, files, broken) is None]
+    graded: dict[str, PartResult] = {}
+    if len(ready) > 1:
+        parts = [part for group in ready for part in group]
+        answers, failure, child = _unit_child(parts, files, limits, broken)
+        if not failure:
+            seconds = child.wall_seconds / len(parts)  # the child's time, shared out evenly
+            verdicts = {part.id: _unit_verdicts(part, None, answers[i], seconds, files)
+                        for i, part in enumerate(parts)}
+            for group in ready:
+                if all(t.score == t.max_score for part in group for t in verdicts[part.id].tests):
+                    graded.update({part.id: verdicts[part.id] for part in group})
+    for group in groups:
+        if group[0].id not in graded:
+            graded.update(_run_job(("unit", group, None), files, limits, broken))
+    return graded
 
 
 def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
@@ -293,6 +319,8 @@ def _failed_job(job) -> dict[str, PartResult]:
     kind, parts, points = job
     if kind == "learning":
         return {parts: _failed_part(kind, parts, points)}
+    if kind == "units":
+        parts = [part for group in parts for part in group]
     return {part.id: _failed_part(kind, part, None) for part in parts}
 
 
@@ -309,6 +337,12 @@ def _run_job(job, files, limits, broken) -> dict[str, PartResult]:
     if kind == "learning":
         result = _guarded(parts, grade_learning_part, parts, files, limits, broken, points)
         return {parts: result or _failed_part(kind, parts, points)}
+    if kind == "units":
+        try:
+            return grade_unit_groups(parts, files, limits, broken)
+        except Exception:  # noqa: BLE001 - the grader's own bug: every group alone, as before
+            print(f"grading the unit parts together failed:\n{traceback.format_exc()}", file=sys.stderr)
+            return {k: v for group in parts for k, v in _run_job(("unit", group, None), files, limits, broken).items()}
     if len(parts) > 1:
         grouped = _guarded("/".join(p.id for p in parts), grade_unit_group, parts, files, limits, broken)
         if grouped is not None:
@@ -356,6 +390,9 @@ def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | Non
                 print(f"preparing the {kind} parts failed:\n{traceback.format_exc()}", file=sys.stderr)
                 for job in jobs_of_kind:
                     graded.update(_failed_job(job))
+        units = [group for kind, group, _ in planned if kind == "unit"]
+        if len(units) > 1:  # one child for every unit group (grade_unit_groups)
+            planned = [job for job in planned if job[0] != "unit"] + [("units", units, None)]
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
             futures = [(job, pool.submit(_run_job, job, files, limits, broken)) for job in planned]
             for job, future in futures:

@@ -328,6 +328,36 @@ def test_a_part_that_ends_the_shared_child_costs_that_part_only(tmp_path):
     assert leftover_children() == []
 
 
+def _counting_children(monkeypatch) -> list[list[str]]:
+    """The files of each sandboxed child a grading starts, in order."""
+    started, run_child = [], sandbox.run_child
+
+    def counted(request, *args, **kwargs):
+        started.append(list(request["files"]))
+        return run_child(request, *args, **kwargs)
+    monkeypatch.setattr(sandbox, "run_child", counted)
+    return started
+
+
+def test_the_unit_parts_of_a_grading_share_one_child_when_they_pass(tmp_path, monkeypatch):
+    started = _counting_children(monkeypatch)
+    results = grade(ROOT / "solutions", None, parts=["1a", "1c", "2c", "3a", "3f"])
+    assert results["score"] == sum(t["max_score"] for t in results["tests"]), summary_table(results)
+    assert started == [["filtered_bc", "awr", "iql"]]
+
+
+def test_another_files_import_time_code_costs_a_correct_file_nothing(tmp_path, monkeypatch):
+    """filtered_bc.py breaks torch.exp when it is imported: in the shared child, AWR's weights and IQL's
+    update (which use it) fail; those groups are graded again each in a child of its own, where only the
+    files they need load, and keep every point. The shared child's failures are never the verdict."""
+    started = _counting_children(monkeypatch)
+    sabotage = "import torch\ntorch.exp = lambda x: torch.zeros_like(x)"
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", sabotage), None, parts=["1a", "2c", "3f"])
+    scores = by_part(results)
+    assert scores["2c"][0] == scores["2c"][1] and scores["3f"][0] == scores["3f"][1], summary_table(results)
+    assert started == [["filtered_bc", "awr", "iql"], ["awr"], ["awr", "iql"]]  # part 1 passed in the shared child
+
+
 @pytest.mark.parametrize("lists, passing", [("[obj['results'][0]]", ["1a", "1b", "1c"]),
                                              ("[obj['results'][0]] * len(obj['results'])", ["1a"])],
                          ids=["one list where three were asked", "the first part's list for every part"])
@@ -397,14 +427,14 @@ def test_a_deep_tree_and_a_full_folder_left_behind_cost_nothing(tmp_path, grader
 
 
 def test_one_parts_grader_failure_costs_no_other_part(tmp_path, monkeypatch):
-    real = grading.grade_unit_part
+    real = grading._unit_verdicts  # judging 2a's answers fails, in the shared child and in 2a's own alike
 
     def broken(part, *args):
         if part.id == "2a":
             raise RuntimeError("a bug in the grader")
         return real(part, *args)
 
-    monkeypatch.setattr(grading, "grade_unit_part", broken)
+    monkeypatch.setattr(grading, "_unit_verdicts", broken)
     monkeypatch.setattr(learning, "learning_inputs", lambda: (_ for _ in ()).throw(MemoryError()))
     results = grade(ROOT / "solutions", tmp_path / "r.json", parts=["1a", "2a", "3a", "4a"])
     scores = by_part(results)
@@ -454,9 +484,9 @@ def test_a_class_graded_in_batch_scores_as_each_graded_alone(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     rows = {r.split(",")[0]: float(r.split(",")[5]) for r in gradebook.read_text().splitlines()[1:]}
     assert set(rows) == {"alice", "bob", "mallory"}
-    alone = {name: grade(folder / name, None, parts=parts)["score"] for name in ("alice", "bob")}
-    assert {name: rows[name] for name in alone} == alone
-    assert alone["alice"] == 16 and alone["bob"] < 16, alone
+    assert rows["alice"] == 16  # the reference: every point of the three parts
+    alone = grade(folder / "bob", None, parts=parts)["score"]  # a wrong expectile loss, graded alone
+    assert rows["bob"] == alone < 16, (rows, alone)
     assert leftover_children() == []
 
 

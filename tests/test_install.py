@@ -93,8 +93,11 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
 
         tests = [c for c in commands if c.startswith("python -m pytest")]
         code, out = run(tests[0])
-        assert code == 1 and "Part 3a (expectile_loss) is not implemented yet" in out and "Traceback" not in out, \
-            "the stubs fail the public tests, in one line each"
+        assert code == 1 and "Traceback" not in out and "raise NotImplementedError" not in out, out[-3000:]
+        for part, function in [("1a", "trajectory_returns"), ("2c", "awr_weights"), ("3a", "expectile_loss"),
+                               ("3f", "IQL.update")]:  # the stubs fail the public tests, in one line each
+            assert f"Part {part} ({function}) is not implemented yet: see HOMEWORK.md section {part[0]}." in out, out
+        assert " passed" not in out.strip().splitlines()[-1]
         for name in release.STUDENT_FILES:  # the homework done: the reference files stand in for it
             shutil.copy(ROOT / "solutions" / name, folder / name)
         for command in tests:

@@ -316,22 +316,6 @@ def _public_tests(impl_dir, cwd):
                           env=env, capture_output=True, text=True, timeout=600)
 
 
-def test_public_tests_pass_on_the_reference():
-    result = _public_tests(ROOT / "solutions", ROOT / "assignment")
-    assert result.returncode == 0, result.stdout[-3000:]
-
-
-def test_public_tests_fail_on_the_stubs_in_one_line_per_part():
-    result = _public_tests(ROOT / "assignment", ROOT / "assignment")
-    assert result.returncode == 1
-    out = result.stdout
-    assert "Traceback" not in out and "raise NotImplementedError" not in out
-    for part, function in [("1a", "trajectory_returns"), ("2c", "awr_weights"), ("3a", "expectile_loss"),
-                           ("3f", "IQL.update")]:
-        assert f"Part {part} ({function}) is not implemented yet: see HOMEWORK.md section {part[0]}." in out
-    assert " passed" not in out.splitlines()[-1]
-
-
 def test_a_syntax_error_is_reported_in_one_line(tmp_path):
     for name in release.STUDENT_FILES:
         shutil.copy(ROOT / "solutions" / name, tmp_path / name)

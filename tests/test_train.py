@@ -75,6 +75,13 @@ def test_same_seed_same_run_other_seed_other_run(tmp_path):
     assert a["return"] == b["return"]
 
 
+def test_workers_fill_the_cores_in_the_last_round(monkeypatch):
+    from offrl import train as train_module
+
+    monkeypatch.setattr(train_module, "default_workers", lambda: 2)
+    assert [train_module._workers_for(n) for n in (1, 2, 3, 4, 5, 9)] == [2, 2, 3, 4, 2, 2]
+
+
 def test_runs_over_worker_processes_match_runs_one_after_another(tmp_path, capsys):
     runs = lambda folder: [dict(algo=algo, seed=seed, out=str(tmp_path / folder / f"{algo}{seed}"), steps=250,
                                 eval_every=125, eval_episodes=2) for algo, seed in (("iql", 0), ("awr", 1), ("iql", 2))]

@@ -1,10 +1,11 @@
 """Helpers for the notebooks: quick or full mode, training runs as curves, figures saved as PNG.
 
     OFFRL_QUICK=1      run every experiment short, on one seed (what CI does; a few minutes in all)
-
-Full mode spreads a cell's runs over one worker process per core (`offrl.train.train_many`).
     OFFRL_IMPL=...     which student files the notebooks use: `assignment` (yours, the default), `solutions`
                        (the instructors' reference) or a folder
+
+Full mode spreads a cell's runs over worker processes (`offrl.train.train_many`: one per core, one per run
+where there are at most twice as many runs as cores).
 """
 
 from __future__ import annotations
@@ -51,23 +52,26 @@ def run(algo: str, n_steps: int, seed_list, overrides: dict | None = None, tag: 
                             dataset=dataset, eval_episodes=eval_episodes)})[None]
 
 
-def sweep(algo: str, n_steps: int, grid: dict, seed_list=(0,), dataset: str = DEFAULT_DATASET) -> dict:
+def sweep(algo: str, n_steps: int, grid: dict, seed_list=(0,), dataset: str = DEFAULT_DATASET,
+          eval_every: int | None = None) -> dict:
     """Config fields changed one at a time, every run at once: `grid` is {field: values};
     returns {(field, value): one curve per seed}, the other fields at the dataset's preset."""
     return runs({(field, v): dict(algo=algo, n_steps=n_steps, seed_list=seed_list, overrides={field: v},
-                                  tag=f"_{field}{v:g}", dataset=dataset)
+                                  tag=f"_{field}{v:g}", dataset=dataset, eval_every=eval_every)
                  for field, values in grid.items() for v in values})
 
 
 def runs(experiments: dict) -> dict:
-    """Several experiments at once, their runs spread over one worker process per core under one progress
-    bar (the same numbers as one after another): {key: dict of `run`'s arguments} -> {key: one curve per seed}."""
+    """Several experiments at once, their runs spread over worker processes under one progress bar (the same
+    numbers as one after another): {key: dict of `run`'s arguments} -> {key: one curve per seed}. An
+    experiment's `eval_every` (n_steps / 8 by default) sets its curve's points; n_steps for the final
+    policy alone (evaluated at step 0 and at the end)."""
     jobs = []
     for key, e in experiments.items():
         n_steps = e["n_steps"]
         for seed in e["seed_list"]:
             jobs.append((key, dict(algo=e["algo"], dataset=str(e.get("dataset", DEFAULT_DATASET)), impl=IMPL,
-                                   steps=n_steps, seed=seed, eval_every=max(n_steps // 8, 1),
+                                   steps=n_steps, seed=seed, eval_every=e.get("eval_every") or max(n_steps // 8, 1),
                                    eval_episodes=e.get("eval_episodes") or (5 if QUICK else 20),
                                    out=str(RUNS / f"{e['algo']}{e.get('tag', '')}" / f"seed{seed}"),
                                    overrides=e.get("overrides"))))

@@ -239,6 +239,14 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def _workers_for(runs: int) -> int:
+    """One worker per core; one per run when the runs outnumber the cores by at most two to one, so that the
+    last round leaves no core idle (3 runs on 2 cores take 1.5 runs' time instead of 2; each worker has one
+    thread, so sharing a core costs nothing but the share)."""
+    cores = default_workers()
+    return runs if cores < runs <= 2 * cores else cores
+
+
 _progress_queue = None  # a worker's line to the parent's progress bar
 
 
@@ -275,7 +283,7 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from multiprocessing.managers import SyncManager
 
-    workers = max(1, min(workers or default_workers(), len(runs)))
+    workers = max(1, min(workers or _workers_for(len(runs)), len(runs)))
     total = sum(run.get("steps", DEFAULT_STEPS) for run in runs)
     with tqdm(total=total, desc=f"{desc}: {len(runs)} run{'s' * (len(runs) != 1)} on {workers} "
               f"worker{'s' * (workers != 1)}", unit="step", dynamic_ncols=True, file=sys.stdout,
