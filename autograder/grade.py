@@ -20,7 +20,7 @@ import re
 import sys
 import time
 import traceback
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
@@ -220,12 +220,13 @@ def grade_unit_group(parts: list[Part], files: dict[str, bytes], limits: sandbox
 
 
 def grade_unit_groups(groups: list[list[Part]], files: dict[str, bytes], limits: sandbox.Limits,
-                      broken: dict[str, str]) -> dict[str, PartResult]:
+                      broken: dict[str, str]) -> tuple[dict[str, PartResult], list[list[Part]]]:
     """Every group of unit parts in one sandboxed child first, when each group's files are there and compile:
     one interpreter start and one torch import for a whole grading's unit parts. A group keeps those verdicts
-    only when every one of its checks passed; any other group (a failed check, or that child failing as a
-    whole) is graded in a child of its own, as if alone, so that what another file does at import time
-    cannot cost it a point, and every failure's feedback comes from the group's own child."""
+    only when every one of its checks passed: (those verdicts, the other groups). Each other group (a failed
+    check, or that child failing as a whole) is then graded in a child of its own, as if alone, so that what
+    another file does at import time cannot cost it a point, and every failure's feedback comes from the
+    group's own child."""
     ready = [group for group in groups if _precondition(group[0].files, files, broken) is None]
     graded: dict[str, PartResult] = {}
     if len(ready) > 1:
@@ -238,10 +239,7 @@ def grade_unit_groups(groups: list[list[Part]], files: dict[str, bytes], limits:
             for group in ready:
                 if all(t.score == t.max_score for part in group for t in verdicts[part.id].tests):
                     graded.update({part.id: verdicts[part.id] for part in group})
-    for group in groups:
-        if group[0].id not in graded:
-            graded.update(_run_job(("unit", group, None), files, limits, broken))
-    return graded
+    return graded, [group for group in groups if group[0].id not in graded]
 
 
 def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
@@ -337,12 +335,12 @@ def _run_job(job, files, limits, broken) -> dict[str, PartResult]:
     if kind == "learning":
         result = _guarded(parts, grade_learning_part, parts, files, limits, broken, points)
         return {parts: result or _failed_part(kind, parts, points)}
-    if kind == "units":
+    if kind == "units":  # (verdicts, the groups still to grade, each alone)
         try:
             return grade_unit_groups(parts, files, limits, broken)
         except Exception:  # noqa: BLE001 - the grader's own bug: every group alone, as before
             print(f"grading the unit parts together failed:\n{traceback.format_exc()}", file=sys.stderr)
-            return {k: v for group in parts for k, v in _run_job(("unit", group, None), files, limits, broken).items()}
+            return {}, parts
     if len(parts) > 1:
         grouped = _guarded("/".join(p.id for p in parts), grade_unit_group, parts, files, limits, broken)
         if grouped is not None:
@@ -394,12 +392,22 @@ def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | Non
         if len(units) > 1:  # one child for every unit group (grade_unit_groups)
             planned = [job for job in planned if job[0] != "unit"] + [("units", units, None)]
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            futures = [(job, pool.submit(_run_job, job, files, limits, broken)) for job in planned]
-            for job, future in futures:
-                try:
-                    graded.update(future.result())
-                except Exception:  # noqa: BLE001 - as in _run_job, its parts only
-                    graded.update(_failed_job(job))
+            pending = {pool.submit(_run_job, job, files, limits, broken): job for job in planned}
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    job = pending.pop(future)
+                    try:
+                        result = future.result()
+                    except Exception:  # noqa: BLE001 - as in _run_job, its parts only
+                        graded.update(_failed_job(job))
+                        continue
+                    if job[0] == "units":  # the groups that did not pass together go back to the pool, alone
+                        result, alone = result
+                        for group in alone:
+                            pending[pool.submit(_run_job, ("unit", group, None), files, limits, broken)] = \
+                                ("unit", group, None)
+                    graded.update(result)
     except SubmissionError as err:
         return _finish({"score": 0, "tests": [], "output": f"The submission could not be read: {err}"}, start, out)
     except Exception:  # noqa: BLE001 - the grader's own failure still writes what was graded
