@@ -358,6 +358,40 @@ def test_another_files_import_time_code_costs_a_correct_file_nothing(tmp_path, m
     assert started == [["filtered_bc", "awr", "iql"], ["awr"], ["awr", "iql"]]  # part 1 passed in the shared child
 
 
+def test_the_shared_child_lends_no_file_another_files_numbers(tmp_path, monkeypatch):
+    """awr.py is the stub; filtered_bc.py answers for every part of the shared child with part 1a's numbers.
+    Part 2a gets nothing (its own child: not implemented), 3a keeps its points, 1a's answer is its own."""
+    started = _counting_children(monkeypatch)
+    forged = """
+        import json
+        _dumps = json.dumps
+        json.dumps = lambda obj, **kw: _dumps({"status": "ok", "results": [obj["results"][0]] * len(obj["results"])})
+    """
+    sources = {**reference_sources(), "awr.py": (ROOT / "assignment" / "awr.py").read_text()}
+    sources["filtered_bc.py"] += "\n\n" + textwrap.dedent(forged).strip() + "\n"
+    results = grade(write(tmp_path / "sub", sources), None, parts=["1a", "2a", "3a"])
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == scores["3a"][1], summary_table(results)
+    assert scores["2a"][0] == 0 and all("not implemented" in t["output"] for t in results["tests"]
+                                        if t["number"] == "2a"), summary_table(results)
+    assert started == [["filtered_bc", "awr", "iql"], ["awr"], ["awr", "iql"]]
+
+
+def test_feedback_from_a_grading_with_a_shared_child_does_not_depend_on_the_hidden_inputs(tmp_path,
+                                                                                         other_hidden_inputs):
+    """The first smuggler, graded beside other files' parts (so in the shared child first): the same feedback
+    for two sets of hidden inputs, as when graded alone."""
+    submission = with_module_code(tmp_path / "sub", "filtered_bc.py", next(iter(SMUGGLERS.values())))
+    outputs = []
+    for seed in (checks.GRADING_SEED, 12_345):
+        other_hidden_inputs(seed)
+        results = grade(submission, tmp_path / f"{seed}.json", parts=["1a", "2a", "3a"])
+        assert by_part(results)["1a"][0] == 0 and results["score"] == sum(
+            t["max_score"] for t in results["tests"] if t["number"] != "1a")
+        outputs.append([t["output"] for t in results["tests"]])
+    assert outputs[0] == outputs[1], outputs
+
+
 @pytest.mark.parametrize("lists, passing", [("[obj['results'][0]]", ["1a", "1b", "1c"]),
                                              ("[obj['results'][0]] * len(obj['results'])", ["1a"])],
                          ids=["one list where three were asked", "the first part's list for every part"])

@@ -241,8 +241,8 @@ def default_workers() -> int:
 
 def _workers_for(runs: int) -> int:
     """One worker per core; one per run when the runs outnumber the cores by at most two to one, so that the
-    last round leaves no core idle (3 runs on 2 cores take 1.5 runs' time instead of 2; each worker has one
-    thread, so sharing a core costs nothing but the share)."""
+    last round leaves no core idle (each worker has one torch thread, so workers sharing a core do not wait
+    on each other; notebook 2's three runs on 2 cores: 191 s against 203 s two at a time)."""
     cores = default_workers()
     return runs if cores < runs <= 2 * cores else cores
 
