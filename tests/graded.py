@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -46,20 +47,18 @@ def words_not_from_the_grader(text: str) -> set[str]:
     return set(re.findall(r"[A-Za-z_]+", re.sub(r"\d+(\.\d+)?(e[-+]?\d+)?", " ", text))) - known
 
 
-def _parents() -> dict[int, int]:
-    parents = {}
-    for entry in Path("/proc").iterdir():
-        try:
-            parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-    return parents
+def _parent(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return 0
 
 
-def _another_workers(pid: int, parents: dict[int, int]) -> bool:
+def _another_workers(pid: int) -> bool:
     """Whether `pid` lies below the pytest-xdist session but not below this worker: the live grading of a test
     that another worker is running. What this worker's gradings leave behind is below this worker or, once
-    it escaped, below init."""
+    it escaped, below init. Each parent is read when it is needed: a grading that another worker starts while
+    /proc is being listed has a parent that no earlier listing knew."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         return False
     me, session, seen = os.getpid(), os.getppid(), set()
@@ -69,14 +68,14 @@ def _another_workers(pid: int, parents: dict[int, int]) -> bool:
             return False
         if pid == session:
             return True
-        pid = parents.get(pid, 0)
+        pid = _parent(pid)
     return False
 
 
-def leftover_children() -> list[str]:
-    """Live (not zombie) processes of this test process's grader children: their uid range, or child.py in
-    their command."""
-    left, parents = [], _parents()
+def _grader_processes() -> dict[int, str]:
+    """Live (not zombie) processes with child.py in their command or a uid of the children's range, except
+    those of another worker's gradings."""
+    found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
             continue
@@ -91,6 +90,18 @@ def leftover_children() -> list[str]:
             continue
         if "autograder/child.py" in cmdline or "offrl-grader/child.py" in cmdline or \
                 isolation.CHILD_UID_BASE <= uid < isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT:
-            if not _another_workers(int(entry.name), parents):
-                left.append(cmdline)
-    return left
+            if not _another_workers(int(entry.name)):
+                found[int(entry.name)] = cmdline
+    return found
+
+
+def leftover_children() -> list[str]:
+    """This test process's grader children still alive: those found twice, half a second apart. A process of
+    another worker's grading that starts or ends while /proc is being read can look like no worker's once;
+    what this worker's gradings left behind is still there the second time."""
+    first = _grader_processes()
+    if not first:
+        return []
+    time.sleep(0.5)
+    second = _grader_processes()
+    return [cmdline for pid, cmdline in second.items() if pid in first]
