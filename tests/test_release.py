@@ -325,10 +325,27 @@ def test_a_syntax_error_is_reported_in_one_line(tmp_path):
     assert "iql.py does not import (line 1): SyntaxError" in result.stdout
 
 
+def test_a_zip_that_cannot_be_finished_leaves_the_earlier_zip_as_it_was(tmp_path, monkeypatch):
+    earlier = tmp_path / "student-release.zip"
+    earlier.write_bytes(b"the zip from last week")
+    monkeypatch.setattr(release, "zip_members", lambda hints: {"HOMEWORK.md": "text",
+                                                                "datasets/gone.hdf5": tmp_path / "gone.hdf5"})
+    with pytest.raises(FileNotFoundError):
+        release.build_zip(earlier)
+    assert earlier.read_bytes() == b"the zip from last week" and sorted(tmp_path.iterdir()) == [earlier]
+
+
 @pytest.fixture(scope="module")
 def student_zip(tmp_path_factory):
+    """The zip that `make student-zip` builds, its recipe run as make runs it (the script as a command, not
+    imported), written to a folder of the test's instead of dist/."""
     path = tmp_path_factory.mktemp("dist") / "student-release.zip"
-    assert release.main(["zip", "--zip", str(path)]) == 0
+    recipe = subprocess.run(["make", "-n", "student-zip"], cwd=ROOT, capture_output=True, text=True,
+                            check=True).stdout.strip().splitlines()[-1]
+    assert recipe.endswith(" --zip dist/student-release.zip"), recipe
+    done = subprocess.run(["bash", "-c", recipe.replace("dist/student-release.zip", str(path))], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     return path
 
 

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "assignment"))  # the kit's package, installed or not
+sys.path[:0] = [str(ROOT), str(ROOT / "assignment")]  # the kit's package, installed or not, and the grader's course
 from offrl.data import reference_curves_path  # noqa: E402
 from offrl.impl import ALL_FILES as STUB_FILES  # noqa: E402  (every file generated from solutions/)
 from offrl.impl import OPTIONAL_FILES, STUDENT_FILES  # noqa: E402
@@ -430,13 +430,20 @@ def released_notebooks() -> dict[str, str]:
 
 
 def build_zip(path: Path, hints: str = DEFAULT_HINTS) -> Path:
+    """Write the student zip at `path`; a zip already there stays as it was unless the new one is complete."""
+    members = zip_members(hints)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
-        for name, src in zip_members(hints).items():
-            info = zipfile.ZipInfo(f"{ZIP_ROOT}/{name}", date_time=(2026, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            z.writestr(info, src if isinstance(src, str) else src.read_bytes())
+    partial = path.with_name(f".{path.name}.partial")
+    try:
+        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+            for name, src in members.items():
+                info = zipfile.ZipInfo(f"{ZIP_ROOT}/{name}", date_time=(2026, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                z.writestr(info, src if isinstance(src, str) else src.read_bytes())
+        partial.replace(path)
+    finally:
+        partial.unlink(missing_ok=True)
     return path
 
 
