@@ -79,7 +79,7 @@ def test_workers_fill_the_cores_in_the_last_round(monkeypatch):
     from offrl import train as train_module
 
     monkeypatch.setattr(train_module, "default_workers", lambda: 2)
-    assert [train_module._workers_for(n) for n in (1, 2, 3, 4, 5, 9)] == [2, 2, 3, 4, 2, 2]
+    assert [train_module._workers_for(n) for n in (1, 2, 3, 4, 5, 6, 7, 9, 16)] == [2, 2, 3, 2, 3, 2, 4, 3, 2]
 
 
 def test_runs_over_worker_processes_match_runs_one_after_another(tmp_path, capsys):

@@ -4,12 +4,15 @@
     OFFRL_IMPL=...     which student files the notebooks use: `assignment` (yours, the default), `solutions`
                        (the instructors' reference) or a folder
 
-Full mode spreads a cell's runs over worker processes (`offrl.train.train_many`: one per core, one per run
-where there are at most twice as many runs as cores).
+Full mode spreads a cell's runs over worker processes (`offrl.train.train_many`). A run that a finished run
+in runs/ already did (the same settings, student files, kit and data) is read back, not trained again:
+delete runs/ to train everything anew.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -65,7 +68,15 @@ def runs(experiments: dict) -> dict:
     """Several experiments at once, their runs spread over worker processes under one progress bar (the same
     numbers as one after another): {key: dict of `run`'s arguments} -> {key: one curve per seed}. An
     experiment's `eval_every` (n_steps / 8 by default) sets its curve's points; n_steps for the final
-    policy alone (evaluated at step 0 and at the end)."""
+    policy alone (evaluated at step 0 and at the end); `checkpoints=True` keeps every network at each
+    evaluation (`offrl.train.load_run_agent`).
+
+    A run is trained once: one that a finished run in runs/ already did (the same settings, the same student
+    files, kit and data, as `run_key` says) is read back instead, and runs that are the same in one call
+    (a sweep's value that equals the preset) are trained together. Delete runs/ to train everything again."""
+    from offrl.train import ALGOS
+
+    implementation = student()
     jobs = []
     for key, e in experiments.items():
         n_steps = e["n_steps"]
@@ -74,13 +85,72 @@ def runs(experiments: dict) -> dict:
                                    steps=n_steps, seed=seed, eval_every=e.get("eval_every") or max(n_steps // 8, 1),
                                    eval_episodes=e.get("eval_episodes") or (5 if QUICK else 20),
                                    out=str(RUNS / f"{e['algo']}{e.get('tag', '')}" / f"seed{seed}"),
-                                   overrides=e.get("overrides"))))
+                                   overrides=e.get("overrides"), checkpoints=e.get("checkpoints", False))))
+    identities = [json.dumps(run_key(job, implementation.module(ALGOS[job["algo"]][0])), sort_keys=True)
+                  for _, job in jobs]
+    finished = _finished_runs()
+    reused = {finished[identity] for identity in identities if identity in finished}
+    to_train = {}  # identity -> the job that trains it
+    for (_, job), identity in zip(jobs, identities):
+        if identity in finished:
+            job["out"] = finished[identity]
+            continue
+        if identity not in to_train:
+            if job["out"] in reused:  # a folder holding another finished run that this call reads back
+                job["out"] += "-" + hashlib.sha256(identity.encode()).hexdigest()[:8]
+            (Path(job["out"]) / RUN_KEY_FILE).unlink(missing_ok=True)  # what trains there is not that run now
+            to_train[identity] = job
+        job["out"] = to_train[identity]["out"]
+    if reused:
+        print(f"{len(reused)} run{'s' * (len(reused) != 1)} read back from {RUNS}/ (already trained with these "
+              f"settings, files and data; delete {RUNS}/ to train again)")
     # quick mode's runs are shorter than a worker's start: they run here, with the same numbers
-    finals = train_many([job for _, job in jobs], workers=1 if QUICK else None, desc="notebook")
+    if to_train:
+        train_many(list(to_train.values()), workers=1 if QUICK else None, desc="notebook")
+    for identity, job in to_train.items():
+        (Path(job["out"]) / RUN_KEY_FILE).write_text(identity + "\n")
     curves = {key: [] for key in experiments}
-    for (key, job), final in zip(jobs, finals):
-        curves[key].append({"seed": job["seed"], "out": job["out"], "final": final, **read_curve(Path(job["out"]))})
+    for key, job in jobs:
+        out = Path(job["out"])
+        final = json.loads((out / "final.json").read_text())
+        curves[key].append({"seed": job["seed"], "out": job["out"], "final": final, **read_curve(out)})
     return curves
+
+
+RUN_KEY_FILE = "run_key.json"
+
+
+def run_key(job: dict, module) -> dict:
+    """What a run's numbers depend on: its settings as `offrl.train.train` resolves them (`module`: the
+    student file of its algorithm), digests of the student files, the kit's own code and the dataset's data."""
+    from offrl.impl import ALL_FILES
+    from offrl.train import make_config
+
+    folder = impl_loader.resolve(IMPL)
+    data = dataset_path(job["dataset"])
+    config = make_config(job["algo"], module, job["dataset"], job.get("overrides"))
+    return {"algo": job["algo"], "dataset": str(data.resolve()), "config": dataclasses.asdict(config),
+            **{k: job.get(k) for k in ("steps", "seed", "eval_every", "eval_episodes", "checkpoints")},
+            "student_files": _digest([folder / name for name in ALL_FILES if (folder / name).is_file()]),
+            "kit": _digest(sorted(Path(__file__).parent.glob("*.py"))),
+            "data": _digest(sorted(p for p in (data / "data").rglob("*") if p.is_file()))}
+
+
+def _digest(paths) -> str:
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def _finished_runs() -> dict[str, str]:
+    """{a run's key, as written: its folder} for every finished run under runs/."""
+    found = {}
+    for key_file in sorted(RUNS.glob(f"**/{RUN_KEY_FILE}")):
+        folder = key_file.parent
+        if (folder / "final.json").is_file() and (folder / "progress.csv").is_file():
+            found.setdefault(key_file.read_text().strip(), str(folder))
+    return found
 
 
 def reference_curves(dataset: str = DEFAULT_DATASET) -> dict:

@@ -203,20 +203,37 @@ def load_run_policy(run_dir: str | Path) -> tuple:
     return policy, Normalizer.from_json(saved["normalizer"])
 
 
+def _untrained_agent(saved: dict, act_dim: int, **test_time):
+    """A fresh agent built as the run whose config.json is `saved` built its own (same files, same config)."""
+    algo = saved["algo"]
+    module = impl_loader.load(saved["impl"]).module(ALGOS[algo][0])
+    config = make_config(algo, module, saved["dataset"], {**saved["config"], **test_time})
+    return getattr(module, ALGOS[algo][1])(len(saved["normalizer"]["mean"]), act_dim, config, "cpu")
+
+
 def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
     """A finished run's final policy (policy.pt) evaluated again as in training, with fields of its config
     changed that act only at test time (return-conditioned BC's `target_return`); returns the Evaluation."""
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
-    algo, dataset = saved["algo"], saved["dataset"]
-    module = impl_loader.load(saved["impl"]).module(ALGOS[algo][0])
-    config = make_config(algo, module, dataset, {**saved["config"], **test_time})
     state = torch.load(run_dir / "policy.pt", weights_only=True)
-    agent = getattr(module, ALGOS[algo][1])(len(saved["normalizer"]["mean"]), state["log_std"].shape[0], config, "cpu")
+    agent = _untrained_agent(saved, state["log_std"].shape[0], **test_time)
     agent.policy.load_state_dict(state)
-    return evaluate_policy(agent.policy, make_eval_envs(load_metadata(dataset), episodes),
+    return evaluate_policy(agent.policy, make_eval_envs(load_metadata(saved["dataset"]), episodes),
                            Normalizer.from_json(saved["normalizer"]), episodes, EVAL_SEED, "cpu",
                            getattr(agent, "policy_input", None))
+
+
+def load_run_agent(run_dir: str | Path) -> tuple:
+    """A run's agent with every network it trained (policy, and value / critics where it has them) as at its
+    last step, from a run with `checkpoints`; and the run's Normalizer."""
+    run_dir = Path(run_dir)
+    saved = json.loads((run_dir / "config.json").read_text())
+    state = torch.load(run_dir / "checkpoints" / f"step{saved['steps']}.pt", weights_only=True)
+    agent = _untrained_agent(saved, state["policy"]["log_std"].shape[0])
+    for name, network in state.items():
+        getattr(agent, name).load_state_dict(network)
+    return agent, Normalizer.from_json(saved["normalizer"])
 
 
 def networks(agent) -> dict:
@@ -240,11 +257,15 @@ def default_workers() -> int:
 
 
 def _workers_for(runs: int) -> int:
-    """One worker per core; one per run when the runs outnumber the cores by at most two to one, so that the
-    last round leaves no core idle (each worker has one torch thread, so workers sharing a core do not wait
-    on each other; notebook 2's three runs on 2 cores: 191 s against 203 s two at a time)."""
+    """The fewest workers, one per core at least, whose last round of runs leaves no core idle. Workers that
+    share a core (one torch thread each) lose some 10% to each other: on 2 cores one IQL run trains 235
+    steps/s alone, two 378 together, three 330, four 340. So 3 runs go to 3 workers (191 s against 203 s
+    on 2, where the third trains alone), 4 to 2 (two even rounds), 5 to 3, 7 to 4."""
     cores = default_workers()
-    return runs if cores < runs <= 2 * cores else cores
+    for workers in range(cores, 2 * cores + 1):
+        if runs % workers == 0 or runs % workers >= cores:
+            return workers
+    return cores
 
 
 _progress_queue = None  # a worker's line to the parent's progress bar
