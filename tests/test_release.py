@@ -340,8 +340,9 @@ def student_zip(tmp_path_factory):
     """The zip that `make student-zip` builds, its recipe run as make runs it (the script as a command, not
     imported), written to a folder of the test's instead of dist/."""
     path = tmp_path_factory.mktemp("dist") / "student-release.zip"
-    recipe = subprocess.run(["make", "-n", "student-zip"], cwd=ROOT, capture_output=True, text=True,
-                            check=True).stdout.strip().splitlines()[-1]
+    printed = subprocess.run(["make", "-n", "--no-print-directory", "student-zip"], cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout  # under `make test`, make -n says more than the recipe
+    recipe = next(line for line in printed.splitlines() if "tools/release.py zip" in line)
     assert recipe.endswith(" --zip dist/student-release.zip"), recipe
     done = subprocess.run(["bash", "-c", recipe.replace("dist/student-release.zip", str(path))], cwd=ROOT,
                           capture_output=True, text=True)
