@@ -78,7 +78,10 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
     env["PATH"] = ":".join(p for p in env["PATH"].split(":") if not p.startswith(str(ROOT)))
     env["PIP_RETRIES"] = "0"  # an index this machine cannot reach fails at once instead of five times
     env["MPLBACKEND"] = "Agg"
-    env["PIP_NO_COMPILE"] = "1"  # no byte-compiling of every installed file at install time: CPU no command here needs
+    # no byte-compiling of every installed file at install time (the modules a command imports are compiled
+    # when first imported). pip reads an option's variable as the value of its destination: PIP_COMPILE=0 is
+    # --no-compile, while PIP_NO_COMPILE=1 would be compile=1.
+    env["PIP_COMPILE"] = "0"
     shell, run = _session(folder, env)
     try:
         setup = [c for c in commands if c.startswith(("python3 -m venv", "source", "pip "))]
