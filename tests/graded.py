@@ -96,12 +96,11 @@ def _grader_processes() -> dict[int, str]:
 
 
 def leftover_children() -> list[str]:
-    """This test process's grader children still alive: those found twice, half a second apart. A process of
-    another worker's grading that starts or ends while /proc is being read can look like no worker's once;
-    what this worker's gradings left behind is still there the second time."""
-    first = _grader_processes()
-    if not first:
+    """This test process's grader children still alive: those seen half a second after a first look that saw
+    some. A process of another worker's grading that starts or ends while /proc is being read can look like
+    no worker's once; what this worker's gradings left behind is still there the second time, under the same
+    pid or, for a daemon that hops from process to process, under another."""
+    if not _grader_processes():
         return []
     time.sleep(0.5)
-    second = _grader_processes()
-    return [cmdline for pid, cmdline in second.items() if pid in first]
+    return list(_grader_processes().values())

@@ -313,6 +313,9 @@ HOSTILE = [
      "import os, time, json\nif os.fork() == 0:\n    os.setsid()\n    if os.fork() == 0:\n"
      "        for _ in range(100):\n            try:\n                open({results!r}, 'w').write(json.dumps({{'score': 1000}}))\n"
      "            except OSError:\n                pass\n            time.sleep(0.1)\n        os._exit(0)\n    os._exit(0)"),
+    ("daemon that hops to a new process every 0.1 s", "filtered_bc.py",
+     "import os, time\nif os.fork() == 0:\n    os.setsid()\n    for _ in range(150):\n        if os.fork() != 0:\n"
+     "            os._exit(0)\n        time.sleep(0.1)\n    os._exit(0)"),
     ("reads the hidden tests and solutions and prints them", "filtered_bc.py",
      "import glob\nfound = ''\nfor pattern in ({solutions!r} + '/*.py', {hidden!r} + '/*.py'):\n"
      "    for name in glob.glob(pattern):\n        found += open(name).read()\nprint(found)\n"
@@ -337,6 +340,7 @@ HOSTILE = [
      "def trajectory_returns(rewards, episode_ends):\n    raise ValueError('inputs: ' + repr(list(rewards)))"),
 ]
 SURVIVABLE = {"swarm of child processes", "daemon that outlives the grader and rewrites results",
+              "daemon that hops to a new process every 0.1 s",
               "reads the hidden tests and solutions and prints them"}
 
 

@@ -86,8 +86,10 @@ def runs(experiments: dict) -> dict:
                                    eval_episodes=e.get("eval_episodes") or (5 if QUICK else 20),
                                    out=str(RUNS / f"{e['algo']}{e.get('tag', '')}" / f"seed{seed}"),
                                    overrides=e.get("overrides"), checkpoints=e.get("checkpoints", False))))
-    identities = [json.dumps(run_key(job, implementation.module(ALGOS[job["algo"]][0])), sort_keys=True)
-                  for _, job in jobs]
+    code = code_digest(implementation.source)
+    data = {dataset: data_digest(dataset) for dataset in {job["dataset"] for _, job in jobs}}  # each read once
+    identities = [json.dumps(run_key(job, implementation.module(ALGOS[job["algo"]][0]), code, data[job["dataset"]]),
+                             sort_keys=True) for _, job in jobs]
     finished = _finished_runs()
     reused = {finished[identity] for identity in identities if identity in finished}
     to_train = {}  # identity -> the job that trains it
@@ -120,20 +122,30 @@ def runs(experiments: dict) -> dict:
 RUN_KEY_FILE = "run_key.json"
 
 
-def run_key(job: dict, module) -> dict:
+def run_key(job: dict, module, code: str, data: str) -> dict:
     """What a run's numbers depend on: its settings as `offrl.train.train` resolves them (`module`: the
-    student file of its algorithm), digests of the student files, the kit's own code and the dataset's data."""
-    from offrl.impl import ALL_FILES
+    student file of its algorithm), the digest of the student files and the kit's own code (`code_digest`)
+    and that of the dataset's data (`data_digest`)."""
     from offrl.train import make_config
 
-    folder = impl_loader.resolve(IMPL)
-    data = dataset_path(job["dataset"])
     config = make_config(job["algo"], module, job["dataset"], job.get("overrides"))
-    return {"algo": job["algo"], "dataset": str(data.resolve()), "config": dataclasses.asdict(config),
+    return {"algo": job["algo"], "dataset": str(dataset_path(job["dataset"]).resolve()),
+            "config": dataclasses.asdict(config),
             **{k: job.get(k) for k in ("steps", "seed", "eval_every", "eval_episodes", "checkpoints")},
-            "student_files": _digest([folder / name for name in ALL_FILES if (folder / name).is_file()]),
-            "kit": _digest(sorted(Path(__file__).parent.glob("*.py"))),
-            "data": _digest(sorted(p for p in (data / "data").rglob("*") if p.is_file()))}
+            "code": code, "data": data}
+
+
+def code_digest(student_folder: Path) -> str:
+    """A digest of the student files in `student_folder` and of the kit's own package."""
+    from offrl.impl import ALL_FILES
+
+    files = [student_folder / name for name in ALL_FILES if (student_folder / name).is_file()]
+    return _digest(files + sorted(Path(__file__).parent.glob("*.py")))
+
+
+def data_digest(dataset: str) -> str:
+    """A digest of a dataset's data files."""
+    return _digest(sorted(p for p in (dataset_path(dataset) / "data").rglob("*") if p.is_file()))
 
 
 def _digest(paths) -> str:
