@@ -2,7 +2,8 @@
 
     python -I -B child.py RESULT_FD < request.json
 
-The request names the student files to load and the probes to run, each with its cases. The answer goes
+(or `serve(RESULT_FD)` in a process forked by zygote.py, with torch and this harness already imported). The
+request names the student files to load and the probes to run, each with its cases. The answer goes
 to RESULT_FD as one JSON document of plain numbers and names, one list of case results per probe; whatever
 the student's code prints goes to stdout/stderr, which the grader ignores. Everything here runs beside the
 student's code, so the grader trusts none of it: it compares the numbers with the reference's and words
@@ -15,8 +16,8 @@ import site
 import sys
 
 
-def main() -> None:
-    channel = os.fdopen(int(sys.argv[1]), "w")
+def serve(channel_fd: int) -> None:
+    channel = os.fdopen(channel_fd, "w")
     request = json.loads(sys.stdin.read())
     sys.stdin.close()
     for folder in request.get("site", []):  # a system Python standing in for the grader's (no bubblewrap)
@@ -55,4 +56,4 @@ class _Namespace:
 
 
 if __name__ == "__main__":
-    main()
+    serve(int(sys.argv[1]))

@@ -18,6 +18,12 @@ Every child gets, from the operating system:
   limit mounted in a mount namespace of the child's own, so it vanishes with the child and its cleanup
   cannot fail.
 
+As root with bubblewrap, the child's Python is not started for it: the zygote (`zygote.py`), an interpreter
+that imported torch and the harness once for the grader process and never runs student code, forks the
+child into the namespaces of the sandbox that bubblewrap made, whose own process (PID 1 there) only waits;
+the child then drops to its uid, capabilities and filter as setpriv would have (`OFFRL_NO_ZYGOTE=1`: every
+child starts its own Python, as it does where the zygote cannot serve).
+
 Without bubblewrap (or with OFFRL_NO_BWRAP=1, to test this fallback) the child still runs under the limits
 and the same seccomp filter, in its own session, and as root under its own uid and cgroups; but the
 grader's files are then protected only by their permissions, and the working folder is a plain folder
@@ -36,8 +42,10 @@ import contextlib
 import json
 import os
 import resource
+import select
 import shutil
 import signal
+import socket
 import stat
 import subprocess
 import sys
@@ -119,6 +127,8 @@ def sandbox_level() -> str:
         parts += ["leased unprivileged uid", isolation.cgroup_support()]
     else:
         parts.append("grader's own uid (not root)")
+    if zygote_usable():
+        parts.append("children forked by a zygote")
     if private_tmpfs_works():
         parts.append("working folder: private tmpfs with size and inode limits")
     elif bwrap_works():
@@ -286,7 +296,20 @@ def remove_owned(uid: int, folders=("/tmp", "/var/tmp", "/dev/shm")) -> None:
 
 
 def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits) -> ChildResult:
-    """Run child.py on `request` with a copy of the student's files; return its parsed JSON answer."""
+    """Run child.py on `request` with a copy of the student's files; return its parsed JSON answer. As root
+    with bubblewrap, the child is forked into its sandbox by the zygote (zygote.py: torch imported once per
+    grader process); if the zygote cannot serve, the sandbox starts a Python of its own as everywhere else."""
+    if zygote_usable():
+        result = _run_child(request, submission_files, readonly, limits, use_zygote=True)
+        if result is not None:
+            return result
+        _ZYGOTE.disable()
+    return _run_child(request, submission_files, readonly, limits, use_zygote=False)
+
+
+def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
+               use_zygote: bool) -> ChildResult | None:
+    """One child in its sandbox (None: the zygote could not enter it; nothing of the student's ran)."""
     start = time.monotonic()
     with contextlib.ExitStack() as stack:
         lease = stack.enter_context(isolation.lease_uid()) if is_root() else None
@@ -302,16 +325,23 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
             os.chmod(submission / name, 0o644)
         log_file = stack.enter_context(tempfile.TemporaryFile())
         seccomp_fd = None
+        pass_fds: tuple[int, ...] = ()
         if bwrap_works():  # only the two harness files are visible, never the rest of autograder/
             work = staging / "work"
             work.mkdir(mode=0o755)
             if seccomp.supported():
                 seccomp_fd = seccomp.write_program_fd()
                 stack.callback(os.close, seccomp_fd)
+                pass_fds = (seccomp_fd,)
             request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
-            inner = [sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"]
+            inner = PLACEHOLDER if use_zygote else [sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"]
             cmd = bwrap_command(inner, staging, [*python_roots(), infrastructure_parent() / "offrl", *readonly],
                                 uid, limits, seccomp_fd)
+            if use_zygote:
+                info_read, info_write = os.pipe()
+                stack.callback(os.close, info_read)
+                cmd[1:1] = ["--as-pid-1", "--info-fd", str(info_write)]  # no process of the child's can end it
+                pass_fds += (info_write,)
             if uid is not None and private_tmpfs_works():
                 cmd = _private_tmpfs_prefix(work, limits, uid) + cmd
             env_home = WORK_DIR
@@ -329,32 +359,53 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
             cmd = [python[0], "-I", "-B", str(HERE / "child.py")]
             env_home = str(work)
         read_end, write_end = os.pipe()
-        cmd.append(str(write_end))
+        if not use_zygote:
+            cmd.append(str(write_end))
+            pass_fds += (write_end,)
         try:
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=log_file, stderr=log_file, cwd=work,
-                                    env=scrubbed_env(env_home), preexec_fn=_prepare(limits, uid, cgroup),
-                                    pass_fds=(write_end,) + (() if seccomp_fd is None else (seccomp_fd,)))
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE if use_zygote else log_file,
+                                    stderr=log_file, cwd=work, env=scrubbed_env(env_home),
+                                    preexec_fn=_prepare(limits, uid, cgroup), pass_fds=pass_fds)
         except OSError:
             os.close(read_end)
+            os.close(write_end)
             return ChildResult(None, "the grader's sandbox could not start; please tell the course staff",
                                time.monotonic() - start, "")
         finally:
-            os.close(write_end)
+            if use_zygote:
+                os.close(info_write)
         answer = bytearray()
         reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes), daemon=True)
-        reader.start()
-        with contextlib.suppress(OSError):
-            proc.stdin.write(json.dumps(request).encode())
-            proc.stdin.close()
-        timed_out = False
-        try:
-            proc.wait(timeout=limits.wall_seconds)
-        except subprocess.TimeoutExpired:
-            timed_out = True
-        cgroup.kill()
-        _kill_group(proc)
-        if lease is not None:
-            isolation.kill_uid(uid)
+        if use_zygote:
+            child = _ZYGOTE.spawn(proc, info_read, write_end, log_file.fileno(), uid, cgroup, limits, start)
+            if child is None:
+                os.close(read_end)
+                _end_sandbox(proc, cgroup, lease)
+                return None
+            request_pipe, status_pipe = child
+            stack.callback(os.close, status_pipe)
+            reader.start()
+            with contextlib.suppress(OSError), open(request_pipe, "wb") as pipe:
+                pipe.write(json.dumps(request).encode())
+            try:
+                code, timed_out = _wait_status(status_pipe, start + limits.wall_seconds)
+            except ZygoteFailed as err:
+                print(f"zygote: {err}", file=sys.stderr)
+                _end_sandbox(proc, cgroup, lease)
+                return None
+        else:
+            os.close(write_end)
+            reader.start()
+            with contextlib.suppress(OSError):
+                proc.stdin.write(json.dumps(request).encode())
+                proc.stdin.close()
+            timed_out = False
+            try:
+                proc.wait(timeout=limits.wall_seconds)
+            except subprocess.TimeoutExpired:
+                timed_out = True
+            code = proc.returncode
+        _end_sandbox(proc, cgroup, lease)
         reader.join(timeout=5)
         wall = time.monotonic() - start
         log_file.seek(0, os.SEEK_END)
@@ -365,9 +416,129 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
         if len(answer) > limits.answer_bytes:
             return ChildResult(None, "its answer was larger than the grader accepts", wall, tail)
         if not answer:
-            reason = "killed: memory limit" if cgroup.oom_killed() else _exit_reason(proc.returncode)
+            reason = "killed: memory limit" if cgroup.oom_killed() else _exit_reason(code)
             return ChildResult(None, reason, wall, tail)
         return _parse(bytes(answer), wall, tail)
+
+
+def _end_sandbox(proc: subprocess.Popen, cgroup: isolation.ChildCgroup, lease) -> None:
+    """Every process of the child gone: its cgroups, bubblewrap's process group (its PID namespace dies with
+    it), every process of its uid."""
+    with contextlib.suppress(OSError):
+        proc.stdin.close()  # the zygote's placeholder ends on it
+    cgroup.kill()
+    _kill_group(proc)
+    if lease is not None:
+        isolation.kill_uid(lease.uid)
+    if proc.stdout is not None:
+        proc.stdout.close()
+
+
+# ------------------------------------------------------------------------------------- the zygote
+# The sandbox's own process while the zygote's child runs there, as its PID 1 (which no process inside can
+# signal): it says when the sandbox is ready and ends when the grader closes its standard input.
+PLACEHOLDER = ["/bin/sh", "-c", "echo ready; exec cat > /dev/null"]
+NAMESPACES = ("ipc", "uts", "net", "cgroup", "pid", "mnt")  # mount last: setns moves the root there
+
+
+def zygote_usable() -> bool:
+    return is_root() and bwrap_works() and os.environ.get("OFFRL_NO_ZYGOTE") != "1" and not _ZYGOTE.disabled
+
+
+class Zygote:
+    """The grader process's one zygote (zygote.py), started at its first child."""
+
+    def __init__(self):
+        self.proc: subprocess.Popen | None = None
+        self.sock = None
+        self.disabled = False
+        self.lock = threading.Lock()
+
+    def disable(self) -> None:
+        with self.lock:
+            if not self.disabled:
+                print("the zygote could not serve: every child starts its own Python", file=sys.stderr)
+            self.disabled = True
+            if self.sock is not None:
+                self.sock.close()
+
+    def _started(self):
+        if self.sock is None:
+            ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            self.proc = subprocess.Popen(
+                [sys.executable, "-I", "-B", str(HERE / "zygote.py"), str(theirs.fileno()),
+                 str(infrastructure_parent())], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                cwd="/", env=scrubbed_env("/"), pass_fds=(theirs.fileno(),), start_new_session=True)
+            theirs.close()
+            self.sock = ours
+        return self.sock
+
+    def spawn(self, proc: subprocess.Popen, info_read: int, channel: int, log: int, uid: int,
+              cgroup: isolation.ChildCgroup, limits: Limits, start: float) -> tuple[int, int] | None:
+        """Once the sandbox is ready, have the zygote fork the child into it: (the request pipe to write, the
+        status pipe to read), or None when the sandbox or the zygote failed (the channel is closed here)."""
+        namespaces, request_read, request_write, status_read, status_write = [], -1, -1, -1, -1
+        try:
+            ready = _readline(proc.stdout.fileno(), start + 30)
+            pid = json.loads(os.read(info_read, 4096))["child-pid"] if ready == b"ready\n" else None
+            if pid is None:
+                return None
+            namespaces = [os.open(f"/proc/{pid}/ns/{kind}", os.O_RDONLY) for kind in NAMESPACES]
+            request_read, request_write = os.pipe()
+            status_read, status_write = os.pipe()
+            spec = {"uid": uid, "cgroup_procs": cgroup.procs_files(), "namespaces": list(NAMESPACES),
+                    "workdir": WORK_DIR, "env": scrubbed_env(WORK_DIR),
+                    "limits": {name: getattr(limits, name) for name in
+                               ("cpu_seconds", "memory_bytes", "file_bytes", "open_files", "processes")}}
+            with self.lock:
+                if self.disabled:
+                    return None
+                socket.send_fds(self._started(), [json.dumps(spec).encode()],
+                                [request_read, channel, log, status_write, *namespaces])
+            if _readline(status_read, start + 30) != b"entered\n":
+                return None
+            result, request_write, status_read = (request_write, status_read), -1, -1
+            return result
+        except (OSError, ValueError, KeyError):
+            return None
+        finally:
+            for fd in (*namespaces, request_read, status_write, channel, request_write, status_read):
+                if fd >= 0:
+                    os.close(fd)
+
+
+_ZYGOTE = Zygote()
+
+
+def _readline(fd: int, deadline: float) -> bytes:
+    """What `fd` says up to its first newline, or before its end or the deadline."""
+    line = b""
+    while not line.endswith(b"\n"):
+        if not select.select([fd], [], [], max(0.0, deadline - time.monotonic()))[0]:
+            return line
+        chunk = os.read(fd, 1)
+        if not chunk:
+            return line
+        line += chunk
+    return line
+
+
+class ZygoteFailed(Exception):
+    """The zygote's child could not be set up: nothing of the student's ran."""
+
+
+def _wait_status(fd: int, deadline: float) -> tuple[int | None, bool]:
+    """(the child's exit code, timed out) from the zygote's status pipe: None when the process that waited
+    for the child was killed; ZygoteFailed when the child could not be set up."""
+    line = _readline(fd, deadline)
+    if line.startswith(b"error"):
+        raise ZygoteFailed(line.decode(errors="replace").strip())
+    if not line.endswith(b"\n"):
+        return None, time.monotonic() >= deadline
+    try:
+        return int(line.split()[1]), False
+    except (IndexError, ValueError):
+        return None, False
 
 
 def _parse(answer: bytes, wall: float, tail: str) -> ChildResult:
