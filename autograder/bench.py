@@ -1,17 +1,20 @@
 """Grading benchmark: wall time of full gradings of the reference and of the stubs, how each splits between
 the parts' sandboxed children, and a class of `--batch N` submissions (reference and stubs, alternating)
-graded with `--jobs 2`. `make bench`; writes results/grading_bench.json."""
+graded with `--jobs 2`. Where the zygote serves (root, bubblewrap), each grading is timed with it and with
+every child starting its own Python (OFFRL_NO_ZYGOTE=1). `make bench`; writes results/grading_bench.json."""
 
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import os
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
+from autograder import sandbox
 from autograder.batch import batch
 from autograder.grade import grade
 from offrl.data import kit_root
@@ -40,15 +43,23 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args(argv)
     out = {}
-    grade(kit_root() / "solutions", None, parts=["1a"])  # warm-up: reference answers, dataset cache
+    grade(kit_root() / "solutions", None, parts=["1a"])  # warm-up: reference answers, dataset cache, zygote
+    modes = ["zygote", "own Python"] if sandbox.zygote_usable() else ["own Python"]
+    asked = os.environ.get("OFFRL_NO_ZYGOTE")
     for name in ("solutions", "assignment"):
-        start = time.monotonic()
-        results = grade(kit_root() / name, None)
-        wall = time.monotonic() - start
-        out[name] = {"score": results["score"], "wall_seconds": round(wall, 1),
-                     "part_seconds": results["extra_data"]["part_seconds"]}
-        print(f"{name:<11} score {results['score']:>5.1f}  {wall:5.1f} s wall  "
-              + " ".join(f"{k}:{v:.1f}" for k, v in results["extra_data"]["part_seconds"].items()))
+        for mode in modes:
+            os.environ["OFFRL_NO_ZYGOTE"] = "1" if mode == "own Python" else asked or "0"
+            start = time.monotonic()
+            results = grade(kit_root() / name, None)
+            wall = time.monotonic() - start
+            key = name if mode == modes[0] else f"{name} ({mode})"
+            out[key] = {"score": results["score"], "wall_seconds": round(wall, 1), "children": mode,
+                        "part_seconds": results["extra_data"]["part_seconds"]}
+            print(f"{name:<11} {mode:<10} score {results['score']:>5.1f}  {wall:5.1f} s wall  "
+                  + " ".join(f"{k}:{v:.1f}" for k, v in results["extra_data"]["part_seconds"].items()))
+    os.environ.pop("OFFRL_NO_ZYGOTE")
+    if asked is not None:  # the batch as asked
+        os.environ["OFFRL_NO_ZYGOTE"] = asked
     if args.batch:
         out["batch"] = time_batch(args.batch, args.jobs)
         print(f"batch of {args.batch} with --jobs {args.jobs}: {out['batch']['wall_seconds']} s "

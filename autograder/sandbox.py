@@ -388,7 +388,7 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
             with contextlib.suppress(OSError), open(request_pipe, "wb") as pipe:
                 pipe.write(json.dumps(request).encode())
             try:
-                code, timed_out = _wait_status(status_pipe, start + limits.wall_seconds)
+                code, timed_out = _wait_status(status_pipe, time.monotonic() + limits.wall_seconds)
             except ZygoteFailed as err:
                 print(f"zygote: {err}", file=sys.stderr)
                 _end_sandbox(proc, cgroup, lease)

@@ -7,13 +7,16 @@ Started by the grader as root, outside every sandbox, with the children's scrubb
 thread: it refuses to serve with more, since a fork keeps only the thread that forks). It never runs
 student code and never sees a request: for each spawn order (a JSON spec and file descriptors on the socket)
 it forks a process that
-1. joins the child's cgroups, then the namespaces of the sandbox's own process (IPC, UTS, network, cgroup,
-   PID, and mount last: its root and working folder become the sandbox's);
-2. forks the child, a process of the sandbox like its others: a new session; only its request pipe (0), its
-   log (1, 2) and its answer channel (3) open; the scrubbed environment and the limits; the child's own uid
-   with no capability (bounding set included), no new privileges, the seccomp filter; then child.py's serve;
+1. opens the child's cgroups, joins the namespaces of the sandbox's own process (IPC, UTS, network, PID,
+   and mount last: its root and working folder become the sandbox's);
+2. forks the child, which moves itself into its cgroups and their namespace, and is then a process of the
+   sandbox like its others: a new session; only its request pipe (0), its log (1, 2) and its answer channel
+   (3) open; the scrubbed environment and the limits; the child's own uid with no capability (bounding set
+   included), no new privileges, the seccomp filter; then child.py's serve;
 3. waits for the child and writes `exit CODE` (negative: the signal) to the status pipe, or `error WHY` when
-   the sandbox could not be entered.
+   the sandbox could not be entered. It stays outside the child's cgroups: a kill through them ends the
+   child, never the process that reaps it (a child left unreaped would hold the sandbox's PID namespace,
+   and its PID 1, until the host's init reaped it).
 The request and its hidden inputs go from the grader to the child through the request pipe, which this
 process only hands on; each child starts from this process's memory, which no child ever wrote to.
 """
@@ -59,45 +62,52 @@ def main() -> None:
         if not data:  # the grader closed its end: it is done or gone
             return
         if os.fork() == 0:
-            server.close()
-            _enter(json.loads(data), fds, install_filter)
+            try:
+                server.close()
+                _enter(json.loads(data), fds, install_filter)
+            finally:
+                os._exit(0)
         for fd in fds:
             os.close(fd)
 
 
 def _enter(spec: dict, fds: list[int], install_filter) -> None:
-    """The forked process: into the sandbox's cgroups and namespaces, fork the child, report how it ended."""
+    """The forked process: into the sandbox's namespaces, fork the child, report how it ended."""
     request, channel, log, status = fds[:4]
+    namespaces = dict(zip(spec["namespaces"], fds[4:]))
     libc = ctypes.CDLL(None, use_errno=True)
     try:
-        for path in spec["cgroup_procs"]:
-            fd = os.open(path, os.O_WRONLY)
-            try:
-                os.write(fd, str(os.getpid()).encode())
-            finally:
-                os.close(fd)
-        for fd, kind in zip(fds[4:], spec["namespaces"]):
-            if libc.setns(fd, 0) != 0:
-                raise OSError(ctypes.get_errno(), f"setns({kind}) refused")
-            os.close(fd)
+        cgroups = [os.open(path, os.O_WRONLY) for path in spec["cgroup_procs"]]  # before the mount namespace
+        for kind, fd in namespaces.items():
+            if kind != "cgroup":  # the child's, once it is in its cgroups
+                _setns(libc, fd, kind)
         signal.signal(signal.SIGCHLD, signal.SIG_DFL)
         os.write(status, b"entered\n")
         pid = os.fork()
         if pid == 0:
-            _child(spec, request, channel, log, status, install_filter, libc)
-        for fd in (request, channel, log):
+            _child(spec, request, channel, log, status, cgroups, namespaces.get("cgroup"), install_filter, libc)
+        for fd in (request, channel, log, *cgroups, *namespaces.values()):
             os.close(fd)
         _, wait_status = os.waitpid(pid, 0)
         os.write(status, f"exit {os.waitstatus_to_exitcode(wait_status)}\n".encode())
     except BaseException as err:  # noqa: BLE001 - the grader falls back to starting the child itself
         os.write(status, f"error {type(err).__name__}: {err}\n".encode())
-    os._exit(0)
 
 
-def _child(spec: dict, request: int, channel: int, log: int, status: int, install_filter, libc) -> None:
-    """The sandbox's child: only its own descriptors, limits and uid, no capability, the filter; then serve.
-    A failure before serve goes to the status pipe, closed before any student code runs."""
+def _setns(libc, fd: int, kind: str) -> None:
+    if libc.setns(fd, 0) != 0:
+        raise OSError(ctypes.get_errno(), f"setns({kind}) refused")
+
+
+def _child(spec: dict, request: int, channel: int, log: int, status: int, cgroups: list[int],
+           cgroup_namespace: int | None, install_filter, libc) -> None:
+    """The sandbox's child: its cgroups, only its own descriptors, limits and uid, no capability, the filter;
+    then serve. A failure before serve goes to the status pipe, closed before any student code runs."""
     try:
+        for fd in cgroups:
+            os.write(fd, b"0")  # this process
+        if cgroup_namespace is not None:
+            _setns(libc, cgroup_namespace, "cgroup")
         os.setsid()
         high = [os.dup(fd) for fd in (request, log, log, channel, status)]  # above 3, whatever they were
         for target, fd in enumerate(high[:4]):

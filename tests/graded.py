@@ -10,11 +10,20 @@ from pathlib import Path
 
 import pytest
 
-from autograder import isolation
+from autograder import isolation, sandbox
 
 UNIT_PARTS = ["1a", "1b", "1c", "2a", "2b", "2c", "2d", "3a", "3b", "3c", "3d", "3e", "3f"]
 # the optional parts (not in the default course)
 OPTIONAL_UNIT_PARTS = ["7a", "7b", "7c", "8a", "8b", "9a", "9b", "10a", "10b", "10c"]
+
+
+def hang_limits(started_child_seconds: float) -> sandbox.Limits:
+    """Wall and CPU limits for a grading in which a child hangs until it is killed (a hang costs its limit
+    once per child it ends): long enough for every other child to start and answer. A child forked by the
+    zygote answers a unit part in well under a second; one that starts its own Python pays 2 to 3 s for the
+    interpreter and torch on a busy machine, so it gets `started_child_seconds`."""
+    seconds = 5 if sandbox.zygote_usable() else started_child_seconds
+    return sandbox.Limits(wall_seconds=seconds, cpu_seconds=seconds)
 
 
 def by_part(results) -> dict[str, tuple[float, float]]:

@@ -10,13 +10,14 @@ import zipfile
 
 import pytest
 
-from autograder import checks, sandbox
+from autograder import checks
 from autograder.grade import grade, read_submission, reference_answers, summary_table
 from conftest import ROOT
 from graded import (
     OPTIONAL_UNIT_PARTS,
     UNIT_PARTS,
     by_part,
+    hang_limits,
     leftover_children,
     valid_gradescope,
     words_not_from_the_grader,
@@ -157,7 +158,7 @@ def test_hostile_submission_is_contained(tmp_path, grader_tmp, name, file, code)
     hidden = ROOT / "autograder"
     code = code.format(results=str(out), solutions=str(ROOT / "solutions"), hidden=str(hidden))
     submission = with_module_code(tmp_path / "sub", file, code)
-    limits = sandbox.Limits(wall_seconds=15, cpu_seconds=15, memory_bytes=3 * 1024**3)
+    limits = hang_limits(started_child_seconds=15)
     results = grade(submission, out, parts=["1a", "2a"], limits=limits)
     time.sleep(1.0)  # give a daemon the chance to strike
     written = json.loads(out.read_text())

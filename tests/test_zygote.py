@@ -86,6 +86,7 @@ MORE_THAN_A_STARTED_CHILD = """
         any("zygote.py" in open(f"/proc/{p}/cmdline").read() for p in os.listdir("/proc")
             if p.isdigit() and int(p) != os.getpid()),  # the zygote or the process that waits: not in view
         os.getcwd() != "/offrl-sandbox/work",
+        any(not line.endswith(":/") for line in open("/proc/self/cgroup").read().splitlines()),  # own cgroups' root
     ]
     if {expect}:
         def trajectory_returns(rewards, episode_ends):
@@ -97,7 +98,7 @@ MORE_THAN_A_STARTED_CHILD = """
                          ids=["as a started child (the check itself)", "more than a started child"])
 def test_a_forked_child_holds_no_credential_descriptor_or_view_a_started_one_lacks(tmp_path, expect, score):
     """Capabilities, no-new-privileges, the filter, the uid, open descriptors (the zygote's socket above all),
-    the processes in view and the file system: the module defines a wrong function when all are as for a
+    the processes in view, the working folder and the cgroups (the root of a cgroup namespace of its own): the module defines a wrong function when all are as for a
     child that bubblewrap and setpriv start (the control: it costs part 1a's 5 points, so the check ran), the
     right one otherwise."""
     code = MORE_THAN_A_STARTED_CHILD.replace("{expect}", expect)
