@@ -94,16 +94,16 @@ MORE_THAN_A_STARTED_CHILD = """
 """
 
 
-@pytest.mark.parametrize("expect, score", [("not any(_held)", 5), ("any(_held)", 0)],
+@pytest.mark.parametrize("expect, lost", [("not any(_held)", 5), ("any(_held)", 0)],
                          ids=["as a started child (the check itself)", "more than a started child"])
-def test_a_forked_child_holds_no_credential_descriptor_or_view_a_started_one_lacks(tmp_path, expect, score):
+def test_a_forked_child_holds_no_credential_descriptor_or_view_a_started_one_lacks(tmp_path, expect, lost):
     """Capabilities, no-new-privileges, the filter, the uid, open descriptors (the zygote's socket above all),
-    the processes in view, the working folder and the cgroups (the root of a cgroup namespace of its own): the module defines a wrong function when all are as for a
-    child that bubblewrap and setpriv start (the control: it costs part 1a's 5 points, so the check ran), the
-    right one otherwise."""
+    the processes in view, the working folder and the cgroups (the root of a cgroup namespace of its own).
+    The module defines a wrong function when all are as for a child that bubblewrap and setpriv start (the
+    control: it loses part 1a's 5 points, so the check ran), the right one otherwise."""
     code = MORE_THAN_A_STARTED_CHILD.replace("{expect}", expect)
     results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", code), None, parts=["1a"])
-    assert results["score"] == 5 - score, summary_table(results)
+    assert results["score"] == 5 - lost, summary_table(results)
 
 
 def test_a_child_that_kills_all_it_can_reach_ends_nothing(tmp_path, own_zygote):
