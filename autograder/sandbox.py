@@ -240,18 +240,25 @@ def fallback_python() -> tuple[str, list[str]] | None:
 
 
 # ---------------------------------------------------------------------------------------------- running
+def rlimits(limits: Limits) -> list[tuple[int, int, int]]:
+    """(resource, soft, hard) for every rlimit a child gets, started or forked by the zygote."""
+    return [(resource.RLIMIT_CPU, limits.cpu_seconds, limits.cpu_seconds + 5),
+            (resource.RLIMIT_AS, limits.memory_bytes, limits.memory_bytes),
+            (resource.RLIMIT_FSIZE, limits.file_bytes, limits.file_bytes),
+            (resource.RLIMIT_NOFILE, limits.open_files, limits.open_files),
+            (resource.RLIMIT_CORE, 0, 0),
+            (resource.RLIMIT_NPROC, limits.processes, limits.processes)]
+
+
 def _prepare(limits: Limits, uid: int | None, cgroup: isolation.ChildCgroup):
     filter_seccomp = seccomp.installer() if not bwrap_works() and seccomp.supported() else None
+    limit_list = rlimits(limits)
 
     def apply():
         os.setsid()
         cgroup.join_self()  # as root, before the uid is dropped
-        resource.setrlimit(resource.RLIMIT_CPU, (limits.cpu_seconds, limits.cpu_seconds + 5))
-        resource.setrlimit(resource.RLIMIT_AS, (limits.memory_bytes, limits.memory_bytes))
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limits.file_bytes, limits.file_bytes))
-        resource.setrlimit(resource.RLIMIT_NOFILE, (limits.open_files, limits.open_files))
-        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-        resource.setrlimit(resource.RLIMIT_NPROC, (limits.processes, limits.processes))
+        for which, soft, hard in limit_list:
+            resource.setrlimit(which, (soft, hard))
         if uid is not None and not bwrap_works():  # fallback: drop to the child's own user right here
             os.setgroups([])
             os.setgid(uid)
@@ -488,8 +495,7 @@ class Zygote:
             status_read, status_write = os.pipe()
             spec = {"uid": uid, "cgroup_procs": cgroup.procs_files(), "namespaces": list(NAMESPACES),
                     "workdir": WORK_DIR, "env": scrubbed_env(WORK_DIR),
-                    "limits": {name: getattr(limits, name) for name in
-                               ("cpu_seconds", "memory_bytes", "file_bytes", "open_files", "processes")}}
+                    "limits": rlimits(limits)}
             with self.lock:
                 if self.disabled:
                     return None

@@ -29,9 +29,6 @@ import signal
 import socket
 import sys
 
-LIMITS = {"cpu_seconds": resource.RLIMIT_CPU, "memory_bytes": resource.RLIMIT_AS,
-          "file_bytes": resource.RLIMIT_FSIZE, "open_files": resource.RLIMIT_NOFILE,
-          "processes": resource.RLIMIT_NPROC}
 PR_SET_DUMPABLE, PR_CAPBSET_DROP = 4, 24
 CHANNEL_FD = 3
 
@@ -117,10 +114,8 @@ def _child(spec: dict, request: int, channel: int, log: int, status: int, cgroup
         os.chdir(spec["workdir"])
         os.environ.clear()
         os.environ.update(spec["env"])
-        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-        for name, which in LIMITS.items():
-            value = spec["limits"][name]
-            resource.setrlimit(which, (value, value + 5 if name == "cpu_seconds" else value))
+        for which, soft, hard in spec["limits"]:  # the grader's sandbox.rlimits
+            resource.setrlimit(which, (soft, hard))
         last_cap = int(open("/proc/sys/kernel/cap_last_cap").read())
         for cap in range(last_cap + 1):
             if libc.prctl(PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:

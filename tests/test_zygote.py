@@ -14,7 +14,7 @@ import pytest
 from autograder import sandbox
 from autograder.grade import grade, summary_table
 from conftest import ROOT
-from graded import leftover_children
+from graded import leftover_children, words_not_from_the_grader
 from submissions import with_module_code
 
 pytestmark = pytest.mark.skipif(not sandbox.zygote_usable(), reason="the zygote serves a root grader with bubblewrap")
@@ -125,4 +125,32 @@ def test_a_grading_goes_on_when_the_zygote_is_gone(own_zygote, capfd):
     assert grade(ROOT / "solutions", None, parts=PARTS)["score"] == 43
     assert own_zygote.disabled and "every child starts its own Python" in capfd.readouterr().err
     assert time.monotonic() - start < 120
+    assert leftover_children() == []
+
+
+# the zygote's status words written to every descriptor the child holds or can open through the sandbox's PID 1
+FORGED_STATUS = """
+    import os
+    for _path in [f"/proc/self/fd/{fd}" for fd in range(4)] + [f"/proc/1/fd/{fd}" for fd in range(8)]:
+        try:
+            with open(_path, "w") as _f:
+                _f.write("entered\\nexit 0\\nerror forged\\n")
+        except OSError:
+            pass
+    def trajectory_returns(rewards, episode_ends):
+        return np.zeros(int(np.sum(episode_ends)))
+"""
+
+
+def test_status_words_written_by_a_child_reach_neither_the_grader_nor_the_zygote(tmp_path, own_zygote):
+    """The status pipe is closed before the student's code runs: a child writing `exit 0` or `error` to its
+    channel, its log and every descriptor of the sandbox's PID 1 neither fakes an ending nor stops the
+    zygote (which a failure on that pipe would); its wrong function loses its points as anywhere else."""
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", FORGED_STATUS), None, parts=["1a", "3a"])
+    assert results["score"] == 6, summary_table(results)  # 1a lost, 3a (iql.py) kept
+    assert own_zygote.proc.poll() is None and not own_zygote.disabled
+    assert all(t["output"].startswith(("failed on", "passed")) for t in results["tests"]), summary_table(results)
+    assert words_not_from_the_grader(json.dumps(results["tests"])) <= {"number", "name", "score", "max_score",
+                                                                       "output", "visibility"}
+    assert grade(ROOT / "solutions", None, parts=PARTS)["score"] == 43
     assert leftover_children() == []
