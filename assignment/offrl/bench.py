@@ -5,7 +5,8 @@
 Every algorithm at every network size and torch thread count, on an idle machine (`--load 0`) and while
 `--load N` other processes keep N cores busy (a laptop with a browser or a second notebook running):
 torch's threads wait on each other, so under load more threads can be much slower than one. Writes
-results/bench.json and prints a table. Timing targets live here, not in the tests.
+results/bench.json and prints the README's table of steps/s (`markdown_table`). Timing targets live here,
+not in the tests.
 """
 
 from __future__ import annotations
@@ -86,6 +87,20 @@ def competing_load(processes: int):
             w.join(10)
 
 
+def markdown_table(rows: list[dict]) -> str:
+    """Steps/s as a Markdown table: a column per algorithm, a row per network size, thread count and load."""
+    algos = list(dict.fromkeys(r["algo"] for r in rows))
+    settings = list(dict.fromkeys((r["hidden"], r["threads"], r["load"]) for r in rows))
+    rate = {(r["algo"], r["hidden"], r["threads"], r["load"]): r["steps_per_second"] for r in rows}
+    lines = ["| steps/s | " + " | ".join(algos) + " |", "|---|" + "---|" * len(algos)]
+    for hidden, threads, load in sorted(settings, key=lambda s: (s[0], s[2], s[1])):
+        busy = f"{load} busy core{'s' if load > 1 else ''}" if load else "idle"
+        name = f"2x{hidden}, {threads} thread{'s' if threads > 1 else ''}, {busy}"
+        cells = [f"{rate[(a, hidden, threads, load)]:.0f}" if (a, hidden, threads, load) in rate else "" for a in algos]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default=DEFAULT_DATASET)
@@ -143,6 +158,7 @@ def main(argv=None) -> int:
     args.out.write_text(json.dumps({"updates": rows, "iql_matmul_floor": floors,
                                     "evaluation_20_episodes_seconds": evaluation,
                                     "torch": torch.__version__}, indent=2) + "\n")
+    print("\n" + markdown_table(rows))
     return 0
 
 

@@ -1,0 +1,29 @@
+"""The throughput benchmark (`make bench`'s first half) on a tiny budget: its JSON and the README's table."""
+
+import json
+
+from offrl import bench
+
+
+def test_the_benchmark_writes_every_setting_and_prints_the_readme_table(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert bench.main(["--steps", "5", "--threads", "1", "--hidden", "32", "--load", "0", "1",
+                       "--algos", "bc", "iql", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    settings = {(r["algo"], r["hidden"], r["threads"], r["load"]) for r in written["updates"]}
+    assert settings == {(a, 32, 1, load) for a in ("bc", "iql") for load in (0, 1)}
+    assert all(r["steps_per_second"] > 0 for r in written["updates"])
+    assert written["iql_matmul_floor"]["32"]["steps_per_second"] > 0
+    assert set(written["evaluation_20_episodes_seconds"]) == {"1", "10"}
+    table = capsys.readouterr().out.split("\n\n")[-1].strip().splitlines()
+    assert table[0] == "| steps/s | bc | iql |" and len(table) == 4
+    rates = {(r["algo"], r["load"]): r["steps_per_second"] for r in written["updates"]}
+    assert table[2] == f"| 2x32, 1 thread, idle | {rates['bc', 0]:.0f} | {rates['iql', 0]:.0f} |"
+    assert table[3].startswith("| 2x32, 1 thread, 1 busy core | ")
+
+
+def test_the_table_leaves_a_cell_empty_where_a_setting_was_not_measured():
+    rows = [{"algo": "bc", "hidden": 128, "threads": 2, "load": 2, "steps_per_second": 183.4},
+            {"algo": "iql", "hidden": 128, "threads": 1, "load": 0, "steps_per_second": 361.2}]
+    assert bench.markdown_table(rows).splitlines()[2:] == ["| 2x128, 1 thread, idle |  | 361 |",
+                                                           "| 2x128, 2 threads, 2 busy cores | 183 |  |"]
