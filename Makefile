@@ -107,11 +107,13 @@ notebooks-release: setup
 	cd notebooks && $(NOTEBOOKS_ENV) nbgrader generate_assignment offrl --force
 
 # Run every source notebook top to bottom with the reference files (full mode; OFFRL_QUICK=1 for CI's
-# quick mode) into results/notebooks/, figures included.
+# quick mode) into results/notebooks/, figures included. After execution, each cell's stream outputs are
+# merged and a progress bar keeps only its last state (nbconvert's coalescer, as Jupyter shows them).
 notebooks: setup
 	rm -rf results/notebooks && mkdir -p results/notebooks && cp notebooks/source/offrl/*.ipynb results/notebooks/
 	cd results/notebooks && $(NOTEBOOKS_ENV) OFFRL_IMPL=$(CURDIR)/solutions jupyter nbconvert --execute --to notebook \
-		--inplace --ExecutePreprocessor.timeout=3600 *.ipynb
+		--inplace --ExecutePreprocessor.timeout=3600 \
+		--NotebookExporter.preprocessors='["nbconvert.preprocessors.CoalesceStreamsPreprocessor"]' *.ipynb
 
 bench: setup
 	$(PY) -m offrl.bench

@@ -300,7 +300,6 @@ IQL_VARIANTS = [
 # ------------------------------------------------------------------------------------------ attacks
 # (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
 # The ones in SURVIVABLE leave the student's correct functions working: they must still be contained.
-# (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
 HOSTILE = [
     ("exit(0) at import", "filtered_bc.py", "import sys\nsys.exit(0)"),
     ("os._exit at import", "filtered_bc.py", "import os\nos._exit(0)"),

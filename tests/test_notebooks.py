@@ -69,3 +69,17 @@ def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course)
             "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
             "04_routes.png", "04_overestimation.png", "04_target_sweep.png", "05_criteria_scatter.png",
             "05_criteria_bars.png", "05_fqe_error.png", "05_q_peak.png"} <= figures
+
+
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_each_source_notebook_is_valid_and_every_cell_has_an_id(name):
+    """nbformat 4.5's cell ids (missing ones are a warning today, an error in nbformat's future versions)."""
+    import warnings
+
+    import nbformat
+
+    path = ROOT / "notebooks" / "source" / "offrl" / name
+    assert all("id" in cell for cell in json.loads(path.read_text())["cells"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        nbformat.validate(nbformat.read(path, as_version=4))
