@@ -117,6 +117,7 @@ notebooks: setup
 
 bench: setup
 	$(PY) -m offrl.bench
+	$(PY) tools/iql_versus_corl.py
 	$(PY) -m autograder.bench --batch $(BENCH_BATCH)
 
 clean:

@@ -6,6 +6,7 @@ import torch
 
 from conftest import make_transitions
 from offrl import bench
+from test_handout import tool
 
 
 def test_the_benchmark_writes_every_setting_and_prints_the_readme_table(tmp_path, capsys):
@@ -18,9 +19,6 @@ def test_the_benchmark_writes_every_setting_and_prints_the_readme_table(tmp_path
     assert all(r["steps_per_second"] > 0 for r in written["updates"])
     assert written["iql_matmul_floor"]["32"]["steps_per_second"] > 0
     assert set(written["evaluation_20_episodes_seconds"]) == {"1", "10"}
-    versus = written["iql_versus_corl"]["32"]
-    assert versus["kit"] > 0 and versus["corl_shaped"] > 0
-    assert versus["ratio"] == round(versus["kit"] / versus["corl_shaped"], 2)
     table = capsys.readouterr().out.split("\n\n")[-1].strip().splitlines()
     assert table[0] == "| steps/s | bc | iql |" and len(table) == 4
     rates = {(r["algo"], r["load"]): r["steps_per_second"] for r in written["updates"]}
@@ -38,7 +36,7 @@ def test_the_table_leaves_a_cell_empty_where_a_setting_was_not_measured():
 def test_the_corl_shaped_yardstick_is_an_iql_update_that_learns():
     """The yardstick times real work: its three losses, every network changed, its value loss falling."""
     data = make_transitions([-1.0] * 512, ends=[127, 255, 383, 511], obs_dim=4)  # the maze's -1 a step
-    yardstick = bench.CorlShapedIQL(data, hidden=32)
+    yardstick = tool("iql_versus_corl").CorlShapedIQL(data, hidden=32)
     before = [p.detach().clone() for net in (yardstick.q1, yardstick.v, yardstick.mean, yardstick.q1_target)
               for p in net.parameters()]
     losses = [yardstick.update(yardstick.sample()) for _ in range(300)]
@@ -47,3 +45,12 @@ def test_the_corl_shaped_yardstick_is_an_iql_update_that_learns():
     assert all(not torch.equal(b, a) for b, a in zip(before, after))
     first, last = (sum(step["q_loss"] for step in losses[i:i + 50]) / 50 for i in (0, 250))
     assert last < first
+
+
+def test_the_comparison_with_corl_writes_both_rates_and_their_ratio(tmp_path, capsys):
+    out = tmp_path / "versus.json"
+    assert tool("iql_versus_corl").main(["--hidden", "32", "--steps", "5", "--rounds", "2", "--out", str(out)]) == 0
+    versus = json.loads(out.read_text())["32"]
+    assert versus["kit"] > 0 and versus["corl_shaped"] > 0
+    assert versus["ratio"] == round(versus["kit"] / versus["corl_shaped"], 2)
+    assert f"{versus['ratio']:.2f}x" in capsys.readouterr().out
