@@ -3,6 +3,7 @@ bottom (quick mode) and saves its figures. The released notebooks: tests/test_no
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -64,6 +65,11 @@ def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course)
         errors = [o for c in notebook["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])
                   if o.get("output_type") == "error"]
         assert errors == [], f"{name}: {[e['ename'] + ': ' + e['evalue'] for e in errors]}"
+        for cell in notebook["cells"]:  # progress bars: merged, their last state only (nbgrader_config.py)
+            outputs = cell.get("outputs", [])
+            assert not any(a["output_type"] == b["output_type"] == "stream" and a["name"] == b["name"]
+                           for a, b in zip(outputs, outputs[1:])), f"{name}: {''.join(cell['source'])[:200]}"
+            assert not any(re.search(r"\r[^\n]", "".join(o.get("text", ""))) for o in outputs), name
     figures = {p.name for p in (folder / "figures").glob("*.png")}
     assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
             "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
