@@ -578,17 +578,29 @@ def _kill_group(proc: subprocess.Popen) -> None:
         proc.wait(timeout=10)
 
 
+_SIGNAL_REASONS = {"SIGXCPU": "CPU time limit", "SIGKILL": "killed (memory or CPU limit)",
+                   "SIGXFSZ": "file size limit (too much output)", "SIGSEGV": "crashed (segmentation fault)"}
+
+
+def _signal_name(number: int) -> str | None:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return None
+
+
 def _exit_reason(code: int | None) -> str:
     if code is None:
         return "it did not finish"
     if code < 0:
-        try:
-            sig = signal.Signals(-code).name
-        except ValueError:
+        sig = _signal_name(-code)
+        if sig is None:
             return "the process ended by a signal"
-        reason = {"SIGXCPU": "CPU time limit", "SIGKILL": "killed (memory or CPU limit)",
-                  "SIGXFSZ": "file size limit (too much output)", "SIGSEGV": "crashed (segmentation fault)"}
-        return f"the process ended by {sig}: {reason.get(sig, 'a signal')}"
+        return f"the process ended by {sig}: {_SIGNAL_REASONS.get(sig, 'a signal')}"
     if code == 0:
         return "the process exited before answering (exit(0) or os._exit in the submission?)"
+    sig = _signal_name(code - 128) if code > 128 else None
+    if sig is not None:  # bubblewrap reports a child that a signal ended as 128 + the signal
+        return (f"the process exited with status {code} before answering, as one ended by {sig} does: "
+                f"{_SIGNAL_REASONS.get(sig, 'a signal')}")
     return f"the process exited with status {code} before answering"

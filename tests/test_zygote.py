@@ -25,10 +25,10 @@ PARTS = ["1a", "1b", "2c", "3a", "3f"]
 def _comparable(results: dict) -> dict:
     """Scores and feedback. The one difference: bubblewrap reports a child that a signal ended as the exit
     status 128 + the signal, where the zygote's waiting process sees the signal itself."""
-    segfault = "the process ended by SIGSEGV: crashed (segmentation fault)"
+    started = "the process exited with status 139 before answering, as one ended by SIGSEGV does: "
     return {"score": results["score"],
-            "tests": [{**t, "output": t["output"].replace("the process exited with status 139 before answering",
-                                                          segfault)} for t in results["tests"]]}
+            "tests": [{**t, "output": t["output"].replace(started, "the process ended by SIGSEGV: ")}
+                      for t in results["tests"]]}
 
 
 @pytest.fixture
