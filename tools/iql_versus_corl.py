@@ -1,4 +1,4 @@
-"""The kit's IQL update against a plain one shaped as CORL's, the two timed in turns (`make bench`'s last step).
+"""The kit's IQL update against a plain one shaped as CORL's, the two timed in turns (`make bench`'s second step).
 
     python tools/iql_versus_corl.py [--hidden 128 256] [--steps 200] [--rounds 5]
 
