@@ -333,6 +333,7 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
         log_file = stack.enter_context(tempfile.TemporaryFile())
         seccomp_fd = None
         pass_fds: tuple[int, ...] = ()
+        status_carries_signal = False  # bubblewrap's exit status for a child that a signal ended: 128 + it
         if bwrap_works():  # only the two harness files are visible, never the rest of autograder/
             work = staging / "work"
             work.mkdir(mode=0o755)
@@ -342,6 +343,7 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
                 pass_fds = (seccomp_fd,)
             request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
             inner = PLACEHOLDER if use_zygote else [sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"]
+            status_carries_signal = not use_zygote  # the zygote's waiting process sees the signal itself
             cmd = bwrap_command(inner, staging, [*python_roots(), infrastructure_parent() / "offrl", *readonly],
                                 uid, limits, seccomp_fd)
             if use_zygote:
@@ -423,7 +425,7 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
         if len(answer) > limits.answer_bytes:
             return ChildResult(None, "its answer was larger than the grader accepts", wall, tail)
         if not answer:
-            reason = "killed: memory limit" if cgroup.oom_killed() else _exit_reason(code)
+            reason = "killed: memory limit" if cgroup.oom_killed() else _exit_reason(code, status_carries_signal)
             return ChildResult(None, reason, wall, tail)
         return _parse(bytes(answer), wall, tail)
 
@@ -589,7 +591,9 @@ def _signal_name(number: int) -> str | None:
         return None
 
 
-def _exit_reason(code: int | None) -> str:
+def _exit_reason(code: int | None, status_carries_signal: bool = False) -> str:
+    """The feedback's words for a child that gave no answer; `status_carries_signal`: the code is
+    bubblewrap's, which reports a child that a signal ended as 128 + the signal (or the child's own exit)."""
     if code is None:
         return "it did not finish"
     if code < 0:
@@ -599,8 +603,8 @@ def _exit_reason(code: int | None) -> str:
         return f"the process ended by {sig}: {_SIGNAL_REASONS.get(sig, 'a signal')}"
     if code == 0:
         return "the process exited before answering (exit(0) or os._exit in the submission?)"
-    sig = _signal_name(code - 128) if code > 128 else None
-    if sig is not None:  # bubblewrap reports a child that a signal ended as 128 + the signal
+    sig = _signal_name(code - 128) if status_carries_signal and code > 128 else None
+    if sig is not None:
         return (f"the process exited with status {code} before answering, as one ended by {sig} does: "
                 f"{_SIGNAL_REASONS.get(sig, 'a signal')}")
     return f"the process exited with status {code} before answering"

@@ -7,8 +7,10 @@ import re
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
+import nbformat
 import pytest
 
 from conftest import ROOT
@@ -80,10 +82,6 @@ def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course)
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_each_source_notebook_is_valid_and_every_cell_has_an_id(name):
     """nbformat 4.5's cell ids (missing ones are a warning today, an error in nbformat's future versions)."""
-    import warnings
-
-    import nbformat
-
     path = ROOT / "notebooks" / "source" / "offrl" / name
     assert all("id" in cell for cell in json.loads(path.read_text())["cells"])
     with warnings.catch_warnings():

@@ -154,3 +154,26 @@ def test_status_words_written_by_a_child_reach_neither_the_grader_nor_the_zygote
                                                                        "output", "visibility"}
     assert grade(ROOT / "solutions", None, parts=PARTS)["score"] == 43
     assert leftover_children() == []
+
+
+def test_an_exit_status_of_137_is_no_memory_limit_where_the_signal_is_seen(tmp_path, own_zygote, monkeypatch):
+    """A file that exits with 137 itself (what bubblewrap reports for a child that SIGKILL ended) loses its
+    parts either way; forked by the zygote, whose waiting process sees signals, its feedback blames no limit."""
+    forged = with_module_code(tmp_path / "forged", "awr.py", "import os\nos._exit(137)")
+    forked = grade(forged, None, parts=PARTS)
+    monkeypatch.setenv("OFFRL_NO_ZYGOTE", "1")
+    started = grade(forged, None, parts=PARTS)
+    for results in (forked, started):
+        by_part = {t["number"]: 0.0 for t in results["tests"]}
+        for t in results["tests"]:
+            by_part[t["number"]] += t["score"]
+        assert by_part["2c"] == by_part["3a"] == by_part["3f"] == 0, summary_table(results)  # iql.py imports awr
+        assert by_part["1a"] > 0 and by_part["1b"] > 0, summary_table(results)
+        assert "status 137" in json.dumps(results), summary_table(results)
+        assert words_not_from_the_grader(json.dumps(results["tests"])) <= {"number", "name", "score", "max_score",
+                                                                           "output", "visibility"}
+    forked_text = json.dumps(forked)
+    assert "SIGKILL" not in forked_text and "memory or CPU limit" not in forked_text, summary_table(forked)
+    assert "as one ended by SIGKILL does" in json.dumps(started), summary_table(started)
+    assert forked["score"] == started["score"]
+    assert leftover_children() == []
