@@ -11,7 +11,12 @@ the system calls that would let student code reach past them or leave something 
   open_by_handle_at, name_to_handle_at, lookup_dcookie);
 - whole-system operations (kexec, kernel modules, reboot, swap, acct, quotactl, and on x86 iopl/ioperm);
 - personality() except the harmless values (the query 0xffffffff and the plain Linux personas), so the
-  child cannot turn off address-space randomization (ADDR_NO_RANDOMIZE) or set READ_IMPLIES_EXEC.
+  child cannot turn off address-space randomization (ADDR_NO_RANDOMIZE) or set READ_IMPLIES_EXEC;
+- io_uring (io_uring_setup, io_uring_enter, io_uring_register): a second way into the kernel whose
+  operations no filter sees;
+- sockets of any family but AF_UNIX (socket and socketpair look at their first argument): without
+  bubblewrap there is no network namespace, and this is what keeps the child off the network, loopback
+  included.
 clone3 answers ENOSYS instead: its flags live in memory a filter cannot read, and glibc then falls back
 to clone, whose flags the filter does check. Fork, threads and everything else are allowed. A system call
 from any other architecture (e.g. the 32-bit ABI via int 0x80) kills the process; the x86_64 x32 ABI
@@ -51,6 +56,7 @@ CLONE_NAMESPACE_FLAGS = (0x00020000    # CLONE_NEWNS
                          | 0x20000000  # CLONE_NEWPID
                          | 0x40000000  # CLONE_NEWNET
                          | 0x00000080)  # CLONE_NEWTIME
+AF_UNIX = 1
 # personality() values allowed (as in Docker's default profile): PER_LINUX, PER_LINUX32, UNAME26 and
 # those combined, and 0xffffffff, which only queries the current persona
 ALLOWED_PERSONALITIES = (0x0, 0x8, 0x20000, 0x20008, 0xFFFFFFFF)
@@ -67,7 +73,8 @@ SYSCALLS = {
         "name_to_handle_at": 303, "open_by_handle_at": 304, "setns": 308, "process_vm_readv": 310,
         "process_vm_writev": 311, "kcmp": 312, "finit_module": 313, "kexec_file_load": 320, "bpf": 321,
         "userfaultfd": 323, "open_tree": 428, "move_mount": 429, "fsopen": 430, "fsconfig": 431, "fsmount": 432,
-        "fspick": 433, "clone3": 435, "mount_setattr": 442, "quotactl_fd": 443,
+        "fspick": 433, "clone3": 435, "mount_setattr": 442, "quotactl_fd": 443, "socket": 41, "socketpair": 53,
+        "io_uring_setup": 425, "io_uring_enter": 426, "io_uring_register": 427,
     },
     "aarch64": {
         "lookup_dcookie": 18, "umount2": 39, "mount": 40, "pivot_root": 41, "chroot": 51, "quotactl": 60,
@@ -77,7 +84,8 @@ SYSCALLS = {
         "open_by_handle_at": 265, "setns": 268, "process_vm_readv": 270, "process_vm_writev": 271, "kcmp": 272,
         "finit_module": 273, "bpf": 280, "userfaultfd": 282, "kexec_file_load": 294, "open_tree": 428,
         "move_mount": 429, "fsopen": 430, "fsconfig": 431, "fsmount": 432, "fspick": 433, "clone3": 435,
-        "mount_setattr": 442, "quotactl_fd": 443,
+        "mount_setattr": 442, "quotactl_fd": 443, "socket": 198, "socketpair": 199, "io_uring_setup": 425,
+        "io_uring_enter": 426, "io_uring_register": 427,
     },
 }
 
@@ -89,7 +97,9 @@ DENIED = (
     "bpf", "perf_event_open", "userfaultfd", "open_by_handle_at", "name_to_handle_at", "lookup_dcookie",
     "kexec_load", "kexec_file_load", "init_module", "finit_module", "delete_module",
     "reboot", "swapon", "swapoff", "acct", "quotactl", "quotactl_fd", "iopl", "ioperm",
+    "io_uring_setup", "io_uring_enter", "io_uring_register",
 )
+SOCKET_CALLS = ("socket", "socketpair")  # checked on their address family: AF_UNIX only
 
 
 def _arch() -> str:
@@ -101,10 +111,10 @@ def supported() -> bool:
     return _arch() in SYSCALLS and sys.byteorder == "little"
 
 
-def deny_list() -> list[str]:
+def deny_list(denied=DENIED) -> list[str]:
     """The system calls this architecture has that the filter answers with EPERM whatever their arguments."""
     table = SYSCALLS.get(_arch(), {})
-    return [name for name in DENIED if name in table]
+    return [name for name in denied if name in table]
 
 
 def _assemble(code: list[tuple]) -> bytes:
@@ -133,8 +143,9 @@ def _assemble(code: list[tuple]) -> bytes:
     return b"".join(out)
 
 
-def program() -> bytes:
-    """The filter as the raw array of struct sock_filter that bwrap --seccomp reads."""
+def program(denied=DENIED, unix_sockets_only: bool = True) -> bytes:
+    """The filter as the raw array of struct sock_filter that bwrap --seccomp reads. The arguments are for
+    tools/container_like.py, which builds a container runtime's filter with the same code."""
     if not supported():
         raise RuntimeError(f"no seccomp syscall table for {_arch()} ({sys.byteorder}-endian)")
     arch, table = _arch(), SYSCALLS[_arch()]
@@ -151,7 +162,9 @@ def program() -> bytes:
         (BPF_JEQ_K, table["clone3"], "enosys", 0),
         (BPF_JEQ_K, table["personality"], "personality", 0),
     ]
-    code += [(BPF_JEQ_K, table[name], "eperm", 0) for name in deny_list()]
+    if unix_sockets_only:
+        code += [(BPF_JEQ_K, table[name], "socket", 0) for name in SOCKET_CALLS]
+    code += [(BPF_JEQ_K, table[name], "eperm", 0) for name in deny_list(denied)]
     code += [
         (BPF_RET_K, SECCOMP_RET_ALLOW),
         "clone",
@@ -161,6 +174,9 @@ def program() -> bytes:
         (BPF_LD_W_ABS, OFFSET_ARG0_LOW),
         *[(BPF_JEQ_K, value, "allow", 0) for value in ALLOWED_PERSONALITIES],
         (BPF_RET_K, SECCOMP_RET_ERRNO | EPERM),
+        "socket",
+        (BPF_LD_W_ABS, OFFSET_ARG0_LOW),
+        (BPF_JEQ_K, AF_UNIX, "allow", "eperm"),
         "allow",
         (BPF_RET_K, SECCOMP_RET_ALLOW),
         "eperm",
@@ -188,16 +204,16 @@ def write_program_fd() -> int:
     return read_end
 
 
-def installer():
-    """A function that loads program() into the calling process (for a child without bubblewrap, called in
-    its preexec_fn after the uid is dropped). Everything is allocated here, before the fork: the returned
-    function only makes the two prctl calls, and raises OSError if the kernel refuses."""
+def installer(bpf: bytes | None = None, no_new_privs: bool = True):
+    """A function that loads program() (or `bpf`) into the calling process (for a child without bubblewrap,
+    called in its preexec_fn after the uid is dropped). Everything is allocated here, before the fork: the
+    returned function only makes the prctl calls, and raises OSError if the kernel refuses."""
     import ctypes
 
     class SockFprog(ctypes.Structure):
         _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.c_void_p)]
 
-    data = program()
+    data = program() if bpf is None else bpf
     buffer = ctypes.create_string_buffer(data, len(data))
     fprog = SockFprog(len(data) // 8, ctypes.cast(buffer, ctypes.c_void_p))
     libc = ctypes.CDLL(None, use_errno=True)
@@ -207,7 +223,7 @@ def installer():
     PR_SET_NO_NEW_PRIVS, PR_SET_SECCOMP, SECCOMP_MODE_FILTER = 38, 22, 2
 
     def install() -> None:
-        if prctl(PR_SET_NO_NEW_PRIVS, 1, None, 0, 0) != 0 or \
+        if (no_new_privs and prctl(PR_SET_NO_NEW_PRIVS, 1, None, 0, 0) != 0) or \
                 prctl(PR_SET_SECCOMP, SECCOMP_MODE_FILTER, pointer, 0, 0) != 0:
             raise OSError(ctypes.get_errno(), "seccomp filter refused")
     install.keep = (buffer, fprog)  # alive as long as the function

@@ -74,7 +74,8 @@ def test_tables_are_consistent(arch):
     table = seccomp.SYSCALLS[arch]
     assert len(set(table.values())) == len(table), "two names share a number"
     assert set(seccomp.deny_list()) <= set(table)
-    assert {"keyctl", "unshare", "mount", "ptrace", "bpf"} <= set(seccomp.deny_list())
+    assert {"keyctl", "unshare", "mount", "ptrace", "bpf", "io_uring_setup", "io_uring_enter",
+            "io_uring_register"} <= set(seccomp.deny_list())
     assert ("ioperm" in seccomp.deny_list()) == (arch == "x86_64")
 
 
@@ -112,6 +113,11 @@ def test_filter_decisions(arch):
         if nr not in special:
             assert _run_filter(bpf, nr, audit) == ALLOW, nr
     assert _run_filter(bpf, table["clone3"], audit) == ENOSYS_RET
+    for name in seccomp.SOCKET_CALLS:  # AF_UNIX only: no network without a network namespace
+        assert _run_filter(bpf, table[name], audit, (seccomp.AF_UNIX,)) == ALLOW, name
+        for family in (2, 10, 16, 17, 0xFFFFFFFF00000001):  # AF_INET, AF_INET6, AF_NETLINK, AF_PACKET, high bits
+            expected = ALLOW if family & 0xFFFFFFFF == seccomp.AF_UNIX else EPERM_RET
+            assert _run_filter(bpf, table[name], audit, (family,)) == expected, (name, family)
     assert _run_filter(bpf, table["keyctl"], 0x40000003) == seccomp.SECCOMP_RET_KILL_PROCESS  # i386
     assert _run_filter(bpf, 0, 0) == seccomp.SECCOMP_RET_KILL_PROCESS
     x32_getpid = seccomp.X32_SYSCALL_BIT | 39
@@ -191,6 +197,10 @@ call("personality_query", lambda: libc.personality(0xFFFFFFFF))
 call("personality_no_aslr", lambda: libc.personality(0x0040000))
 call("clone3", lambda: libc.syscall(nr["clone3"], None, 0))
 call("clone_newuser", lambda: libc.syscall(nr["clone"], 0x10000000 | 17, 0, 0, 0, 0))  # | SIGCHLD
+call("io_uring_setup", lambda: libc.syscall(nr["io_uring_setup"], 8, ctypes.create_string_buffer(120)))
+call("socket_inet", lambda: libc.socket(2, 1, 0))   # AF_INET, SOCK_STREAM
+call("socket_inet6", lambda: libc.socket(10, 2, 0))  # AF_INET6, SOCK_DGRAM
+call("socket_unix", lambda: min(libc.socket(1, 1, 0), 0))
 if nr.get("x32_getpid"):
     call("x32", lambda: libc.syscall(nr["x32_getpid"]))
 
@@ -224,7 +234,7 @@ print(json.dumps(out))
 
 def _numbers(heavy: bool) -> str:
     table = seccomp.SYSCALLS[seccomp._arch()]
-    numbers = {name: table[name] for name in ("keyctl", "clone", "clone3")}
+    numbers = {name: table[name] for name in ("keyctl", "clone", "clone3", "io_uring_setup")}
     if seccomp._arch() == "x86_64":
         numbers["x32_getpid"] = seccomp.X32_SYSCALL_BIT | 39
     return json.dumps({**numbers, "heavy": heavy})
@@ -256,7 +266,8 @@ def _simple_bwrap() -> list[str]:
 
 
 def _assert_denied(out: dict) -> None:
-    for name in ("keyctl", "unshare", "mount", "ptrace", "clone_newuser", "personality_no_aslr"):
+    for name in ("keyctl", "unshare", "mount", "ptrace", "clone_newuser", "personality_no_aslr", "io_uring_setup",
+                 "socket_inet", "socket_inet6"):
         assert out[name] == [-1, 1], (name, out[name])  # EPERM
     assert out["clone3"] == [-1, 38]  # ENOSYS, so glibc falls back to clone
     if "x32" in out:
@@ -269,6 +280,7 @@ def _assert_works(out: dict) -> None:
     assert out["threads"] == [0, 1, 2, 3]
     assert out["true"] == 0
     assert out["tmp_file"] == "hello"
+    assert out["socket_unix"] == [0, 0]
     assert out["status"]["Seccomp"] == "2"
 
 
@@ -298,6 +310,8 @@ def test_without_the_filter_the_same_calls_succeed():
     assert out["keyctl"][0] > 0
     assert out["ptrace"] == [0, 0]
     assert out["personality_no_aslr"][0] >= 0
+    assert out["io_uring_setup"][0] >= 0
+    assert out["socket_inet"][0] >= 0
     assert out["status"]["Seccomp"] == "0"
 
 
