@@ -3,11 +3,13 @@ sandbox as a student's and measured by the same trusted code, with a margin, and
 from the reference to what a learner without the algorithm reaches (`learning.trivial_value`: a constant
 action, a constant V, a V that ignores the wall). Then the reference is run
 on other seeds against those thresholds: its pass rate there is the check's false-fail rate. Writes
-autograder/thresholds.json (committed; rerun `make calibrate` after changing a learning check)."""
+autograder/thresholds.json (committed; rerun `make calibrate` after changing a learning check), with the CPU
+that measured it: another CPU's float sums give other digits (within CPU_TOLERANCE, far inside the margins)."""
 
 from __future__ import annotations
 
 import json
+import platform
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
 from tqdm import tqdm
@@ -17,6 +19,22 @@ from autograder.grade import run_learning
 from offrl.impl import ALL_FILES
 
 MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25, "10d": 0.25}  # x for "max" metrics, - for "min" metrics
+CPU_TOLERANCE = 0.01  # relative: how far a reference value may move on a CPU other than the calibration's
+
+
+def cpu() -> str:
+    """The CPU's model and widest vector unit: what decides the digits of a float sum."""
+    info = {}
+    try:
+        with open("/proc/cpuinfo") as lines:
+            for line in lines:
+                key, _, value = line.partition(":")
+                info.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    flags = set(info.get("flags", info.get("Features", "")).split())
+    vector = next((name for name in ("avx512f", "avx2", "avx", "asimd", "sve") if name in flags), "none")
+    return f"{info.get('model name', platform.processor() or platform.machine())} ({vector})"
 
 
 def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str, int], float]:
@@ -68,7 +86,7 @@ def calibrate(seeds: list[int], check_seeds: list[int], jobs: int = 2, parts: li
         check = learning.CHECKS[part_id]
         values = [measured[part_id, seed] for seed in seeds]
         limit = threshold_for(part_id, values, learning.trivial_value(part_id))
-        limit.update(seeds=seeds, steps=check.steps, config=check.config)
+        limit.update(seeds=seeds, steps=check.steps, config=check.config, cpu=cpu())
         held_out = [measured[part_id, seed] for seed in check_seeds]
         passed = sum(learning.passes(part_id, v, limit) for v in held_out)
         limit.update(check_seeds=check_seeds, check_values=[round(v, 4) for v in held_out],
