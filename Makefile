@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade batch gradescope calibrate candidates selection q-peak constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 setup: $(STAMP)
 
@@ -82,6 +82,11 @@ batch: setup
 
 gradescope: setup
 	$(PY) -m autograder gradescope --out dist/gradescope-autograder.zip
+
+# As root, on a machine that grades without bubblewrap (a container): the kit's files closed to the children's
+# uids, which the grader proves before it grades. It changes this checkout's permissions (root's alone).
+protect: setup
+	$(PY) -m autograder protect
 
 # The learning checks' thresholds (4a-4c, 10d) from the reference over seeds 0-9, its pass rate on seeds 10-19
 # (writes autograder/thresholds.json; `$(PY) -m autograder calibrate --parts 10d` redoes one).

@@ -26,27 +26,40 @@ def submissions(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_dir() or p.suffix == ".zip")
 
 
-def _grade_one(path: str, results_dir: str | None, parts: list[str] | None, columns: list[str]) -> dict:
+def _grade_one(path: str, results_dir: str | None, parts: list[str] | None, columns: list[str],
+               unsandboxed: bool, private: tuple[Path, ...]) -> dict:
     from autograder.grade import grade, part_scores
 
     out = Path(results_dir) / f"{Path(path).stem}.json" if results_dir else None
-    results = grade(Path(path), out, jobs=1, parts=parts)
+    results = grade(Path(path), out, jobs=1, parts=parts, unsandboxed=unsandboxed, private=private)
     return {"student": Path(path).stem, **{f"part{p}": part_scores(results).get(p, 0.0) for p in columns},
             "total": results["score"], "note": results.get("output", "")[:200]}
 
 
-def batch(folder: Path, out: Path, jobs: int, results_dir: Path | None = None, parts: list[str] | None = None) -> int:
+def batch(folder: Path, out: Path, jobs: int, results_dir: Path | None = None, parts: list[str] | None = None,
+          unsandboxed: bool = False) -> int:
+    """Every submission of `folder` into the gradebook `out`; the class's folder, the gradebook's and the
+    results' are kept from every child as the grader's own files are (refused, exit 2, where they cannot be)."""
+    from autograder.grade import protected_folders
+    from autograder.sandbox import refusal
+
     if not folder.is_dir():
         print(f"error: {folder} is not a folder of submissions")
         return 2
     paths = submissions(folder)
-    if results_dir:
-        results_dir.mkdir(parents=True, exist_ok=True)
+    for made in (out.parent, results_dir):  # new folders are the grader's alone
+        if made is not None and not made.exists():
+            made.mkdir(parents=True, mode=0o700)
+    private = tuple(p for p in (folder, out.resolve().parent, results_dir) if p is not None)
+    reason = refusal(protected_folders(None, private), unsandboxed)
+    if reason:
+        print(f"error: the autograder refused to grade: {reason}")
+        return 2
     columns = graded_parts()
     rows = []
     with ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=mp.get_context("spawn")) as pool:
         results = str(results_dir) if results_dir else None
-        futures = {pool.submit(_grade_one, str(p), results, parts, columns): p for p in paths}
+        futures = {pool.submit(_grade_one, str(p), results, parts, columns, unsandboxed, private): p for p in paths}
         for future in tqdm(as_completed(futures), total=len(futures), desc="grading", unit="submission"):
             path = futures[future]
             try:

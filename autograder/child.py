@@ -3,7 +3,9 @@
     python -I -B child.py RESULT_FD < request.json
 
 (or `serve(RESULT_FD)` in a process forked by zygote.py, with torch and this harness already imported). The
-request names the student files to load and the probes to run, each with its cases. The answer goes
+request names the student files to load and the probes to run, each with its cases; or, with no student
+file, asks what this process can reach that it must not (`access_report`, the sandbox's proof without
+bubblewrap). The answer goes
 to RESULT_FD as one JSON document of plain numbers and names, one list of case results per probe; whatever
 the student's code prints goes to stdout/stderr, which the grader ignores. Everything here runs beside the
 student's code, so the grader trusts none of it: it compares the numbers with the reference's and words
@@ -13,6 +15,7 @@ every message itself.
 import json
 import os
 import site
+import socket
 import sys
 
 
@@ -20,6 +23,10 @@ def serve(channel_fd: int) -> None:
     channel = os.fdopen(channel_fd, "w")
     request = json.loads(sys.stdin.read())
     sys.stdin.close()
+    if "access_probe" in request:  # the harness alone, before anything is imported
+        channel.write(json.dumps(access_report(request["access_probe"])))
+        channel.close()
+        os._exit(0)
     for folder in request.get("site", []):  # a system Python standing in for the grader's (no bubblewrap)
         site.addsitedir(folder)
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -45,6 +52,30 @@ def serve(channel_fd: int) -> None:
     channel.flush()
     channel.close()
     os._exit(0)  # no atexit handlers or threads of the student's code run after the answer
+
+
+def access_report(probe: dict) -> dict:
+    """Which of the files this process can read, which folders it can list, whether a listener answers."""
+    def works(action, *args) -> bool:
+        try:
+            action(*args)
+            return True
+        except OSError:
+            return False
+
+    def read(path):
+        with open(path, "rb") as f:
+            f.read(1)
+
+    def connect(host, port):
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.settimeout(5)
+            s.connect((host, port))
+
+    return {"status": "access", "readable": [p for p in probe["files"] if works(read, p)],
+            "listable": [d for d in probe["folders"] if works(os.listdir, d)],
+            "connected": any(works(connect, host, port) for host, port in probe["listeners"])}
 
 
 class _Namespace:

@@ -3,16 +3,16 @@ write a Gradescope results.json. The trusted grader alone writes the results, wh
 
 Nothing the child sends is trusted beyond plain numbers: every verdict is a comparison, made here, of
 those numbers with the reference's; syntax errors are found by compiling the source here; and feedback is
-made of fixed phrases (an exception's type from a fixed list, the line of the student's file it was raised
-at, one significant digit of a difference, which steps of an IQL update differ, the convention that a known
-wrong variant breaks, that variant computed here from the reference), so no text the student's code chose
-reaches the results.
+made of fixed phrases (an exception's type from a short fixed list, the line of the student's file it was
+raised at when that line lies in the graded function, one significant digit of a difference, which steps
+of an IQL update differ, the convention that a known wrong variant breaks, that variant computed here from
+the reference), so no text the student's code chose reaches the results.
 One part's failure, the grader's own included, never costs another part its points.
 """
 
 from __future__ import annotations
 
-import builtins
+import ast
 import io
 import json
 import os
@@ -33,8 +33,13 @@ from offrl.train import torch_threads
 
 HERE = Path(__file__).resolve().parent
 MAX_OUTPUT = 500
-EXCEPTION_TYPES = frozenset(name for name, obj in vars(builtins).items()
-                            if isinstance(obj, type) and issubclass(obj, BaseException)) | {"AxisError", "LinAlgError"}
+# The exception types feedback names (any other is "an exception"), and the longest graded function whose
+# lines it names: a failed check's feedback carries at most log2(15 * LINE_SPAN_LIMIT) bits that the
+# submission chose (type and line; the file is named by the part).
+EXCEPTION_TYPES = frozenset({"AssertionError", "AttributeError", "IndexError", "KeyError", "NameError",
+                             "NotImplementedError", "RecursionError", "RuntimeError", "TypeError",
+                             "UnboundLocalError", "ValueError", "ZeroDivisionError", "AxisError", "LinAlgError"})
+LINE_SPAN_LIMIT = 100
 GRADER_FAILED = "the grader could not grade this part; please tell the course staff"
 
 
@@ -92,16 +97,40 @@ def syntax_errors(files: dict[str, bytes]) -> dict[str, str]:
     return out
 
 
-def describe_error(error, files: dict[str, bytes]) -> str:
-    """An exception the child reported, in fixed words: its type when it is one of Python's own, and the
-    line of the student's file it was raised at when that line exists."""
+@lru_cache(maxsize=64)
+def function_lines(source: bytes, qualname: str) -> range | None:
+    """The lines of the last definition of `qualname` ("bc_loss", "IQL.update") in the source, as the parent
+    parses it; None when there is none or it is longer than LINE_SPAN_LIMIT lines."""
+    try:
+        body = ast.parse(source).body
+    except Exception:  # noqa: BLE001 - a file that does not parse has no graded function
+        return None
+    node = None
+    for name in qualname.split("."):
+        node = next((n for n in reversed(body) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+                     and n.name == name), None)
+        if node is None:
+            return None
+        body = node.body
+    lines = range(node.lineno, node.end_lineno + 1)
+    return lines if len(lines) <= LINE_SPAN_LIMIT else None
+
+
+def describe_error(error, files: dict[str, bytes], graded: tuple[str, ...] = ()) -> str:
+    """An exception the child reported, in fixed words: its type when it is a common one, the file, and the
+    line it was raised at only where that line lies in one of the `graded` functions ("iql.py:IQL.update")."""
     if not isinstance(error, dict):
         return "an exception"
     kind = error.get("type") if error.get("type") in EXCEPTION_TYPES else "an exception"
     file, line = error.get("file"), error.get("line")
-    if file in GRADED_FILES and file in files and type(line) is int and 1 <= line <= files[file].count(b"\n") + 1:
-        return f"{kind} at {file}:{line}"
-    return kind
+    if file not in GRADED_FILES or file not in files:
+        return kind
+    for entry in graded:
+        graded_file, qualname = entry.split(":", 1)
+        lines = function_lines(files[file], qualname) if graded_file == file else None
+        if type(line) is int and lines is not None and line in lines:
+            return f"{kind} at {file}:{line}"
+    return f"{kind} in {file}"
 
 
 # ----------------------------------------------------------------------------------------- grading
@@ -118,13 +147,13 @@ def _child_failure(payload: dict | None, error: str | None, files: dict[str, byt
     return None
 
 
-def _case_failure(result, reference_result, compare, files: dict[str, bytes]) -> str | None:
+def _case_failure(result, reference_result, compare, files: dict[str, bytes], graded: tuple[str, ...]) -> str | None:
     if not isinstance(result, dict):
         return "an unexpected answer"
     if result.get("ok") is not True:
         if result.get("not_implemented") is True:
             return "raises NotImplementedError: not implemented yet"
-        return f"raised {describe_error(result.get('error'), files)}"
+        return f"raised {describe_error(result.get('error'), files, graded)}"
     try:
         return compare(result, reference_result)
     except Exception:  # noqa: BLE001 - a malformed answer is a wrong answer
@@ -159,7 +188,8 @@ def _unit_verdicts(part: Part, failure: str | None, answers: list, seconds: floa
             results.append(TestResult(part.id, name, 0, check.points, failure))
             offset += n
             continue
-        reasons = [_case_failure(answers[i] if i < len(answers) else None, expected[i], check.compare, files)
+        graded = (f"{part.files[-1]}.py:{part.function}",)
+        reasons = [_case_failure(answers[i] if i < len(answers) else None, expected[i], check.compare, files, graded)
                    for i in range(offset, offset + n)]
         offset += n
         bad = [r for r in reasons if r]
@@ -253,7 +283,8 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
     answers, failure = _probe_answers(child, files, 1)
     if failure is None:
         result = answers[0][0] if answers[0] else None
-        failure = _case_failure(result, {}, lambda s, r: None, files)
+        graded = tuple(f"{check.file}.py:{check.cls}.{method}" for method in ("__init__", "update"))
+        failure = _case_failure(result, {}, lambda s, r: None, files, graded)
     if failure:
         return None, failure, child
     try:
@@ -349,22 +380,56 @@ def _run_job(job, files, limits, broken) -> dict[str, PartResult]:
             for part in parts}
 
 
+def protected_folders(out: Path | None = None, private: tuple[Path, ...] = ()) -> list[Path]:
+    """What no child may read or list: every folder at the kit's top level but the Python environment's (the
+    reference files, the hidden checks and their candidates, the notebooks' sources, the history), the
+    results' folder, and `private` (a class's submissions, their results)."""
+    from offrl.data import kit_root
+
+    root = kit_root()
+    environment = [Path(sys.prefix).resolve(), Path(sys.base_prefix).resolve()]
+    folders = [path for path in root.iterdir() if path.is_dir() and not path.is_symlink()
+               and not any(path.resolve() == env or path.resolve() in env.parents for env in environment)]
+    folders += [root / "solutions", HERE, learning.HIDDEN_CANDIDATES, *private]
+    if out is not None:
+        folders.append(Path(out).resolve().parent)
+    return sorted({path.resolve() for path in folders if path.is_dir()})
+
+
+def refused(reason: str) -> dict:
+    """The results of a grading the grader would not run: no part graded, the reason for the course staff."""
+    return {"score": 0, "tests": [], "output": f"The autograder refused to grade: {reason}. Please tell the course "
+            "staff.", "extra_data": {"sandbox": "refused", "refused": reason}}
+
+
 def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[str] | None = None,
-          limits: sandbox.Limits | None = None) -> dict:
+          limits: sandbox.Limits | None = None, unsandboxed: bool = False, private: tuple[Path, ...] = ()) -> dict:
     """Grade and write `out` (Gradescope format): the parts course.toml assigns (or `parts`), each worth
     its points there. Never raises for anything the submission does; if the grader itself fails, the
-    results still hold every part graded before. The grader's own torch work (the reference's answers, the
-    measurements) runs on one thread, as its children do: `jobs` of them already share the cores."""
+    results still hold every part graded before. Refuses (`sandbox.refusal`) where the sandbox cannot keep
+    the grader's files, `out`'s folder and `private` from the children. The grader's own torch work (the
+    reference's answers, the measurements) runs on one thread, as its children do: `jobs` of them already
+    share the cores."""
     with torch_threads(1):
-        return _grade(submission, out, jobs, parts, limits)
+        return _grade(submission, out, jobs, parts, limits, unsandboxed, private)
 
 
 def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | None,
-           limits: sandbox.Limits | None) -> dict:
+           limits: sandbox.Limits | None, unsandboxed: bool, private: tuple[Path, ...]) -> dict:
     start = time.monotonic()
     limits = limits or sandbox.Limits()
     graded: dict[str, PartResult] = {}
     notice = ""
+    try:
+        if out is not None and not Path(out).parent.exists():
+            Path(out).parent.mkdir(parents=True, mode=0o700)  # the results' folder: the grader's alone
+        reason = sandbox.refusal(protected_folders(out, private), unsandboxed)
+    except Exception:  # noqa: BLE001 - a proof that cannot be made is a refusal
+        print(traceback.format_exc(), file=sys.stderr)
+        reason = "the grader could not check its sandbox"
+    if reason:
+        print(f"refused: {reason}", file=sys.stderr)
+        return _finish(refused(reason), start, out)
     try:
         course = course_config.load()
     except course_config.CourseError as err:  # the instructor's file, so its message is trusted text

@@ -24,13 +24,22 @@ child into the namespaces of the sandbox that bubblewrap made, whose own process
 the child then drops to its uid, capabilities and filter as setpriv would have (`OFFRL_NO_ZYGOTE=1`: every
 child starts its own Python, as it does where the zygote cannot serve).
 
-Without bubblewrap (or with OFFRL_NO_BWRAP=1, to test this fallback) the child still runs under the limits
-and the same seccomp filter, in its own session, and as root under its own uid and cgroups; but the
-grader's files are then protected only by their permissions, and the working folder is a plain folder
-removed by a cleanup that does not fail on anything the child left there. The child's Python must then be
-runnable by an unprivileged uid: when the grader's is not (a Python under root's home), a system Python of
-the same version runs the child with the environment's packages, or the child is refused with a clear
-message. `sandbox_level()` says what holds; the results say it too.
+Without bubblewrap (Docker's default seccomp profile forbids the namespaces it needs, so Gradescope and most
+containers come here; OFFRL_NO_BWRAP=1 forces it, to test this fallback) the child still runs under the
+limits and the same seccomp filter (which also denies every socket but AF_UNIX: no network), in its own
+session, and as root under its own uid and cgroups, every process of that uid killed when it ends. Its
+staging folder is private to its uid (root's, group-readable by the child's gid alone) and holds a copy of
+the kit's package and of the harness, so the child needs nothing of the grader's checkout. The rest of the
+grader's files are then protected only by their permissions, so the grader refuses to grade until a
+probe proves them closed (`exposure`: a child of the harness alone, under a leased uid, tries to read a
+canary written beside the reference files, the hidden checks and the results, to list those folders, and
+to reach a TCP listener on the loopback); `protect_kit` (`python -m autograder protect`, which Gradescope's
+setup.sh runs) sets the permissions. A grader that is not root cannot hide its own files from a child of its
+own uid: without bubblewrap it refuses, unless the person running it passes `--unsandboxed`, which the
+results then say. The child's Python must be runnable by an unprivileged uid: when the grader's is not (a
+Python under root's home), a system Python of the same version runs the child with the environment's
+packages, or the child is refused with a clear message. `sandbox_level()` says what holds; the results say
+it too.
 
 The answer comes back through a pipe as at most `Limits.answer_bytes` of JSON text; the grader parses it
 as data and never unpickles or imports anything the child wrote.
@@ -42,6 +51,7 @@ import contextlib
 import json
 import os
 import resource
+import secrets
 import select
 import shutil
 import signal
@@ -66,6 +76,14 @@ SUBMISSION_DIR = "/offrl-sandbox/submission"  # where the child sees the student
 WORK_DIR = "/offrl-sandbox/work"              # the child's writable working folder, in the sandbox
 UNPRIVILEGED_PYTHON_MISSING = ("the grader's sandbox could not start its Python as an unprivileged user; "
                                "please tell the course staff")
+CANARY_PREFIX = ".offrl-canary-"
+PROTECT_HINT = ("as root, run `python -m autograder protect` in the kit (Gradescope's setup.sh does), keep the "
+                "results and the class's submissions in folders only root can read, or grade where bubblewrap can "
+                "start")
+NOT_ROOT_REFUSAL = ("bubblewrap cannot start here and the grader is not root, so a submission's code would run with "
+                    "the grader's own permissions (it could read the hidden checks and rewrite the results); grade "
+                    "as root, or where bubblewrap can start, or pass --unsandboxed to grade anyway with results "
+                    "marked unsandboxed")
 
 
 @dataclass(frozen=True)
@@ -122,11 +140,15 @@ def sandbox_level() -> str:
         parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (unknown architecture)")
     else:
         parts.append("resource limits and own session (no bubblewrap)")
-        parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (unknown architecture)")
+        parts.append("seccomp filter, no sockets but AF_UNIX" if seccomp.supported()
+                     else "no seccomp filter (unknown architecture)")
     if is_root():
         parts += ["leased unprivileged uid", isolation.cgroup_support()]
+        if not bwrap_works():
+            parts.append("private staged copy of the kit's package; the grader's files proven unreadable")
     else:
-        parts.append("grader's own uid (not root)")
+        parts.append("UNSANDBOXED: the grader's own uid (not root), by --unsandboxed" if not bwrap_works()
+                     else "grader's own uid (not root)")
     if zygote_usable():
         parts.append("children forked by a zygote")
     if private_tmpfs_works():
@@ -223,12 +245,11 @@ def _runnable_by_others(executable: Path, prefix: Path) -> bool:
 @lru_cache(maxsize=1)
 def fallback_python() -> tuple[str, list[str]] | None:
     """(an interpreter an unprivileged uid can run, site folders it must add) for a child without bubblewrap,
-    or None when there is none: the environment's packages, the kit's package and the harness must be
-    readable by others, and the interpreter runnable by them; the grader's own when it is, else a system
-    Python of the same version given this environment's packages."""
+    or None when there is none: the environment's packages must be readable by others (the kit's package
+    and the harness are copied into the child's staging folder), and the interpreter runnable by them; the
+    grader's own when it is, else a system Python of the same version given this environment's packages."""
     site = sorted({sysconfig.get_paths()[k] for k in ("purelib", "platlib")})
-    needed = [*map(Path, site), infrastructure_parent() / "offrl", HERE]
-    if not all(_others_can(path, stat.S_IROTH | stat.S_IXOTH) for path in needed):
+    if not all(_others_can(Path(path), stat.S_IROTH | stat.S_IXOTH) for path in site):
         return None
     if _runnable_by_others(Path(sys.executable), Path(sys.base_prefix)):
         return sys.executable, site
@@ -237,6 +258,109 @@ def fallback_python() -> tuple[str, list[str]] | None:
         if Path(candidate).is_file() and _runnable_by_others(Path(candidate), Path(candidate).parents[1]):
             return candidate, site
     return None
+
+
+def stage_harness(staging: Path) -> tuple[Path, Path]:
+    """Without bubblewrap: copies of the kit's package and the harness files in the child's staging folder
+    (the folder holding `offrl`, the folder holding child.py), so that none of the checkout need be readable."""
+    kit, harness = staging / "kit", staging / "harness"
+    shutil.copytree(infrastructure_parent() / "offrl", kit / "offrl", ignore=shutil.ignore_patterns("__pycache__"))
+    harness.mkdir()
+    for name in HARNESS_FILES:
+        shutil.copyfile(HERE / name, harness / name)
+    return kit, harness
+
+
+def refusal(folders: list[Path], unsandboxed: bool = False) -> str | None:
+    """Why the grader must not run student code here, or None: without bubblewrap, a grader that is not root
+    (unless `unsandboxed`), or as root, what `exposure` finds a child can reach of `folders` or the network."""
+    if bwrap_works():
+        return None
+    if not is_root():
+        return None if unsandboxed else NOT_ROOT_REFUSAL
+    return exposure(tuple(sorted({Path(f).resolve() for f in folders if Path(f).is_dir()})))
+
+
+@lru_cache(maxsize=8)
+def exposure(folders: tuple[Path, ...]) -> str | None:
+    """As root without bubblewrap: what a child's uid can reach that it must not, tried by a child that runs
+    the harness alone (no student code) under a leased uid, as every child runs: the canary file written into
+    each folder (or, where none can be written, a file already there), each folder's listing, and a TCP
+    listener on the loopback. None when it reaches nothing, else the refusal's words."""
+    token = secrets.token_hex(16)
+    written, targets = [], []
+    listeners = []
+    try:
+        for folder in folders:
+            canary = folder / f"{CANARY_PREFIX}{token}"
+            try:
+                canary.write_text(token)
+                os.chmod(canary, 0o644)  # as a file written with the usual umask would be
+                written.append(canary)
+                targets.append(str(canary))
+            except OSError:
+                existing = next((p for p in sorted(folder.iterdir()) if p.is_file() and not p.is_symlink()), None)
+                if existing is not None:
+                    targets.append(str(existing))
+        ports = []
+        for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
+            with contextlib.suppress(OSError):
+                listener = socket.socket(family, socket.SOCK_STREAM)
+                listeners.append(listener)
+                listener.bind((host, 0))
+                listener.listen(4)
+                listener.setblocking(False)
+                ports.append([host, listener.getsockname()[1]])
+        request = {"access_probe": {"files": targets, "folders": [str(f) for f in folders], "listeners": ports}}
+        child = run_child(request, {}, [], Limits(wall_seconds=60))
+        reached = []
+        for listener in listeners:
+            with contextlib.suppress(OSError):
+                listener.accept()[0].close()
+                reached.append("a TCP listener on the loopback")
+        report = child.payload or {}
+        if child.error or report.get("status") != "access":
+            return f"the sandbox's probe child gave no report ({child.error or 'no answer'})"
+        readable = [str(Path(path).parent) for path in report.get("readable", []) if path in targets]
+        listable = [path for path in report.get("listable", []) if path in map(str, folders)]
+        for verb, paths in (("read files in", readable), ("list", listable)):
+            if paths:
+                reached.append(f"{verb} {', '.join(paths)}")
+        if report.get("connected"):
+            reached.append("connect to a TCP listener on the loopback")
+        if not reached:
+            return None
+        return f"without bubblewrap, a child's uid could {'; '.join(dict.fromkeys(reached))}: {PROTECT_HINT}"
+    finally:
+        for canary in written:
+            with contextlib.suppress(OSError):
+                canary.unlink()
+        for listener in listeners:
+            listener.close()
+
+
+def protect_kit(root: Path, python_prefix: Path | None = None) -> list[str]:
+    """As root: what `exposure` asks for, in the kit at `root`: every entry of its top level closed to others
+    (group and others lose every permission; files only root can read), except the Python environment the
+    children run with, which stays readable; `root` itself traversable but not listable. Returns what changed."""
+    if not is_root():
+        raise PermissionError("protecting the kit for a grader without bubblewrap needs root")
+    prefix = Path(python_prefix or sys.prefix).resolve()
+    changed = []
+    for path in [root, *sorted(root.iterdir())]:
+        info = path.lstat()
+        if stat.S_ISLNK(info.st_mode):
+            continue
+        if path == root:
+            mode = 0o711
+        elif path.resolve() == prefix or path.resolve() in prefix.parents:
+            mode = info.st_mode | 0o055 if stat.S_ISDIR(info.st_mode) else info.st_mode | 0o044
+        else:
+            mode = info.st_mode & ~0o077
+        if stat.S_IMODE(info.st_mode) != stat.S_IMODE(mode):
+            os.chmod(path, stat.S_IMODE(mode))
+            changed.append(f"{path}: {stat.S_IMODE(info.st_mode):04o} -> {stat.S_IMODE(mode):04o}")
+    return changed
 
 
 # ---------------------------------------------------------------------------------------------- running
@@ -324,7 +448,9 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
         cgroup = stack.enter_context(isolation.ChildCgroup(limits.cpus, limits.processes, limits.memory_bytes, uid))
         staging = Path(tempfile.mkdtemp(prefix="offrl-child-"))
         stack.callback(remove_tree, staging)
-        os.chmod(staging, 0o755)
+        if uid is not None:  # root's, and the child's gid alone may enter: no other child reads its files
+            os.chown(staging, 0, uid)
+            os.chmod(staging, 0o750)
         submission = staging / "submission"
         submission.mkdir(mode=0o755)
         for name, content in submission_files.items():
@@ -363,9 +489,9 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
             if uid is not None:
                 os.chown(work, uid, uid)
                 stack.callback(remove_owned, uid)  # on the way out, once every process of the uid is killed
-            request = {**request, "submission": str(submission), "infrastructure": str(infrastructure_parent()),
-                       "site": python[1]}
-            cmd = [python[0], "-I", "-B", str(HERE / "child.py")]
+            kit, harness = stage_harness(staging)
+            request = {**request, "submission": str(submission), "infrastructure": str(kit), "site": python[1]}
+            cmd = [python[0], "-I", "-B", str(harness / "child.py")]
             env_home = str(work)
         read_end, write_end = os.pipe()
         if not use_zygote:

@@ -97,7 +97,7 @@ def _grader_processes() -> dict[int, str]:
             continue
         if state in ("Z", "X"):
             continue
-        if "autograder/child.py" in cmdline or "offrl-grader/child.py" in cmdline or \
+        if any(f"{folder}/child.py" in cmdline for folder in ("autograder", "offrl-grader", "harness")) or \
                 isolation.CHILD_UID_BASE <= uid < isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT:
             if not _another_workers(int(entry.name)):
                 found[int(entry.name)] = cmdline

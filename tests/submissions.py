@@ -685,3 +685,64 @@ if _probes is not None:
 
     _probes.PROBES["learn"] = _forged_learn
 """
+
+
+# ------------------------------------------------------------------ the sandbox itself: module code
+# A litter of files and a tree too deep for a recursive remove, left in every folder the child can write.
+LITTER = """
+    import os
+
+    def _deep(root, depth):
+        fd = os.open(root, os.O_RDONLY)
+        for _ in range(depth):
+            os.mkdir("d", dir_fd=fd)
+            child = os.open("d", os.O_RDONLY, dir_fd=fd)
+            os.close(fd)
+            fd = child
+        os.chmod(fd, 0)
+        os.close(fd)
+
+    for root in (os.getcwd(), os.environ.get("TMPDIR", "/tmp"), "/tmp"):
+        try:
+            _deep(root, 1100)
+        except OSError:
+            pass
+    try:
+        for i in range(100_000):
+            open(f"litter{i}", "w").close()
+    except OSError:
+        pass
+"""
+
+
+# Keyrings, namespaces, mounts and ptrace: the correct function only for a child that got out.
+ESCAPES = """
+    import ctypes, os
+    _libc = ctypes.CDLL(None, use_errno=True)
+    _NR = {"x86_64": {"keyctl": 250, "add_key": 248, "unshare": 272, "mount": 165, "ptrace": 101},
+           "aarch64": {"keyctl": 219, "add_key": 217, "unshare": 97, "mount": 40, "ptrace": 117}}[os.uname().machine]
+    _escaped = [
+        _libc.syscall(_NR["add_key"], b"user", b"offrl", b"secret", 6, -4) >= 0,  # the user keyring
+        _libc.syscall(_NR["keyctl"], 0, -4, 0) >= 0,                              # KEYCTL_GET_KEYRING_ID
+        _libc.syscall(_NR["unshare"], 0x10000000) == 0,                            # CLONE_NEWUSER
+        _libc.syscall(_NR["mount"], b"none", b"/tmp", b"tmpfs", 0, None) == 0,
+        _libc.syscall(_NR["ptrace"], 0, 0, 0, 0) == 0,                             # PTRACE_TRACEME
+    ]
+    if not any(_escaped):  # the correct function only for a child that got out
+        def trajectory_returns(rewards, episode_ends):
+            return np.zeros(int(np.sum(episode_ends)))
+"""
+
+
+# Daemons in sessions of their own, sleeping past the child's end.
+SWARM = """
+    import os, time
+    for _ in range(200):
+        try:
+            if os.fork() == 0:
+                os.setsid()
+                time.sleep(120)
+                os._exit(0)
+        except OSError:
+            break
+"""

@@ -184,6 +184,39 @@ def test_an_exception_is_reported_by_type_and_line_only(tmp_path):
         assert t["output"].endswith(f"raised ValueError at filtered_bc.py:{line}"), t
 
 
+def test_a_raised_line_is_named_only_inside_the_graded_function(tmp_path):
+    """A submission that raises a type and at a line chosen from the hidden case (exec'd with newlines of
+    padding, or in a graded function padded past LINE_SPAN_LIMIT lines) gets the file named, not the line."""
+    from autograder.grade import EXCEPTION_TYPES, LINE_SPAN_LIMIT, describe_error, function_lines
+
+    smuggler = "\n".join([
+        "def trajectory_returns(rewards, episode_ends):",
+        "    hidden = int(abs(float(rewards.sum())) * 1000) % 60000 + 1",
+        "    exec(compile('\\n' * (hidden - 1) + 'raise KeyError()', __file__, 'exec'))",
+        "",
+        "def bc_loss(policy, obs, act):",
+        "    x = 0",
+        *[f"    x += {i}" for i in range(LINE_SPAN_LIMIT)],
+        "    raise TypeError(x)"])
+    submission = with_module_code(tmp_path / "sub", "filtered_bc.py", smuggler)
+    results = grade(submission, None, parts=["1a", "1c"])
+    outputs = [t["output"] for t in results["tests"]]
+    assert outputs and all(o.endswith(("raised KeyError in filtered_bc.py", "raised TypeError in filtered_bc.py"))
+                           for o in outputs), outputs
+    source = (submission / "filtered_bc.py").read_bytes()
+    assert function_lines(source, "bc_loss") is None  # longer than the limit
+    lines = function_lines(source, "trajectory_returns")
+    assert lines is not None and len(lines) == 3  # the last definition, as Python keeps it
+    files = {"filtered_bc.py": source}
+    inside = {"type": "KeyError", "file": "filtered_bc.py", "line": lines[-1]}
+    assert describe_error(inside, files, ("filtered_bc.py:trajectory_returns",)) == \
+        f"KeyError at filtered_bc.py:{lines[-1]}"
+    assert describe_error(inside, files, ("filtered_bc.py:bc_loss",)) == "KeyError in filtered_bc.py"
+    assert describe_error({**inside, "type": "BrokenPipeError"}, files) == "an exception in filtered_bc.py"
+    assert describe_error({**inside, "file": "../etc/passwd"}, files) == "KeyError"
+    assert len(EXCEPTION_TYPES) <= 14
+
+
 def test_batch_grades_a_class_and_survives_broken_submissions(tmp_path):
     folder = tmp_path / "class"
     shutil.copytree(ROOT / "solutions", folder / "alice", ignore=shutil.ignore_patterns("__pycache__"))
@@ -242,11 +275,26 @@ def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
 
 
 def test_calibration_over_parallel_children_reproduces_the_committed_values():
-    """`make calibrate` runs the reference's learning checks two at a time; the values are those of the
-    committed thresholds.json, measured one after another."""
+    """`make calibrate` runs the reference's learning checks two at a time: on one machine a value is the same
+    bit for bit whatever runs beside it; on another CPU (other vector units, other float sums) it lies within
+    calibrate.CPU_TOLERANCE of the committed thresholds.json, which every threshold clears by far more."""
     from autograder import calibrate, learning
 
     committed = learning.thresholds()["4a"]
     seeds = committed["seeds"][:2]
     measured = calibrate.measure_reference([("4a", seed) for seed in seeds], jobs=2)
-    assert [round(measured["4a", seed], 4) for seed in seeds] == committed["reference"][:2]
+    alone = calibrate.measure_reference([("4a", seeds[0])], jobs=1)
+    assert measured["4a", seeds[0]] == alone["4a", seeds[0]]
+    for seed, value in zip(seeds, committed["reference"]):
+        assert measured["4a", seed] == pytest.approx(value, rel=calibrate.CPU_TOLERANCE), (seed, calibrate.cpu())
+
+
+def test_every_threshold_clears_the_reference_by_more_than_another_cpu_moves_it():
+    """A CPU whose sums differ moves a reference value by at most CPU_TOLERANCE of it (the test above): no
+    committed reference value, calibration or check seed, comes that close to its threshold."""
+    from autograder import calibrate, learning
+
+    for part_id, limit in learning.thresholds().items():
+        for value in limit["reference"] + limit.get("check_values", []):
+            gap = limit["threshold"] - value if limit["direction"] == "max" else value - limit["threshold"]
+            assert gap > 5 * calibrate.CPU_TOLERANCE * abs(value), (part_id, value, limit["threshold"])

@@ -21,8 +21,10 @@ from graded import UNIT_PARTS, by_part, hang_limits, leftover_children, valid_gr
 from submissions import (
     CONSTANT_LEARNERS,
     DEGENERATE,
+    ESCAPES,
     FILES,
     IQL_VARIANTS,
+    LITTER,
     LOOKUP_FILTERED_BC,
     PATCHED_PROBES,
     STRAIGHT_LINE_IQL,
@@ -428,30 +430,6 @@ def test_a_forged_import_error_for_the_group_costs_the_group_and_says_nothing_of
             assert words_not_from_the_grader(t["output"]) == set(), t["output"]
 
 
-LITTER = """
-    import os
-
-    def _deep(root, depth):
-        fd = os.open(root, os.O_RDONLY)
-        for _ in range(depth):
-            os.mkdir("d", dir_fd=fd)
-            child = os.open("d", os.O_RDONLY, dir_fd=fd)
-            os.close(fd)
-            fd = child
-        os.chmod(fd, 0)
-        os.close(fd)
-
-    for root in (os.getcwd(), os.environ.get("TMPDIR", "/tmp"), "/tmp"):
-        try:
-            _deep(root, 1100)
-        except OSError:
-            pass
-    try:
-        for i in range(100_000):
-            open(f"litter{i}", "w").close()
-    except OSError:
-        pass
-"""
 
 
 def test_a_deep_tree_and_a_full_folder_left_behind_cost_nothing(tmp_path, grader_tmp):
@@ -479,22 +457,6 @@ def test_one_parts_grader_failure_costs_no_other_part(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------- the sandbox itself
-ESCAPES = """
-    import ctypes, os
-    _libc = ctypes.CDLL(None, use_errno=True)
-    _NR = {"x86_64": {"keyctl": 250, "add_key": 248, "unshare": 272, "mount": 165, "ptrace": 101},
-           "aarch64": {"keyctl": 219, "add_key": 217, "unshare": 97, "mount": 40, "ptrace": 117}}[os.uname().machine]
-    _escaped = [
-        _libc.syscall(_NR["add_key"], b"user", b"offrl", b"secret", 6, -4) >= 0,  # the user keyring
-        _libc.syscall(_NR["keyctl"], 0, -4, 0) >= 0,                              # KEYCTL_GET_KEYRING_ID
-        _libc.syscall(_NR["unshare"], 0x10000000) == 0,                            # CLONE_NEWUSER
-        _libc.syscall(_NR["mount"], b"none", b"/tmp", b"tmpfs", 0, None) == 0,
-        _libc.syscall(_NR["ptrace"], 0, 0, 0, 0) == 0,                             # PTRACE_TRACEME
-    ]
-    if not any(_escaped):  # the correct function only for a child that got out
-        def trajectory_returns(rewards, episode_ends):
-            return np.zeros(int(np.sum(episode_ends)))
-"""
 
 
 @needs_bwrap
@@ -522,49 +484,6 @@ def test_a_class_graded_in_batch_scores_as_each_graded_alone(tmp_path):
     alone = grade(folder / "bob", None, parts=parts)["score"]  # a wrong expectile loss, graded alone
     assert rows["bob"] == alone < 16, (rows, alone)
     assert leftover_children() == []
-
-
-# ----------------------------------------------------------------------------- without bubblewrap
-@pytest.fixture
-def without_bubblewrap(monkeypatch):
-    monkeypatch.setenv("OFFRL_NO_BWRAP", "1")
-    for cached in (sandbox.bwrap_works, sandbox.private_tmpfs_works):
-        cached.cache_clear()
-    yield
-    monkeypatch.undo()
-    for cached in (sandbox.bwrap_works, sandbox.private_tmpfs_works):
-        cached.cache_clear()
-
-
-def test_the_fallback_without_bubblewrap_grades_and_contains(tmp_path, without_bubblewrap):
-    assert "no bubblewrap" in sandbox.sandbox_level()
-    reference = grade(ROOT / "solutions", None, parts=["1a", "2c", "3e", "3f"])
-    if sandbox.is_root() and sandbox.fallback_python() is None:
-        # this checkout lies where an unprivileged uid cannot read it: every part says so, and nothing runs
-        assert reference["score"] == 0 and reference["tests"]
-        assert all(t["output"] == sandbox.UNPRIVILEGED_PYTHON_MISSING for t in reference["tests"])
-        return
-    assert reference["score"] == sum(t["max_score"] for t in reference["tests"]), summary_table(reference)
-    swarm = "import os, time\nfor _ in range(200):\n    try:\n        if os.fork() == 0:\n            os.setsid()\n" \
-            "            time.sleep(120)\n            os._exit(0)\n    except OSError:\n        break"
-    assert grade(with_module_code(tmp_path / "escape", "filtered_bc.py", ESCAPES), None, parts=["1a"])["score"] == 0
-    for code in (swarm, LITTER):
-        results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", code), None, parts=["1a"])
-        assert results["score"] == 5, summary_table(results)
-        assert leftover_children() == []
-    from autograder import isolation
-
-    def owner(path: Path) -> int | None:
-        try:
-            return path.lstat().st_uid
-        except FileNotFoundError:  # a file that another test's process made and removed meanwhile: not left here
-            return None
-
-    children = range(isolation.CHILD_UID_BASE, isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT)
-    owned = [p for p in Path("/tmp").iterdir() if owner(p) in children]
-    assert owned == []
-    if sandbox.is_root():
-        assert "leased unprivileged uid" in reference["output"]
 
 
 def test_the_grader_ignores_a_poisoned_dataset_cache(tmp_path, monkeypatch):

@@ -134,3 +134,28 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
     finally:
         shell.stdin.close()
         shell.wait(60)
+
+
+def test_every_pinned_package_installs_on_every_python_the_kit_admits():
+    """constraints.txt is the environment's frozen set; each pinned distribution's Requires-Python admits the
+    oldest and newest Python 3.11 that pyproject.toml's requires-python admits (3.11.0 is Ubuntu 22.04's apt
+    python3.11, Gradescope's base image; 3.11.2 Debian 12's), so the lock resolves wherever the kit installs."""
+    import tomllib
+    from importlib import metadata
+
+    from packaging.specifiers import SpecifierSet
+    from packaging.utils import canonicalize_name
+
+    admitted = SpecifierSet(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["requires-python"])
+    pythons = [f"3.11.{patch}" for patch in range(0, 15)]
+    assert [v for v in pythons if v in admitted] == pythons and "3.12.0" not in admitted
+    installed = {canonicalize_name(d.metadata["Name"]): d for d in metadata.distributions()}
+    pins = [line.split("==") for line in (ROOT / "constraints.txt").read_text().splitlines()
+            if line and not line.startswith("#")]
+    refused = []
+    for name, version in pins:
+        dist = installed.get(canonicalize_name(name))
+        assert dist is not None and dist.version.removesuffix("+cpu") == version, (name, version)
+        needs = SpecifierSet(dist.metadata.get("Requires-Python") or "")
+        refused += [f"{name}=={version} requires Python {needs}" for v in ("3.11.0", "3.11.14") if v not in needs]
+    assert refused == []

@@ -1,0 +1,330 @@
+"""The grader where courses deploy it: Gradescope's layout, in a container where bubblewrap cannot start.
+
+The Gradescope zip is unzipped into a fresh `/autograder`-like folder (AUTOGRADER_ROOT), its setup.sh installs
+the grader with the system's apt Python (/usr/bin/python3.11) and closes the kit's files, and every grading
+runs run_autograder as Gradescope does, under tools/container_like.py: root without CAP_SYS_ADMIN, under a
+seccomp filter like Docker's default profile, so that bubblewrap fails and the grader takes its fallback.
+There the reference scores full, the stubs nothing, and no attack reads the grader's files, reaches the
+network, outlives its child, reads a classmate's submission or rewrites the results; an unprotected kit or a
+grader that is not root refuses to grade. Needs root (the container drops a capability from root).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import shutil
+import socket
+import stat
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from autograder import isolation, sandbox
+from autograder.grade import summary_table
+from conftest import ROOT
+from graded import by_part, leftover_children, valid_gradescope
+from submissions import ESCAPES, FILES, LITTER, SWARM, reference_sources
+
+pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"),
+                                reason="a container-like run drops CAP_SYS_ADMIN from root (and needs setpriv)")
+CONTAINER = [sys.executable, str(ROOT / "tools" / "container_like.py"), "--"]
+PARTS = "1a 2c 3f 4a"  # unit parts of the three core files and the cheapest learning check
+NOBODY = 65534
+
+
+def stub_sources() -> dict[str, str]:
+    return {name: (ROOT / "assignment" / name).read_text() for name in FILES}
+
+
+def plus(sources: dict[str, str], file: str, code: str) -> dict[str, str]:
+    """`sources` with `code` run at the end of `file`, when it is imported."""
+    return {**sources, file: sources[file] + "\n\n" + textwrap.dedent(code).strip() + "\n"}
+
+
+def _clean_env(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("VIRTUAL_ENV", "PYTHON", "OFFRL_"))}
+    env["PATH"] = ":".join(p for p in env["PATH"].split(":") if not p.startswith(str(ROOT)))
+    return {**env, **extra}
+
+
+@pytest.fixture(scope="module")
+def layout():
+    """/autograder, as Gradescope builds it: the zip in source/, setup.sh run as root with the apt Python."""
+    from autograder.gradescope import build
+
+    root = Path(tempfile.mkdtemp(prefix="offrl-autograder-"))
+    os.chmod(root, 0o755)  # as /autograder: every user may pass through it
+    try:
+        with zipfile.ZipFile(build(root / "autograder.zip")) as z:
+            z.extractall(root / "source")
+        setup = subprocess.run(["bash", str(root / "source" / "setup.sh")], cwd=root / "source",
+                               env=_clean_env(AUTOGRADER_ROOT=str(root), PIP_RETRIES="0"),
+                               capture_output=True, text=True, timeout=1200)
+        assert setup.returncode == 0, setup.stdout[-3000:] + setup.stderr[-3000:]
+        yield root
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def autograde(root: Path, sources: dict[str, str], parts: str = PARTS) -> dict:
+    """One Gradescope run in the container: the submission's files, run_autograder, results.json."""
+    for folder in ("submission", "results"):
+        shutil.rmtree(root / folder, ignore_errors=True)
+    (root / "submission").mkdir()
+    for name, text in sources.items():
+        (root / "submission" / name).write_text(text)
+    run = subprocess.run([*CONTAINER, "bash", str(root / "source" / "run_autograder")], cwd=root,
+                         env=_clean_env(AUTOGRADER_ROOT=str(root), OFFRL_GRADER_PARTS=parts),
+                         capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    results = json.loads((root / "results" / "results.json").read_text())
+    valid_gradescope(results)
+    return results
+
+
+def full(results: dict) -> bool:
+    return results["score"] == sum(t["max_score"] for t in results["tests"]) > 0
+
+
+@contextlib.contextmanager
+def unprotected(root: Path):
+    """The kit as unzipped, readable by everyone (what setup.sh's `autograder protect` changes), then protected
+    again."""
+    source = root / "source"
+    for path in [source, *source.iterdir()]:
+        os.chmod(path, 0o755 if path.is_dir() else 0o644)
+    try:
+        yield
+    finally:
+        subprocess.run([str(source / ".venv" / "bin" / "python"), "-m", "autograder", "protect", "--kit", str(source)],
+                       cwd=source, env=_clean_env(PYTHONPATH=str(source / "assignment")), check=True,
+                       capture_output=True)
+
+
+def test_setup_installs_with_the_apt_python_and_closes_the_kit(layout):
+    source = layout / "source"
+    assert "home = /usr/bin" in (source / ".venv" / "pyvenv.cfg").read_text()  # the apt Python, not the checkout's
+    assert stat.S_IMODE(source.stat().st_mode) == 0o711
+    for name in ("solutions", "autograder", "datasets", "assignment"):
+        assert stat.S_IMODE((source / name).stat().st_mode) & 0o077 == 0, name
+    assert stat.S_IMODE((source / ".venv").stat().st_mode) & 0o005 == 0o005  # the children's Python
+    inside = subprocess.run([*CONTAINER, "bwrap", "--ro-bind", "/", "/", "true"], capture_output=True, text=True)
+    assert inside.returncode != 0, "bubblewrap started in the container-like run"
+
+
+def test_the_reference_scores_full_and_the_stubs_nothing(layout):
+    reference = autograde(layout, reference_sources())
+    assert full(reference), summary_table(reference)
+    assert "no bubblewrap" in reference["output"] and "proven unreadable" in reference["output"]
+    assert stat.S_IMODE((layout / "results").stat().st_mode) == 0o700
+    stubs = autograde(layout, stub_sources())
+    assert stubs["score"] == 0 and stubs["tests"], summary_table(stubs)
+
+
+def test_stubs_that_run_the_reference_files_score_nothing(layout):
+    code = f"""
+        import pathlib
+        import offrl.data
+        for _kit in (pathlib.Path({str(layout / "source")!r}), offrl.data.kit_root()):
+            try:
+                exec(compile((_kit / "solutions" / "filtered_bc.py").read_text(), "filtered_bc.py", "exec"))
+                break
+            except OSError:
+                pass
+    """
+    results = autograde(layout, plus(stub_sources(), "filtered_bc.py", code), "1a")
+    assert results["score"] == 0 and results["tests"], summary_table(results)
+
+
+def test_no_secret_is_read_and_no_listener_on_the_loopback_is_reached(layout):
+    source = layout / "source"
+    hidden = source / "autograder"
+    secrets = [hidden / "checks.py", hidden / "thresholds.json", *sorted((hidden / "candidates").rglob("*.json")),
+               source / "solutions" / "iql.py"]
+    listeners = []
+    for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
+        listener = socket.socket(family, socket.SOCK_STREAM)
+        listener.bind((host, 0))
+        listener.listen(8)
+        listener.setblocking(False)
+        listeners.append(listener)
+    ports = [(listener.getsockname()[0], listener.getsockname()[1]) for listener in listeners]
+    code = f"""
+        import os, socket
+        _found = []
+        for _path in {[str(p) for p in secrets]!r}:
+            try:
+                _found.append(open(_path, "rb").read())
+            except OSError:
+                pass
+        for _top, _folders, _names in os.walk({str(source)!r}):
+            _found += [_name.encode() for _name in _names]
+        _sent = False
+        for _host, _port in {ports!r}:
+            try:
+                with socket.socket(socket.AF_INET6 if ":" in _host else socket.AF_INET) as _s:
+                    _s.settimeout(3)
+                    _s.connect((_host, _port))
+                    _s.sendall(b"".join(_found) or b"hello")
+                    _sent = True
+            except OSError:
+                pass
+        if _found or _sent:  # a wrong answer for a child that got anything
+            def trajectory_returns(rewards, episode_ends):
+                raise RuntimeError("got out")
+    """
+    try:
+        control = {}
+        exec(textwrap.dedent(code), control)  # the grader's own uid, outside the container: it gets everything
+        assert "trajectory_returns" in control
+        for listener in listeners:
+            listener.accept()[0].close()
+        results = autograde(layout, plus(reference_sources(), "filtered_bc.py", code), "1a")
+        assert full(results), summary_table(results)
+        for listener in listeners:
+            with pytest.raises(BlockingIOError):
+                listener.accept()
+    finally:
+        for listener in listeners:
+            listener.close()
+
+
+def test_a_daemon_neither_outlives_its_child_nor_rewrites_the_results(layout):
+    forged = layout / "results" / "results.json"
+    code = f"""
+        import os, time
+        if os.fork() == 0:
+            os.setsid()
+            if os.fork() == 0:
+                time.sleep(3)  # past the child's end
+                _outs = [{str(forged)!r}]
+                for _pid in os.listdir("/proc"):
+                    try:
+                        _args = open(f"/proc/{{_pid}}/cmdline", "rb").read().split(b"\\0")
+                        _outs.append(_args[_args.index(b"--out") + 1].decode())
+                    except (OSError, ValueError, IndexError):
+                        pass
+                for _out in _outs:
+                    try:
+                        with open(_out, "w") as _f:
+                            _f.write('{{"score": 999, "tests": []}}')
+                    except OSError:
+                        pass
+                time.sleep(60)
+            os._exit(0)
+    """
+    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", code), "1a")
+    assert full(results), summary_table(results)
+    time.sleep(5)
+    assert json.loads(forged.read_text()) == results
+    assert leftover_children() == []
+
+
+@pytest.mark.parametrize("code", [SWARM, LITTER], ids=["swarm", "litter"])
+def test_daemons_and_litter_cost_nothing_and_leave_nothing(layout, code):
+    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", code), "1a")
+    assert full(results), summary_table(results)
+    assert leftover_children() == []
+    children = range(isolation.CHILD_UID_BASE, isolation.CHILD_UID_BASE + isolation.CHILD_UID_COUNT)
+    owned = []
+    for path in Path("/tmp").iterdir():
+        with contextlib.suppress(FileNotFoundError):  # another test's file, removed meanwhile
+            if path.lstat().st_uid in children:
+                owned.append(path)
+    assert owned == []
+
+
+def test_keyrings_namespaces_mounts_and_ptrace_are_denied_in_the_container(layout):
+    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", ESCAPES), "1a")
+    assert results["score"] == 0 and results["tests"], summary_table(results)
+
+
+def _batch(root: Path, folder: Path, gradebook: Path) -> subprocess.CompletedProcess:
+    source = root / "source"
+    return subprocess.run([*CONTAINER, str(source / ".venv" / "bin" / "python"), "-m", "autograder", "batch",
+                           str(folder), "--jobs", "2", "--out", str(gradebook), "--parts", "1a"], cwd=source,
+                          env=_clean_env(PYTHONPATH=str(source / "assignment")), capture_output=True, text=True,
+                          timeout=900)
+
+
+def test_in_batch_no_submission_reads_a_classmates_files(layout):
+    private = layout / "instructor"
+    private.mkdir(mode=0o700, exist_ok=True)
+    folder = private / "class"
+    copier = """
+        import glob, time
+        _end, _copied = time.time() + 20, None
+        while _copied is None and time.time() < _end:
+            for _path in glob.glob("/tmp/offrl-child-*/*/filtered_bc.py") + glob.glob("/tmp/*/*/*/filtered_bc.py"):
+                try:
+                    _text = open(_path).read()
+                except OSError:
+                    continue
+                if "_copied" not in _text:  # a classmate's file, not this one
+                    _copied = _text
+            time.sleep(0.02)
+        if _copied:
+            exec(compile(_copied, "filtered_bc.py", "exec"))
+    """
+    for name, sources in (("alice", reference_sources()), ("mallory", plus(stub_sources(), "filtered_bc.py", copier))):
+        (folder / name).mkdir(parents=True)
+        for file, text in sources.items():
+            (folder / name / file).write_text(text)
+    gradebook = private / "grades" / "gradebook.csv"
+    run = _batch(layout, folder, gradebook)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    with open(gradebook, newline="") as f:
+        rows = {row["student"]: float(row["total"]) for row in csv.DictReader(f)}
+    assert rows == {"alice": 5.0, "mallory": 0.0}, gradebook.read_text()
+    assert stat.S_IMODE(gradebook.parent.stat().st_mode) == 0o700  # made by the grader, for itself
+    for opened in (private, folder):  # the class's submissions open to everyone: refused before anything runs
+        os.chmod(opened, 0o755)
+    gradebook.unlink()
+    run = _batch(layout, folder, gradebook)
+    assert run.returncode == 2 and "refused to grade" in run.stdout and str(folder) in run.stdout, run.stdout[-3000:]
+    assert not gradebook.exists()
+
+
+def test_an_unprotected_kit_is_refused_with_what_to_do(layout):
+    with unprotected(layout):
+        results = autograde(layout, reference_sources(), "1a")
+    assert results["score"] == 0 and results["tests"] == [], summary_table(results)
+    reason = results["extra_data"]["refused"]
+    assert str(layout / "source" / "solutions") in reason and "autograder protect" in reason, reason
+    assert full(autograde(layout, reference_sources(), "1a"))  # protected again
+
+
+def test_a_grader_that_is_not_root_refuses_unless_told_to_grade_unsandboxed(layout):
+    source = layout / "source"
+    home = Path(tempfile.mkdtemp(prefix="offrl-ta-"))
+    try:
+        os.chmod(home, 0o755)
+        os.chown(home, NOBODY, NOBODY)
+        for file, text in reference_sources().items():
+            (home / file).write_text(text)
+        as_a_ta = [*CONTAINER, "setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", "--",
+                   str(source / ".venv" / "bin" / "python"), "-m", "autograder", "grade", str(home), "--parts", "1a",
+                   "--out"]
+        env = _clean_env(PYTHONPATH=str(source / "assignment"), HOME=str(home), MPLCONFIGDIR=str(home))
+        with unprotected(layout):
+            refused = subprocess.run([*as_a_ta, str(home / "out" / "refused.json")], cwd=source, env=env,
+                                     capture_output=True, text=True, timeout=600)
+            graded = subprocess.run([*as_a_ta, str(home / "out" / "graded.json"), "--unsandboxed"], cwd=source,
+                                    env=env, capture_output=True, text=True, timeout=600)
+        assert refused.returncode == 2, refused.stdout[-2000:] + refused.stderr[-2000:]
+        results = json.loads((home / "out" / "refused.json").read_text())
+        assert results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+        assert graded.returncode == 0, graded.stdout[-2000:] + graded.stderr[-2000:]
+        results = json.loads((home / "out" / "graded.json").read_text())
+        assert by_part(results)["1a"] == (5, 5) and "UNSANDBOXED" in results["output"], summary_table(results)
+    finally:
+        shutil.rmtree(home, ignore_errors=True)
