@@ -141,7 +141,8 @@ def _child_failure(payload: dict | None, error: str | None, files: dict[str, byt
     if status == "import_error":
         file = payload.get("file")
         where = file if file in GRADED_FILES else "a student file"
-        return f"{where} does not import: it raised {describe_error(payload.get('error'), files)}"
+        raised = describe_error(payload.get("error"), files).removesuffix(f" in {file}")
+        return f"{where} does not import: it raised {raised}"
     if status != "ok" or not isinstance(payload.get("results"), list):
         return "the answer had an unexpected form"
     return None

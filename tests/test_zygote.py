@@ -14,7 +14,7 @@ import pytest
 from autograder import sandbox
 from autograder.grade import grade, summary_table
 from conftest import ROOT
-from graded import leftover_children, words_not_from_the_grader
+from graded import by_part, leftover_children, words_not_from_the_grader
 from submissions import with_module_code
 
 pytestmark = pytest.mark.skipif(not sandbox.zygote_usable(), reason="the zygote serves a root grader with bubblewrap")
@@ -109,9 +109,11 @@ def test_a_forked_child_holds_no_credential_descriptor_or_view_a_started_one_lac
 def test_a_child_that_kills_all_it_can_reach_ends_nothing(tmp_path, own_zygote):
     killer = with_module_code(tmp_path / "killer", "filtered_bc.py", "import os, signal\nos.kill(-1, signal.SIGKILL)")
     # as in a started child's sandbox, no process there may be signalled (the sandbox's PID 1 aside): the kill
-    # raises ProcessLookupError, which costs its own file's part only
+    # raises ProcessLookupError (not a type feedback names), which costs its own file's part only
     results = grade(killer, None, parts=["1a", "3a"])
-    assert results["score"] == 6 and "ProcessLookupError" in json.dumps(results), summary_table(results)
+    assert results["score"] == 6, summary_table(results)
+    assert by_part(results)["1a"][0] == 0 and all(t["output"].endswith(
+        "filtered_bc.py does not import: it raised an exception") for t in results["tests"] if t["number"] == "1a")
     assert own_zygote.proc.poll() is None and not own_zygote.disabled
     assert grade(ROOT / "solutions", None, parts=PARTS)["score"] == 43
     assert leftover_children() == []
