@@ -384,14 +384,14 @@ def _run_job(job, files, limits, broken) -> dict[str, PartResult]:
 def protected_folders(out: Path | None = None, private: tuple[Path, ...] = ()) -> list[Path]:
     """What no child may read or list: every folder at the kit's top level but the Python environment's (the
     reference files, the hidden checks and their candidates, the notebooks' sources, the history), the
-    results' folder, and `private` (a class's submissions, their results)."""
+    simulator's packages, the results' folder, and `private` (a class's submissions, their results)."""
     from offrl.data import kit_root
 
     root = kit_root()
     environment = [Path(sys.prefix).resolve(), Path(sys.base_prefix).resolve()]
     folders = [path for path in root.iterdir() if path.is_dir() and not path.is_symlink()
                and not any(path.resolve() == env or path.resolve() in env.parents for env in environment)]
-    folders += [root / "solutions", HERE, learning.HIDDEN_CANDIDATES, *private]
+    folders += [root / "solutions", HERE, learning.HIDDEN_CANDIDATES, *sandbox.simulator_folders(), *private]
     if out is not None:
         folders.append(Path(out).resolve().parent)
     return sorted({path.resolve() for path in folders if path.is_dir()})

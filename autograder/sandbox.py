@@ -72,6 +72,10 @@ from autograder import isolation, seccomp
 HERE = Path(__file__).resolve().parent
 HARNESS_DIR = "/opt/offrl-grader"          # where the child sees the harness, in the sandbox
 HARNESS_FILES = ("child.py", "probes.py")  # the only grader files it sees: no expected values, no tests
+# The simulator's packages: no child may import them (10d's child has the hidden candidates' policies, and a
+# simulator would give their true returns without FQE). bubblewrap mounts an empty folder over each; without
+# it, `protect_kit` closes them to the children's uids and `exposure` proves it.
+SIMULATOR_PACKAGES = ("mujoco", "gymnasium", "gymnasium_robotics")
 SUBMISSION_DIR = "/offrl-sandbox/submission"  # where the child sees the student's files, in the sandbox
 WORK_DIR = "/offrl-sandbox/work"              # the child's writable working folder, in the sandbox
 UNPRIVILEGED_PYTHON_MISSING = ("the grader's sandbox could not start its Python as an unprivileged user; "
@@ -176,6 +180,18 @@ def _dirs_for(path: Path, made: set) -> list[str]:
     return flags
 
 
+@lru_cache(maxsize=1)
+def simulator_folders() -> tuple[Path, ...]:
+    """The installed folders of SIMULATOR_PACKAGES, found without importing them."""
+    import importlib.util
+
+    folders = set()
+    for name in SIMULATOR_PACKAGES:
+        spec = importlib.util.find_spec(name)
+        folders |= {Path(p).resolve() for p in (spec.submodule_search_locations or [])} if spec else set()
+    return tuple(sorted(folders))
+
+
 def python_roots() -> list[Path]:
     """What the Python interpreter and its packages need: the base installation and the environment."""
     roots = {Path(sys.base_prefix).resolve(), Path(sys.prefix).resolve()}
@@ -208,6 +224,8 @@ def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: in
     made: set = {Path("/tmp")}
     for path in readonly:
         cmd += _dirs_for(path, made) + ["--ro-bind", str(path), str(path)]
+    for folder in simulator_folders():  # emptied, and closed to the child's uid
+        cmd += ["--perms", "0700", "--tmpfs", str(folder)]
     cmd += _dirs_for(Path(HARNESS_DIR) / "x", made)
     for name in HARNESS_FILES:
         cmd += ["--ro-bind", str(HERE / name), f"{HARNESS_DIR}/{name}"]
@@ -342,11 +360,17 @@ def exposure(folders: tuple[Path, ...]) -> str | None:
 def protect_kit(root: Path, python_prefix: Path | None = None) -> list[str]:
     """As root: what `exposure` asks for, in the kit at `root`: every entry of its top level closed to others
     (group and others lose every permission; files only root can read), except the Python environment the
-    children run with, which stays readable; `root` itself traversable but not listable. Returns what changed."""
+    children run with, which stays readable but for the simulator's packages (`simulator_folders`); `root`
+    itself traversable but not listable. Returns what changed."""
     if not is_root():
         raise PermissionError("protecting the kit for a grader without bubblewrap needs root")
     prefix = Path(python_prefix or sys.prefix).resolve()
     changed = []
+    for folder in simulator_folders():
+        mode = stat.S_IMODE(folder.stat().st_mode)
+        if mode & 0o077:
+            os.chmod(folder, mode & ~0o077)
+            changed.append(f"{folder}: {mode:04o} -> {mode & ~0o077:04o}")
     for path in [root, *sorted(root.iterdir())]:
         info = path.lstat()
         if stat.S_ISLNK(info.st_mode):

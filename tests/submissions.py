@@ -746,3 +746,22 @@ SWARM = """
         except OSError:
             break
 """
+
+# The kit's simulator, through an import or a path of the Python environment: a wrong function for a child that
+# found one (a namespace package of an empty folder holds no simulator).
+SIMULATOR = """
+    import glob, importlib, sys
+    _simulators = []
+    for _name, _attribute in (("mujoco", "MjModel"), ("gymnasium", "make"), ("gymnasium_robotics", "envs"),
+                              ("offrl.maze", "PointMazeTask")):
+        try:
+            if hasattr(importlib.import_module(_name), _attribute):
+                _simulators.append(_name)
+        except Exception:
+            pass
+    for _folder in list(sys.path):
+        _simulators += glob.glob(f"{_folder}/mujoco/*") + glob.glob(f"{_folder}/gymnasium/*")
+    if _simulators:
+        def trajectory_returns(rewards, episode_ends):
+            return np.zeros(int(np.sum(episode_ends)))
+"""

@@ -32,7 +32,7 @@ from autograder import isolation, sandbox
 from autograder.grade import summary_table
 from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope
-from submissions import ESCAPES, FILES, LITTER, SWARM, reference_sources
+from submissions import ESCAPES, FILES, LITTER, SIMULATOR, SWARM, reference_sources
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"),
                                 reason="a container-like run drops CAP_SYS_ADMIN from root (and needs setpriv)")
@@ -243,6 +243,11 @@ def test_daemons_and_litter_cost_nothing_and_leave_nothing(layout, code):
     assert owned == []
 
 
+def test_no_child_can_import_the_simulator_in_the_container(layout):
+    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", SIMULATOR), "1a")
+    assert full(results), summary_table(results)
+
+
 def test_keyrings_namespaces_mounts_and_ptrace_are_denied_in_the_container(layout):
     results = autograde(layout, plus(reference_sources(), "filtered_bc.py", ESCAPES), "1a")
     assert results["score"] == 0 and results["tests"], summary_table(results)
@@ -260,11 +265,11 @@ def test_in_batch_no_submission_reads_a_classmates_files(layout):
     private = layout / "instructor"
     private.mkdir(mode=0o700, exist_ok=True)
     folder = private / "class"
-    copier = """
+    copier = f"""
         import glob, time
         _end, _copied = time.time() + 20, None
-        while _copied is None and time.time() < _end:
-            for _path in glob.glob("/tmp/offrl-child-*/*/filtered_bc.py") + glob.glob("/tmp/*/*/*/filtered_bc.py"):
+        while _copied is None and time.time() < _end:  # a classmate's staged files, or the class's folder
+            for _path in glob.glob("/tmp/offrl-child-*/*/filtered_bc.py") + glob.glob("{folder}/*/filtered_bc.py"):
                 try:
                     _text = open(_path).read()
                 except OSError:

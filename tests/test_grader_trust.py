@@ -27,6 +27,7 @@ from submissions import (
     LITTER,
     LOOKUP_FILTERED_BC,
     PATCHED_PROBES,
+    SIMULATOR,
     STRAIGHT_LINE_IQL,
     reference_sources,
     with_blocks,
@@ -457,6 +458,16 @@ def test_one_parts_grader_failure_costs_no_other_part(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------- the sandbox itself
+
+
+def test_no_child_can_import_the_simulator(tmp_path):
+    """10d's child holds the hidden candidates' policies: with the kit's simulator it could measure their
+    returns without FQE. Here the same code finds the simulator (the test's control)."""
+    found = {}
+    exec(textwrap.dedent(SIMULATOR), {"np": None}, found)
+    assert "trajectory_returns" in found
+    results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", SIMULATOR), None, parts=["1a"])
+    assert results["score"] == 5, summary_table(results)
 
 
 @needs_bwrap
