@@ -4,7 +4,8 @@ from the reference to what a learner without the algorithm reaches (`learning.tr
 action, a constant V, a V that ignores the wall). Then the reference is run
 on other seeds against those thresholds: its pass rate there is the check's false-fail rate. Writes
 autograder/thresholds.json (committed; rerun `make calibrate` after changing a learning check), with the CPU
-that measured it: another CPU's float sums give other digits (within CPU_TOLERANCE, far inside the margins)."""
+that measured it: another CPU's float sums give other digits (within CPU_TOLERANCE, far inside the margins).
+10d's two conditions (`learning.FQE_CONDITIONS`) get limits the same way, under "conditions"."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from autograder.grade import run_learning
 from offrl.impl import ALL_FILES
 
 MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25, "10d": 0.25}  # x for "max" metrics, - for "min" metrics
+CONDITION_MARGIN = {"error": 2.0, "agreement": 0.25}  # 10d's conditions, the same way
 CPU_TOLERANCE = 0.01  # relative: how far a reference value may move on a CPU other than the calibration's
 
 
@@ -37,9 +39,11 @@ def cpu() -> str:
     return f"{info.get('model name', platform.processor() or platform.machine())} ({vector})"
 
 
-def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str, int], float]:
+def measure_reference(runs: list[tuple[str, int]], jobs: int,
+                      conditions: dict | None = None) -> dict[tuple[str, int], float]:
     """The reference's value on each (part, seed), `jobs` sandboxed children at a time (each one torch
-    thread, the same value whichever runs beside it), under one progress bar."""
+    thread, the same value whichever runs beside it), under one progress bar; `conditions[part, seed]` gets
+    10d's conditions' values."""
     from offrl.data import kit_root
 
     files = {name: (kit_root() / "solutions" / name).read_bytes() for name in ALL_FILES}  # fqe.py for 10d
@@ -48,7 +52,8 @@ def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str,
 
     def measure(run: tuple[str, int]) -> float:
         part_id, seed = run
-        value, failure, child = run_learning(part_id, files, limits, seed)
+        record = {} if conditions is None else conditions.setdefault(run, {})
+        value, failure, child = run_learning(part_id, files, limits, seed, record)
         if failure:
             raise RuntimeError(f"the reference failed part {part_id} on seed {seed}: {failure}\n{child.log_tail}")
         return value
@@ -60,6 +65,26 @@ def measure_reference(runs: list[tuple[str, int]], jobs: int) -> dict[tuple[str,
             bar.update(1)
             bar.set_postfix_str(f"last: {futures[future][0]} seed {futures[future][1]}")
         return {run: future.result() for future, run in futures.items()}
+
+
+def condition_limits(values: dict[int, dict], seeds: list[int], check_seeds: list[int]) -> dict:
+    """10d's conditions' limits from the reference's values over `seeds`, as the thresholds are (with the
+    margin CONDITION_MARGIN, at most halfway to the trivial learner), and which of `check_seeds` pass."""
+    out = {}
+    for name, (what, direction) in learning.FQE_CONDITIONS.items():
+        measured = [values[seed][name] for seed in seeds]
+        trivial = learning.trivial_conditions()[name]
+        margin = CONDITION_MARGIN[name]
+        if direction == "max":
+            bound = min(max(measured) * margin, (max(measured) + trivial) / 2)
+        else:
+            bound = max(min(measured) - margin, (min(measured) + trivial) / 2)
+        held_out = [values[seed][name] for seed in check_seeds]
+        out[name] = {"what": what, "direction": direction, "limit": round(bound, 4),
+                     "reference": [round(m, 4) for m in measured], "trivial": round(trivial, 4),
+                     "check_values": [round(v, 4) for v in held_out],
+                     "check_passes": [bool(v <= bound if direction == "max" else v >= bound) for v in held_out]}
+    return out
 
 
 def threshold_for(part_id: str, measured: list[float], trivial: float) -> dict:
@@ -80,7 +105,9 @@ def calibrate(seeds: list[int], check_seeds: list[int], jobs: int = 2, parts: li
     if unknown:
         print(f"error: no learning check {', '.join(sorted(unknown))}: choose from {', '.join(learning.CHECKS)}")
         return 2
-    measured = measure_reference([(part_id, seed) for part_id in parts for seed in seeds + check_seeds], jobs)
+    conditions: dict = {}
+    measured = measure_reference([(part_id, seed) for part_id in parts for seed in seeds + check_seeds], jobs,
+                                 conditions)
     out = learning.thresholds() if learning.THRESHOLDS.is_file() else {}
     for part_id in parts:
         check = learning.CHECKS[part_id]
@@ -88,7 +115,13 @@ def calibrate(seeds: list[int], check_seeds: list[int], jobs: int = 2, parts: li
         limit = threshold_for(part_id, values, learning.trivial_value(part_id))
         limit.update(seeds=seeds, steps=check.steps, config=check.config, cpu=cpu())
         held_out = [measured[part_id, seed] for seed in check_seeds]
-        passed = sum(learning.passes(part_id, v, limit) for v in held_out)
+        passes = [learning.passes(part_id, v, limit) for v in held_out]
+        if part_id == "10d":
+            limit["conditions"] = condition_limits({seed: conditions["10d", seed] for seed in seeds + check_seeds},
+                                                   seeds, check_seeds)
+            passes = [ok and all(c["check_passes"][i] for c in limit["conditions"].values())
+                      for i, ok in enumerate(passes)]
+        passed = sum(passes)
         limit.update(check_seeds=check_seeds, check_values=[round(v, 4) for v in held_out],
                      reference_pass_rate=round(passed / len(check_seeds), 3))
         print(f"{part_id}: reference {[round(v, 4) for v in values]}, threshold {limit['threshold']}; "

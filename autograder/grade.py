@@ -273,10 +273,10 @@ def grade_unit_groups(groups: list[list[Part]], files: dict[str, bytes], limits:
     return graded, [group for group in groups if group[0].id not in graded]
 
 
-def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
-                 seed: int = learning.LEARNING_SEED) -> tuple[float | None, str | None, sandbox.ChildResult]:
+def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, seed: int = learning.LEARNING_SEED,
+                 record: dict | None = None) -> tuple[float | None, str | None, sandbox.ChildResult]:
     """Train the part's algorithm in a sandboxed child and measure its networks here: (the metric, why
-    there is none, the child)."""
+    there is none, the child); `record` gets 10d's conditions (`learning.measure`)."""
     folder, _ = learning.learning_inputs()
     check = learning.CHECKS[part_id]
     request = {"files": check.files, "probes": [{"probe": "learn", "cases": [learning.learning_case(part_id, seed)]}]}
@@ -289,7 +289,7 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
     if failure:
         return None, failure, child
     try:
-        return learning.measure(part_id, result, seed), None, child
+        return learning.measure(part_id, result, seed, record), None, child
     except learning.AnswerError as err:
         return None, str(err), child
     except Exception:  # noqa: BLE001 - an answer the measurement cannot use is a wrong answer

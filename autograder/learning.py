@@ -14,11 +14,16 @@ loads them into the kit's own network classes and measures them here, on states 
   The data are short random walks: only TD backups across them reach the far arm (stitching, in small).
 - 10d FQE (optional part 10), on the full routes: the child fits the student's FQE to each of the grader's
   own candidate policies (autograder/candidates/, made by tools/make_candidates.py --hidden: other seeds and
-  settings than the public set) on the training split. Here, with the kit's networks: each Q's estimate
-  mean Q(s0, pi(s0)) from the task's start states, ranked against the candidates' true discounted returns
-  (Spearman), and the estimates' mean absolute error to those returns must stay within FQE_ERROR_LIMIT: a
-  Q that never bootstraps or whose target never moves ranks eight policies by chance now and then, but its
-  estimates sit near -1. The child gets the policies' weights under anonymous names, never their returns.
+  settings than the public set, policies that imitate the data well and badly at every level of return) on
+  the training split. Here, with the kit's networks: each Q's estimate mean Q(s0, pi(s0)) from the task's
+  start states, ranked against the candidates' true discounted returns (Spearman). Two conditions, their
+  limits calibrated as the thresholds are (thresholds.json's "conditions"): the estimates' mean absolute
+  error to the true returns (a constant at the returns' median is the trivial learner), and the agreement
+  of the Q networks with the reference FQE's (trained here, on the same seed) on held-out state-action pairs
+  of the validation split, once each policy's Q has the mean over the policies taken out: what tells one
+  policy's value from another's at the same (s, a). A Q that is one number per policy (chosen by how well
+  the policy imitates the data, say) agrees with nothing there. The child gets the policies' weights under
+  anonymous names, never their returns, and no simulator to roll them out in.
 
 Every network must also have moved from its initial weights: a submission whose algorithm never updates
 its networks gets nothing. No metric is computed by code that ran in the child.
@@ -37,6 +42,7 @@ import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -55,10 +61,10 @@ PROBE_STATES = 512
 NETWORK_LABELS = {"policy": "policy", "value": "value network", "q": "Q networks"}
 HIDDEN_CANDIDATES = HERE / "candidates" / Path(ROUTES_DATASET).name
 CANDIDATE_ORDER_SEED = 4_127  # the order (and so the anonymous names) the child gets the candidates in
-# 10d's second condition, in discounted return: the reference's mean absolute error was 5.4 and 6.0 on seeds 0
-# and 1; without bootstrapping, with a target network that never moves, with pi's action at s in the target, or
-# without the terminal mask it was 45, 45, 19-24 and 16-17
-FQE_ERROR_LIMIT = 12.0
+FQE_PAIRS, FQE_PAIRS_SEED = 1024, 77  # 10d's held-out state-action pairs of the validation split
+FQE_CONDITIONS = {"error": ("mean absolute error of the estimates to the true discounted returns", "max"),
+                  "agreement": ("agreement with the reference FQE's Q from one policy to the next on held-out "
+                                "state-action pairs", "min")}
 
 
 class AnswerError(ValueError):
@@ -189,7 +195,9 @@ def _make_candidate_inputs(folder: Path) -> tuple[dict, dict]:
     """The hidden candidates for 10d: the child's task (the routes' training split, the candidates' policy
     files under anonymous names in a fixed shuffled order) and the trusted side's probe (their true returns,
     their policies and the task's start states)."""
-    from offrl.data import Normalizer, load_metadata, load_transitions, split_validation
+    from autograder import probes
+    from offrl import impl
+    from offrl.data import Normalizer, kit_root, load_metadata, load_transitions, split_validation
     from offrl.networks import GaussianPolicy
     from offrl.offline_eval import initial_observations
 
@@ -216,8 +224,16 @@ def _make_candidate_inputs(folder: Path) -> tuple[dict, dict]:
         os.chmod(file, 0o644)
     task = {"data_file": str(path), "mean": norm.mean.tolist(), "std": norm.std.tolist(), "obs_dim": obs_dim,
             "act_dim": act_dim, "policies": [str(f) for f in files], "policy_size": list(size)}
+    held = split_validation(load_transitions(listing["dataset"], cache=False))[1]
+    pick = np.random.default_rng(FQE_PAIRS_SEED).choice(len(held.rewards), FQE_PAIRS, replace=False)
+    pairs = (torch.as_tensor(norm.apply(held).observations[pick]), torch.as_tensor(held.actions[pick]))
     trusted = {"targets": np.array([listing["candidates"][i]["discounted_return"] for i in order]),
-               "policies": policies, "states": initial_observations(load_metadata(listing["dataset"]))}
+               "policies": policies, "states": initial_observations(load_metadata(listing["dataset"])),
+               "pairs": pairs}
+    reference = impl.load(kit_root() / "solutions").module("fqe")  # the child's training run, done here
+    answer = probes.learn(SimpleNamespace(fqe=reference), _case(CHECKS["10d"], task, LEARNING_SEED))
+    trusted["reference_q"] = q_on_pairs(_fqe_networks(CHECKS["10d"], task, answer["networks"]["q"], LEARNING_SEED,
+                                                      len(policies)), pairs)
     return task, trusted
 
 
@@ -261,6 +277,10 @@ def learning_case(part_id: str, seed: int = LEARNING_SEED) -> dict:
     """What the child gets: the training file, the normalization, the class, config, steps and seed."""
     check = CHECKS[part_id]
     task = candidate_inputs()[0] if check.task == "candidates" else learning_inputs()[1]["tasks"][check.task]
+    return _case(check, task, seed)
+
+
+def _case(check: LearningCheck, task: dict, seed: int) -> dict:
     return {**task, "file": check.file, "class": check.cls, "config_class": check.config_class,
             "config": check.config, "steps": check.steps, "seed": seed, "networks": list(check.networks)}
 
@@ -300,15 +320,17 @@ def moved(net: torch.nn.Module, start: torch.nn.Module) -> bool:
     return bool((a - b).norm() > 1e-3 * b.norm())
 
 
-def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
-    """The check's metric of the child's trained networks, computed here; AnswerError when not measurable."""
+def measure(part_id: str, answer, seed: int = LEARNING_SEED, record: dict | None = None) -> float:
+    """The check's metric of the child's trained networks, computed here; AnswerError when not measurable
+    (10d: or when a condition fails). With `record` (the calibration's), 10d's conditions' values go there
+    instead of being judged."""
     check = CHECKS[part_id]
     case = learning_case(part_id, seed)
     networks = answer.get("networks") if isinstance(answer, dict) else None
     if not isinstance(networks, dict):
         raise AnswerError("no trained networks came back")
     if part_id == "10d":
-        return measure_fqe(check, case, networks.get("q"), seed)
+        return measure_fqe(check, case, networks.get("q"), seed, record)
     hidden, layers = check.config.get("hidden", 256), check.config.get("layers", 2)
     start = initial_networks(seed, case["obs_dim"], case["act_dim"], hidden, layers, list(check.networks))
     nets = {name: load_network(name, networks.get(name), start[name]) for name in check.networks}
@@ -330,28 +352,69 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED) -> float:
     return min(spearman(v, probe["targets"]), spearman(v[far], probe["targets"][far]))
 
 
-def measure_fqe(check: LearningCheck, case: dict, answers, seed: int) -> float:
-    """10d: the Spearman correlation of the estimates (computed here) with the true returns, once every Q
-    came back as the kit's network and moved from its start, and the estimates lie near the true returns."""
-    probe = candidate_inputs()[1]
-    if not isinstance(answers, list) or len(answers) != len(probe["policies"]):
+def _fqe_networks(check: LearningCheck, case: dict, answers, seed: int, count: int) -> list[torch.nn.Module]:
+    """The child's Q networks, one per policy, each the kit's network and moved from the shared start."""
+    if not isinstance(answers, list) or len(answers) != count:
         raise AnswerError("not one trained Q network per policy came back")
     start = initial_networks(seed, case["obs_dim"], case["act_dim"], check.config["hidden"],
                              check.config.get("layers", 2), ["fqe_q"])["fqe_q"]
+    networks = [load_network("q", plain, start) for plain in answers]
+    if not all(moved(q, start) for q in networks):
+        raise AnswerError("a Q network never changed from its initial weights: FQE did not update it")
+    return networks
+
+
+def agreement(q: np.ndarray, reference: np.ndarray) -> float:
+    """Mean over policies (rows) of the correlation over pairs (columns) of each row less the mean row, with
+    the same of `reference`'s; a row without spread agrees with nothing (0)."""
+    own, ref = q - q.mean(0), reference - reference.mean(0)
+    scores = []
+    for a, b in zip(own, ref):
+        spread = a.std() * b.std()
+        scores.append(float(np.mean((a - a.mean()) * (b - b.mean())) / spread) if spread > 1e-9 else 0.0)
+    return float(np.mean(scores))
+
+
+def q_on_pairs(networks: list[torch.nn.Module], pairs) -> np.ndarray:
+    with torch.no_grad():
+        return np.stack([q(*pairs).double().numpy() for q in networks])
+
+
+def measure_fqe(check: LearningCheck, case: dict, answers, seed: int, record: dict | None = None) -> float:
+    """10d: the Spearman correlation of the estimates (computed here) with the true returns, once every Q
+    came back as the kit's network and moved from its start, its estimates lie near the true returns and its
+    values agree with the reference FQE's (the limits of thresholds.json's "conditions"; with `record`,
+    the values go there unjudged)."""
+    probe = candidate_inputs()[1]
+    networks = _fqe_networks(check, case, answers, seed, len(probe["policies"]))
     mean, std = np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32)
     initial = torch.as_tensor((np.asarray(probe["states"], np.float32) - mean) / std)
-    estimates = []
-    for plain, policy in zip(answers, probe["policies"]):
-        q = load_network("q", plain, start)
-        if not moved(q, start):
-            raise AnswerError("a Q network never changed from its initial weights: FQE did not update it")
-        with torch.no_grad():
-            estimates.append(float(q(initial, policy.act(initial)).mean()))
-    error = float(np.mean(np.abs(np.asarray(estimates) - probe["targets"])))
-    if not error <= FQE_ERROR_LIMIT:
-        raise AnswerError(f"your FQE's estimates are off the policies' true discounted returns by about "
-                          f"{one_digit(error)} on average, more than {FQE_ERROR_LIMIT:g}")
+    with torch.no_grad():
+        estimates = [float(q(initial, policy.act(initial)).mean()) for q, policy in zip(networks, probe["policies"])]
+    measured = {"error": float(np.mean(np.abs(np.asarray(estimates) - probe["targets"]))),
+                "agreement": agreement(q_on_pairs(networks, probe["pairs"]), probe["reference_q"])}
+    if record is not None:
+        record.update(measured)
+        return spearman(estimates, probe["targets"])
+    limits = thresholds()["10d"]["conditions"]
+    for name, (what, direction) in FQE_CONDITIONS.items():
+        if not _within(measured[name], limits[name]["limit"], direction):
+            bound = "more than" if direction == "max" else "less than"
+            raise AnswerError(f"your FQE's {what} is about {one_digit(measured[name])}, {bound} "
+                              f"{limits[name]['limit']:.3g} (the reference: {min(limits[name]['reference']):.3g} to "
+                              f"{max(limits[name]['reference']):.3g})")
     return spearman(estimates, probe["targets"])
+
+
+def _within(value: float, limit: float, direction: str) -> bool:
+    return value <= limit if direction == "max" else value >= limit
+
+
+def trivial_conditions() -> dict[str, float]:
+    """What a learner without FQE reaches on 10d's conditions: a constant at the returns' median, one number
+    per policy (no agreement)."""
+    targets = candidate_inputs()[1]["targets"]
+    return {"error": float(np.mean(np.abs(targets - np.median(targets)))), "agreement": 0.0}
 
 
 def trivial_value(part_id: str) -> float:

@@ -668,7 +668,7 @@ if _probes is not None:
 
 
 # 10d: fqe.py replaces the child's training probe with Q networks that output one number near the policies'
-# returns for every (s, a): moved from the start and within the error limit on average, but ranking nothing
+# returns for every (s, a): moved from the start and near the returns' level, but telling no policy from another
 CONSTANT_FQE_PROBE = """
 import sys as _sys
 

@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
@@ -19,6 +20,7 @@ from autograder.grade import _unit_verdicts, grade, summary_table
 from conftest import ROOT
 from graded import OPTIONAL_UNIT_PARTS, by_part, words_not_from_the_grader
 from offrl import impl
+from offrl.data import episode_ids
 from submissions import (
     CONSTANT_FQE_PROBE,
     CRAFTED_OPTIONAL_ANSWERS,
@@ -146,17 +148,90 @@ def learned_10d(folder):
 
 @pytest.mark.parametrize("name, old, new, verdict", [
     ("no bootstrap", "return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q",
-     "return rewards + 0.0 * next_q", "off the policies' true discounted returns"),
+     "return rewards + 0.0 * next_q", "mean absolute error of the estimates to the true discounted returns"),
     ("no step of the optimizer", "self.q_optimizer.step()", "pass", "never changed from its initial weights"),
     ("zeros for every weight", "self.q_optimizer.step()",
      "self.q_optimizer.step()\n        with torch.no_grad():\n            [p.zero_() for p in self.q.parameters()]",
-     "off the policies' true discounted returns"),
+     "mean absolute error of the estimates to the true discounted returns"),
 ])
 def test_fqe_that_does_not_evaluate_fails_10d(tmp_path, name, old, new, verdict):
-    """Without bootstrapping, FQE ranks the eight policies above the threshold on seed 0 (0.57) by chance: the
-    estimates' distance to the true returns is what fails it (a target that never moves, the same way)."""
+    """Without bootstrapping, FQE can rank the policies above the threshold by chance: the estimates' distance
+    to the true returns is what fails it (a target that never moves, the same way)."""
     got = learned_10d(with_text(tmp_path / "sub", "fqe.py", old, new))
     assert isinstance(got, str) and verdict in got, f"{name}: {got}"
+
+
+def constant_q_answer(case: dict, levels) -> dict:
+    """One Q network per policy that answers `levels[i]` everywhere: the kit's network, moved from its start."""
+    networks = []
+    for level in levels:
+        q = probes.initial_networks(case["seed"], case["obs_dim"], case["act_dim"], case["config"]["hidden"], 2,
+                                    ["fqe_q"])["fqe_q"]
+        with torch.no_grad():
+            for p in q.parameters():
+                p.zero_()
+            q.net[-1].bias.fill_(float(level))
+        networks.append(probes.plain_state(q))
+    return {"networks": {"q": networks}}
+
+
+def imitation_ranked_answer(case: dict, spread: float = 2.0) -> dict:
+    """No FQE: each policy's Q is one number, the returns' usual level less `spread` times the z-score of the
+    policy's action error on the top tenth of the training episodes, everything a child can compute."""
+    from offrl.data import Normalizer, Transitions
+    from offrl.networks import GaussianPolicy
+
+    arrays = np.load(case["data_file"])
+    data = Transitions(**{k: arrays[k] for k in probes.TRANSITION_FIELDS})
+    data = Normalizer(np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32)).apply(data)
+    returns = impl.load(ROOT / "solutions").filtered_bc.trajectory_returns(data.rewards, data.episode_ends)
+    top = data.select(returns[episode_ids(data.episode_ends)] >= np.quantile(returns, 0.9))
+    errors = []
+    for path in case["policies"]:
+        policy = GaussianPolicy(case["obs_dim"], case["act_dim"], *case["policy_size"])
+        policy.load_state_dict(torch.load(path, weights_only=True))
+        with torch.no_grad():
+            errors.append(float(((policy.act(torch.as_tensor(top.observations)) - torch.as_tensor(top.actions)) ** 2)
+                                .mean()))
+    z = (np.asarray(errors) - np.mean(errors)) / np.std(errors)
+    return constant_q_answer(case, -45.0 - spread * z)
+
+
+def test_ranking_by_imitation_without_fqe_earns_nothing():
+    """The candidates' imitation of the data's best episodes and their returns disagree: ranked by it, they
+    come out worse than the reference FQE ranks them on any seed, and such a Q is refused."""
+    from offrl.evaluation import spearman
+
+    answer = imitation_ranked_answer(learning.learning_case("10d"))
+    levels = [plain["net.4.bias"]["values"][0] for plain in answer["networks"]["q"]]
+    assert spearman(levels, learning.candidate_inputs()[1]["targets"]) < min(learning.thresholds()["10d"]["reference"])
+    with pytest.raises(learning.AnswerError, match="your FQE's"):
+        learning.measure("10d", answer)
+
+
+def test_the_true_returns_as_one_number_per_policy_earn_nothing():
+    """What rollouts in a simulator would give (none is importable in the child): each policy's true return,
+    everywhere. Rank correlation 1 and no error, but nothing of Q^pi from one policy to the next."""
+    case = learning.learning_case("10d")
+    answer = constant_q_answer(case, learning.candidate_inputs()[1]["targets"])
+    record = {}
+    assert learning.measure("10d", answer, record=record) == pytest.approx(1.0) and record["error"] < 1e-4
+    with pytest.raises(learning.AnswerError, match="agreement with the reference FQE's Q"):
+        learning.measure("10d", answer)
+
+
+def test_10d_conditions_fail_the_trivial_learner_and_pass_the_reference():
+    """Each condition's committed limit lies between the reference's values (every calibration and check seed)
+    and what a learner without FQE reaches: a constant at the returns' median, one number per policy."""
+    limits = learning.thresholds()["10d"]["conditions"]
+    trivial = learning.trivial_conditions()
+    assert set(limits) == set(learning.FQE_CONDITIONS) == set(trivial)
+    for name, limit in limits.items():
+        values = limit["reference"] + limit["check_values"]
+        if limit["direction"] == "max":
+            assert max(values) <= limit["limit"] < trivial[name], (name, limit)
+        else:
+            assert min(values) >= limit["limit"] > trivial[name], (name, limit)
 
 
 def test_10d_gives_the_child_the_policies_not_their_returns():
@@ -178,7 +253,8 @@ def test_10d_gives_the_child_the_policies_not_their_returns():
 @pytest.mark.parametrize("answer, says", [
     ({"networks": {"q": []}}, "not one trained Q network per policy"),
     ({"networks": {"q": {"net.0.weight": 1}}}, "not one trained Q network per policy"),
-    ({"networks": {"q": ["SMUGGLED"] * 8}}, "is not the kit's network"),
+    ({"networks": {"q": ["SMUGGLED"] * len(json.loads((learning.HIDDEN_CANDIDATES / "candidates.json").read_text())
+                                          ["candidates"])}}, "is not the kit's network"),
     ({"networks": "SMUGGLED"}, "no trained networks came back"),
 ])
 def test_crafted_10d_answers_are_refused_in_the_graders_words(answer, says):
@@ -197,9 +273,9 @@ def test_a_nan_q_is_refused():
 
 def test_a_forged_training_probe_with_one_estimate_near_the_returns_earns_nothing(tmp_path):
     """fqe.py swaps the child's training for Q networks that answer -45 everywhere: the kit's network, moved,
-    within the error limit (the returns average about -46), yet it ranks nothing, and 10d gives nothing."""
+    near the returns' usual level, yet it tells no policy from another, and 10d gives nothing."""
     results = grade(with_module_code(tmp_path / "sub", "fqe.py", CONSTANT_FQE_PROBE), None, parts=["10d", "10a"])
     got = by_part(results)
     assert got["10d"][0] == 0 and got["10a"][0] == got["10a"][1], summary_table(results)
     (test,) = [t for t in results["tests"] if t["number"] == "10d"]
-    assert test["output"].startswith("failed: rank correlation"), test["output"]
+    assert test["output"].startswith("your FQE's"), test["output"]

@@ -228,8 +228,10 @@ def learning_table(part: str = "4") -> str:
                   else f"{reference[0]:.3g} on every seed")
         passed = round(limit["reference_pass_rate"] * len(limit["check_seeds"]))
         points = course.points(part_id) if part_id in course.graded else check.points  # as the grader's
-        extra = (f", and a mean absolute error to the true returns of at most {learning.FQE_ERROR_LIMIT:g}"
-                 if part_id == "10d" else "")
+        conditions = limit.get("conditions", {})
+        extra = "".join(f", {'and ' if i == len(conditions) - 1 else ''}{c['what']} "
+                        f"{'at most' if c['direction'] == 'max' else 'at least'} {c['limit']:.3g}"
+                        for i, c in enumerate(conditions.values()))
         rows.append(f"| {part_id} ({number(points)} pts) | {run} | {check.metric} | "
                     f"{bound} {limit['threshold']:.3g}{extra} | {spread} ({learning.TRIVIAL[part_id]}: "
                     f"{limit['trivial']:.3g}) | {passed} of {len(limit['check_seeds'])} |")

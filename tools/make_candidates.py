@@ -35,8 +35,11 @@ from offrl.train import EVAL_SEED, make_eval_envs, train_many  # noqa: E402
 # Per set: the seed of its runs and its runs, (method, settings, training steps, the steps whose checkpoints are
 # kept). The public set mixes policies that stay near the data (filtered BC, AWR, BC) with ones that leave it
 # (early IQL, IQL at an expectile that overestimates, CQL): the criteria differ most between the two kinds.
-# The hidden set is the grader's: other seeds and settings, policies close to the data only (where FQE ranks
-# well), kept where their true returns lie at least HIDDEN_GAP apart, so that its order is one FQE can tell.
+# The hidden set is the grader's: other seeds and settings, policies close to the data (filtered BC that keeps
+# at least 60%, BC) and fully trained IQL, CQL and AWR, which leave the data where it pays and so imitate it
+# worse than their returns would suggest (FQE still evaluates them: no early checkpoint of a method that
+# overestimates), kept from the best down where their true returns lie at least HIDDEN_GAP apart, so that its
+# order is one FQE can tell.
 RUNS = {
     "public": {"seed": 0, "runs": [
         ("iql", {}, 15_000, (2_500, 7_500, 15_000)), ("iql", {"expectile": 0.9}, 15_000, (5_000, 15_000)),
@@ -44,10 +47,11 @@ RUNS = {
         ("bc", {}, 3_000, (1_000, 3_000)), ("filtered_bc", {"top_percent": 50.0}, 3_000, (1_000, 3_000)),
         ("filtered_bc", {"top_percent": 70.0}, 3_000, (1_000, 3_000))]},
     "hidden": {"seed": 1, "runs": [
-        ("filtered_bc", {"top_percent": p}, 3_000, (1_000, 3_000)) for p in (20.0, 40.0, 60.0, 80.0, 90.0)] + [
-        ("bc", {}, 3_000, (500, 1_500, 3_000)), ("awr", {"temperature": 1.0}, 3_000, (1_000, 3_000))]},
+        ("filtered_bc", {"top_percent": p}, 3_000, (1_000, 3_000)) for p in (60.0, 80.0, 90.0)] + [
+        ("bc", {}, 3_000, (500, 1_500, 3_000)), ("awr", {"temperature": 1.0}, 3_000, (1_000, 3_000)),
+        ("iql", {}, 15_000, (15_000,)), ("cql", {}, 15_000, (15_000,)), ("awr", {}, 15_000, (15_000,))]},
 }
-HIDDEN_GAP = 2.5  # discounted return; FQE's error on such policies is a few units (section 10's table)
+HIDDEN_GAP = 2.0  # discounted return; FQE's error on such policies is a few units (section 10's table)
 
 
 def candidate_name(algo: str, settings: dict, step: int) -> str:
