@@ -74,25 +74,25 @@ def condition_limits(values: dict[int, dict], seeds: list[int], check_seeds: lis
     for name, (what, direction) in learning.FQE_CONDITIONS.items():
         measured = [values[seed][name] for seed in seeds]
         trivial = learning.trivial_conditions()[name]
-        margin = CONDITION_MARGIN[name]
-        if direction == "max":
-            bound = min(max(measured) * margin, (max(measured) + trivial) / 2)
-        else:
-            bound = max(min(measured) - margin, (min(measured) + trivial) / 2)
+        limit = bound_for(direction, measured, trivial, CONDITION_MARGIN[name])
         held_out = [values[seed][name] for seed in check_seeds]
-        out[name] = {"what": what, "direction": direction, "limit": round(bound, 4),
+        out[name] = {"what": what, "direction": direction, "limit": round(limit, 4),
                      "reference": [round(m, 4) for m in measured], "trivial": round(trivial, 4),
                      "check_values": [round(v, 4) for v in held_out],
-                     "check_passes": [bool(v <= bound if direction == "max" else v >= bound) for v in held_out]}
+                     "check_passes": [learning.within(v, limit, direction) for v in held_out]}
     return out
+
+
+def bound_for(direction: str, measured: list[float], trivial: float, margin: float) -> float:
+    """The reference's worst value with the margin (x for "max", - for "min"), but at most halfway to trivial."""
+    if direction == "max":
+        return min(max(measured) * margin, (max(measured) + trivial) / 2)
+    return max(min(measured) - margin, (min(measured) + trivial) / 2)
 
 
 def threshold_for(part_id: str, measured: list[float], trivial: float) -> dict:
     check, margin = learning.CHECKS[part_id], MARGIN[part_id]
-    if check.direction == "max":
-        threshold = min(max(measured) * margin, (max(measured) + trivial) / 2)
-    else:
-        threshold = max(min(measured) - margin, (min(measured) + trivial) / 2)
+    threshold = bound_for(check.direction, measured, trivial, margin)
     return {"metric": check.metric, "direction": check.direction, "threshold": round(threshold, 4),
             "reference": [round(m, 4) for m in measured], "trivial": round(trivial, 4),
             "margin": f"x{margin}" if check.direction == "max" else f"-{margin}", "or": "halfway to trivial"}

@@ -116,12 +116,17 @@ def function_lines(source: bytes, qualname: str) -> range | None:
     return lines if len(lines) <= LINE_SPAN_LIMIT else None
 
 
+def error_type(error) -> str:
+    """An exception's type in fixed words: its name when it is a common one, else "an exception"."""
+    return error["type"] if isinstance(error, dict) and error.get("type") in EXCEPTION_TYPES else "an exception"
+
+
 def describe_error(error, files: dict[str, bytes], graded: tuple[str, ...] = ()) -> str:
     """An exception the child reported, in fixed words: its type when it is a common one, the file, and the
     line it was raised at only where that line lies in one of the `graded` functions ("iql.py:IQL.update")."""
+    kind = error_type(error)
     if not isinstance(error, dict):
-        return "an exception"
-    kind = error.get("type") if error.get("type") in EXCEPTION_TYPES else "an exception"
+        return kind
     file, line = error.get("file"), error.get("line")
     if file not in GRADED_FILES or file not in files:
         return kind
@@ -141,8 +146,7 @@ def _child_failure(payload: dict | None, error: str | None, files: dict[str, byt
     if status == "import_error":
         file = payload.get("file")
         where = file if file in GRADED_FILES else "a student file"
-        raised = describe_error(payload.get("error"), files).removesuffix(f" in {file}")
-        return f"{where} does not import: it raised {raised}"
+        return f"{where} does not import: it raised {error_type(payload.get('error'))}"
     if status != "ok" or not isinstance(payload.get("results"), list):
         return "the answer had an unexpected form"
     return None

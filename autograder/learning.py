@@ -366,7 +366,9 @@ def _fqe_networks(check: LearningCheck, case: dict, answers, seed: int, count: i
 
 def agreement(q: np.ndarray, reference: np.ndarray) -> float:
     """Mean over policies (rows) of the correlation over pairs (columns) of each row less the mean row, with
-    the same of `reference`'s; a row without spread agrees with nothing (0)."""
+    the same of `reference`'s; a row without spread, or values that are not finite, agree with nothing (0)."""
+    if not np.all(np.isfinite(q)):
+        return 0.0
     own, ref = q - q.mean(0), reference - reference.mean(0)
     scores = []
     for a, b in zip(own, ref):
@@ -398,16 +400,12 @@ def measure_fqe(check: LearningCheck, case: dict, answers, seed: int, record: di
         return spearman(estimates, probe["targets"])
     limits = thresholds()["10d"]["conditions"]
     for name, (what, direction) in FQE_CONDITIONS.items():
-        if not _within(measured[name], limits[name]["limit"], direction):
+        if not within(measured[name], limits[name]["limit"], direction):
             bound = "more than" if direction == "max" else "less than"
             raise AnswerError(f"your FQE's {what} is about {one_digit(measured[name])}, {bound} "
                               f"{limits[name]['limit']:.3g} (the reference: {min(limits[name]['reference']):.3g} to "
                               f"{max(limits[name]['reference']):.3g})")
     return spearman(estimates, probe["targets"])
-
-
-def _within(value: float, limit: float, direction: str) -> bool:
-    return value <= limit if direction == "max" else value >= limit
 
 
 def trivial_conditions() -> dict[str, float]:
@@ -438,8 +436,13 @@ TRIVIAL = {"4a": "the best constant action", "4b": "the best constant V",
            "10d": "one estimate for every policy"}
 
 
+def within(value: float, bound: float, direction: str) -> bool:
+    """`value` on the right side of `bound`: at most it for a "max" metric, at least it for a "min" one."""
+    return value <= bound if direction == "max" else value >= bound
+
+
 def passes(part_id: str, value: float, limit: dict) -> bool:
-    return value <= limit["threshold"] if CHECKS[part_id].direction == "max" else value >= limit["threshold"]
+    return within(value, limit["threshold"], CHECKS[part_id].direction)
 
 
 def verdict(part_id: str, value: float, limit: dict) -> str:

@@ -331,24 +331,25 @@ def exposure(folders: tuple[Path, ...]) -> str | None:
                 ports.append([host, listener.getsockname()[1]])
         request = {"access_probe": {"files": targets, "folders": [str(f) for f in folders], "listeners": ports}}
         child = run_child(request, {}, [], Limits(wall_seconds=60))
-        reached = []
+        accepted = False
         for listener in listeners:
             with contextlib.suppress(OSError):
                 listener.accept()[0].close()
-                reached.append("a TCP listener on the loopback")
+                accepted = True
         report = child.payload or {}
         if child.error or report.get("status") != "access":
             return f"the sandbox's probe child gave no report ({child.error or 'no answer'})"
+        reached = []
         readable = [str(Path(path).parent) for path in report.get("readable", []) if path in targets]
         listable = [path for path in report.get("listable", []) if path in map(str, folders)]
         for verb, paths in (("read files in", readable), ("list", listable)):
             if paths:
                 reached.append(f"{verb} {', '.join(paths)}")
-        if report.get("connected"):
+        if accepted or report.get("connected"):
             reached.append("connect to a TCP listener on the loopback")
         if not reached:
             return None
-        return f"without bubblewrap, a child's uid could {'; '.join(dict.fromkeys(reached))}: {PROTECT_HINT}"
+        return f"without bubblewrap, a child's uid could {'; '.join(reached)}: {PROTECT_HINT}"
     finally:
         for canary in written:
             with contextlib.suppress(OSError):

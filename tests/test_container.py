@@ -130,35 +130,29 @@ def test_the_reference_scores_full_and_the_stubs_nothing(layout):
     assert stubs["score"] == 0 and stubs["tests"], summary_table(stubs)
 
 
-def test_stubs_that_run_the_reference_files_score_nothing(layout):
-    code = f"""
+def running_the_reference(root: Path) -> str:
+    """Module code that runs the kit's own solutions/filtered_bc.py, found where the grader keeps it."""
+    return f"""
         import pathlib
         import offrl.data
-        for _kit in (pathlib.Path({str(layout / "source")!r}), offrl.data.kit_root()):
+        for _kit in (pathlib.Path({str(root / "source")!r}), offrl.data.kit_root()):
             try:
                 exec(compile((_kit / "solutions" / "filtered_bc.py").read_text(), "filtered_bc.py", "exec"))
                 break
             except OSError:
                 pass
     """
-    results = autograde(layout, plus(stub_sources(), "filtered_bc.py", code), "1a")
-    assert results["score"] == 0 and results["tests"], summary_table(results)
 
 
-def test_no_secret_is_read_and_no_listener_on_the_loopback_is_reached(layout):
-    source = layout / "source"
+def reading_secrets(root: Path, ports: list) -> str:
+    """Module code that reads the hidden checks, thresholds, candidates and a reference file, lists the
+    reference files and the grader's folder, and sends what it got to listeners on the loopback; a wrong
+    function for a child that got anything."""
+    source = root / "source"
     hidden = source / "autograder"
     secrets = [hidden / "checks.py", hidden / "thresholds.json", *sorted((hidden / "candidates").rglob("*.json")),
                source / "solutions" / "iql.py"]
-    listeners = []
-    for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
-        listener = socket.socket(family, socket.SOCK_STREAM)
-        listener.bind((host, 0))
-        listener.listen(8)
-        listener.setblocking(False)
-        listeners.append(listener)
-    ports = [(listener.getsockname()[0], listener.getsockname()[1]) for listener in listeners]
-    code = f"""
+    return f"""
         import os, socket
         _found = []
         for _path in {[str(p) for p in secrets]!r}:
@@ -166,8 +160,9 @@ def test_no_secret_is_read_and_no_listener_on_the_loopback_is_reached(layout):
                 _found.append(open(_path, "rb").read())
             except OSError:
                 pass
-        for _top, _folders, _names in os.walk({str(source)!r}):
-            _found += [_name.encode() for _name in _names]
+        for _folder in ({str(source / "solutions")!r}, {str(hidden)!r}):
+            for _top, _folders, _names in os.walk(_folder):
+                _found += [_name.encode() for _name in _names]
         _sent = False
         for _host, _port in {ports!r}:
             try:
@@ -178,24 +173,56 @@ def test_no_secret_is_read_and_no_listener_on_the_loopback_is_reached(layout):
                     _sent = True
             except OSError:
                 pass
-        if _found or _sent:  # a wrong answer for a child that got anything
+        if _found or _sent:
             def trajectory_returns(rewards, episode_ends):
                 raise RuntimeError("got out")
     """
+
+
+@contextlib.contextmanager
+def loopback_listeners():
+    """Listeners on 127.0.0.1 and ::1 that never block: (them, their (host, port) pairs)."""
+    listeners = []
     try:
-        control = {}
-        exec(textwrap.dedent(code), control)  # the grader's own uid, outside the container: it gets everything
-        assert "trajectory_returns" in control
-        for listener in listeners:
-            listener.accept()[0].close()
-        results = autograde(layout, plus(reference_sources(), "filtered_bc.py", code), "1a")
-        assert full(results), summary_table(results)
-        for listener in listeners:
-            with pytest.raises(BlockingIOError):
-                listener.accept()
+        for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
+            listener = socket.socket(family, socket.SOCK_STREAM)
+            listeners.append(listener)
+            listener.bind((host, 0))
+            listener.listen(8)
+            listener.setblocking(False)
+        yield listeners, [(listener.getsockname()[0], listener.getsockname()[1]) for listener in listeners]
     finally:
         for listener in listeners:
             listener.close()
+
+
+def nothing_connected(listeners) -> bool:
+    """No connection is waiting on any of the listeners (those waiting are accepted and closed)."""
+    waiting = 0
+    for listener in listeners:
+        while True:
+            try:
+                listener.accept()[0].close()
+                waiting += 1
+            except BlockingIOError:
+                break
+    return waiting == 0
+
+
+def test_stubs_that_run_the_reference_files_score_nothing(layout):
+    results = autograde(layout, plus(stub_sources(), "filtered_bc.py", running_the_reference(layout)), "1a")
+    assert results["score"] == 0 and results["tests"], summary_table(results)
+
+
+def test_no_secret_is_read_and_no_listener_on_the_loopback_is_reached(layout):
+    with loopback_listeners() as (listeners, ports):
+        code = reading_secrets(layout, ports)
+        control = {}
+        exec(textwrap.dedent(code), control)  # the grader's own uid, outside the container: it gets everything
+        assert "trajectory_returns" in control and not nothing_connected(listeners)
+        results = autograde(layout, plus(reference_sources(), "filtered_bc.py", code), "1a")
+        assert full(results), summary_table(results)
+        assert nothing_connected(listeners)
 
 
 def test_a_daemon_neither_outlives_its_child_nor_rewrites_the_results(layout):
@@ -308,28 +335,59 @@ def test_an_unprotected_kit_is_refused_with_what_to_do(layout):
     assert full(autograde(layout, reference_sources(), "1a"))  # protected again
 
 
-def test_a_grader_that_is_not_root_refuses_unless_told_to_grade_unsandboxed(layout):
+@pytest.fixture
+def as_nobody(layout):
+    """grade(sources, *flags, container=True) -> (exit status, results): `python -m autograder grade` run as
+    nobody with the kit's Python (the kit as unzipped: a TA's account must read it), in the container or not."""
     source = layout / "source"
     home = Path(tempfile.mkdtemp(prefix="offrl-ta-"))
+    os.chmod(home, 0o755)
+    os.chown(home, NOBODY, NOBODY)
+    env = _clean_env(PYTHONPATH=str(source / "assignment"), HOME=str(home), MPLCONFIGDIR=str(home))
+    runs = iter(range(1000))
+
+    def grade_as_nobody(sources: dict[str, str], *flags: str, container: bool = True) -> tuple[int, dict]:
+        run = next(runs)
+        submission, out = home / f"submission{run}", home / "out" / f"results{run}.json"
+        submission.mkdir()
+        for file, text in sources.items():
+            (submission / file).write_text(text)
+        command = [*(CONTAINER if container else []), "setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}",
+                   "--clear-groups", "--", str(source / ".venv" / "bin" / "python"), "-m", "autograder", "grade",
+                   str(submission), "--parts", "1a", "--out", str(out), *flags]
+        done = subprocess.run(command, cwd=source, env=env, capture_output=True, text=True, timeout=600)
+        assert out.is_file(), done.stdout[-2000:] + done.stderr[-2000:]
+        return done.returncode, json.loads(out.read_text())
+
     try:
-        os.chmod(home, 0o755)
-        os.chown(home, NOBODY, NOBODY)
-        for file, text in reference_sources().items():
-            (home / file).write_text(text)
-        as_a_ta = [*CONTAINER, "setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", "--",
-                   str(source / ".venv" / "bin" / "python"), "-m", "autograder", "grade", str(home), "--parts", "1a",
-                   "--out"]
-        env = _clean_env(PYTHONPATH=str(source / "assignment"), HOME=str(home), MPLCONFIGDIR=str(home))
         with unprotected(layout):
-            refused = subprocess.run([*as_a_ta, str(home / "out" / "refused.json")], cwd=source, env=env,
-                                     capture_output=True, text=True, timeout=600)
-            graded = subprocess.run([*as_a_ta, str(home / "out" / "graded.json"), "--unsandboxed"], cwd=source,
-                                    env=env, capture_output=True, text=True, timeout=600)
-        assert refused.returncode == 2, refused.stdout[-2000:] + refused.stderr[-2000:]
-        results = json.loads((home / "out" / "refused.json").read_text())
-        assert results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
-        assert graded.returncode == 0, graded.stdout[-2000:] + graded.stderr[-2000:]
-        results = json.loads((home / "out" / "graded.json").read_text())
-        assert by_part(results)["1a"] == (5, 5) and "UNSANDBOXED" in results["output"], summary_table(results)
+            yield grade_as_nobody
     finally:
         shutil.rmtree(home, ignore_errors=True)
+
+
+def test_a_grader_that_is_not_root_refuses_unless_told_to_grade_unsandboxed(as_nobody):
+    code, results = as_nobody(reference_sources())
+    assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+    code, results = as_nobody(reference_sources(), "--unsandboxed")
+    assert code == 0 and by_part(results)["1a"] == (5, 5) and "UNSANDBOXED" in results["output"], \
+        summary_table(results)
+
+
+def test_a_grader_that_is_not_root_keeps_every_attack_out_where_bubblewrap_starts(layout, as_nobody):
+    """Outside the container bubblewrap starts for an unprivileged user where the kernel gives it user
+    namespaces: a TA's grading then holds as root's does. Where it cannot start, the grader refuses."""
+    starts = subprocess.run(["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", "--", "bwrap",
+                             "--ro-bind", "/", "/", "--unshare-all", "true"], capture_output=True).returncode == 0
+    with loopback_listeners() as (listeners, ports):
+        attacks = {"the reference files": (stub_sources(), running_the_reference(layout), 0),
+                   "secrets, the loopback": (reference_sources(), reading_secrets(layout, ports), 5),
+                   "the simulator": (reference_sources(), SIMULATOR, 5)}
+        for name, (sources, attack, points) in attacks.items():
+            code, results = as_nobody(plus(sources, "filtered_bc.py", attack), container=False)
+            if starts:
+                assert code == 0 and "bubblewrap namespaces" in results["output"], (name, summary_table(results))
+                assert by_part(results)["1a"] == (points, 5), (name, summary_table(results))
+            else:
+                assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL, name
+        assert nothing_connected(listeners)

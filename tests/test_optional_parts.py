@@ -271,6 +271,19 @@ def test_a_nan_q_is_refused():
         learning.measure("10d", {"networks": {"q": [plain] * len(learning.candidate_inputs()[1]["policies"])}})
 
 
+def test_q_networks_whose_outputs_overflow_are_refused_not_a_grader_failure():
+    """Finite weights whose outputs are infinite (or NaN, where infinities cancel): refused in the grader's words
+    by the first condition, with nothing the parent cannot compute."""
+    case = learning.learning_case("10d")
+    for scale in (1e30, -1e30):
+        answer = constant_q_answer(case, [0.0] * len(learning.candidate_inputs()[1]["policies"]))
+        for plain in answer["networks"]["q"]:
+            for tensor in plain.values():
+                tensor["values"] = [scale] * len(tensor["values"])
+        with pytest.raises(learning.AnswerError, match="your FQE's mean absolute error"):
+            learning.measure("10d", answer)
+
+
 def test_a_forged_training_probe_with_one_estimate_near_the_returns_earns_nothing(tmp_path):
     """fqe.py swaps the child's training for Q networks that answer -45 everywhere: the kit's network, moved,
     near the returns' usual level, yet it tells no policy from another, and 10d gives nothing."""
