@@ -431,8 +431,6 @@ def test_a_forged_import_error_for_the_group_costs_the_group_and_says_nothing_of
             assert words_not_from_the_grader(t["output"]) == set(), t["output"]
 
 
-
-
 def test_a_deep_tree_and_a_full_folder_left_behind_cost_nothing(tmp_path, grader_tmp):
     results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", LITTER), None, parts=["1a", "2a"])
     assert results["score"] == sum(t["max_score"] for t in results["tests"]), summary_table(results)
