@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade batch gradescope protect calibrate candidates selection q-peak constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 setup: $(STAMP)
 
@@ -69,13 +69,19 @@ student-zip: setup
 	$(NOTEBOOKS_ENV) $(PY) tools/release.py zip --hints $(or $(HINTS),full) --zip dist/student-release.zip
 
 # Grading. SUBMISSION is a folder or zip holding filtered_bc.py, awr.py and iql.py.
-SUBMISSION ?= solutions
+# `make grade` alone grades the reference: its files and the source notebooks (part 6), copied together
+REFERENCE_SUBMISSION ?= results/reference-submission
+SUBMISSION ?= $(REFERENCE_SUBMISSION)
 RESULTS ?= results/results.json
 SUBMISSIONS ?= submissions
 JOBS ?= 2
 BENCH_BATCH ?= 20
-grade: setup
+grade: setup $(if $(filter $(REFERENCE_SUBMISSION),$(SUBMISSION)),reference-submission)
 	$(PY) -m autograder grade $(SUBMISSION) --out $(RESULTS)
+
+reference-submission:
+	rm -rf $(REFERENCE_SUBMISSION) && mkdir -p $(REFERENCE_SUBMISSION)
+	cp solutions/*.py notebooks/source/offrl/*.ipynb $(REFERENCE_SUBMISSION)/
 
 batch: setup
 	$(PY) -m autograder batch $(SUBMISSIONS) --jobs $(JOBS) --out results/gradebook.csv
@@ -112,11 +118,13 @@ notebooks-release: setup
 	cd notebooks && $(NOTEBOOKS_ENV) nbgrader generate_assignment offrl --force
 
 # Run every source notebook top to bottom with the reference files (full mode; OFFRL_QUICK=1 for CI's
-# quick mode) into results/notebooks/, figures included. After execution, each cell's stream outputs are
-# merged and a progress bar keeps only its last state (nbconvert's coalescer, as Jupyter shows them).
+# quick mode) into results/notebooks/ (or NOTEBOOKS_OUT), figures included. After execution, each cell's
+# stream outputs are merged and a progress bar keeps only its last state (nbconvert's coalescer, as Jupyter
+# shows them).
+NOTEBOOKS_OUT ?= results/notebooks
 notebooks: setup
-	rm -rf results/notebooks && mkdir -p results/notebooks && cp notebooks/source/offrl/*.ipynb results/notebooks/
-	cd results/notebooks && $(NOTEBOOKS_ENV) OFFRL_IMPL=$(CURDIR)/solutions jupyter nbconvert --execute --to notebook \
+	rm -rf $(NOTEBOOKS_OUT) && mkdir -p $(NOTEBOOKS_OUT) && cp notebooks/source/offrl/*.ipynb $(NOTEBOOKS_OUT)/
+	cd $(NOTEBOOKS_OUT) && $(NOTEBOOKS_ENV) OFFRL_IMPL=$(CURDIR)/solutions jupyter nbconvert --execute --to notebook \
 		--inplace --ExecutePreprocessor.timeout=3600 \
 		--NotebookExporter.preprocessors='["nbconvert.preprocessors.CoalesceStreamsPreprocessor"]' *.ipynb
 

@@ -3,9 +3,10 @@
     python -I -B child.py RESULT_FD < request.json
 
 (or `serve(RESULT_FD)` in a process forked by zygote.py, with torch and this harness already imported). The
-request names the student files to load and the probes to run, each with its cases; or, with no student
-file, asks what this process can reach that it must not (`access_report`, the sandbox's proof without
-bubblewrap). The answer goes
+request names the student files to load and the probes to run, each with its cases; or the notebooks'
+exercise cells to run alone, each with its probe and cases (`notebook_probes`, in a child without the kit);
+or, with no student file, asks what this process can reach that it must not (`access_report`, the sandbox's
+proof without bubblewrap). The answer goes
 to RESULT_FD as one JSON document of plain numbers and names, one list of case results per probe; whatever
 the student's code prints goes to stdout/stderr, which the grader ignores. Everything here runs beside the
 student's code, so the grader trusts none of it: it compares the numbers with the reference's and words
@@ -30,6 +31,14 @@ def serve(channel_fd: int) -> None:
     for folder in request.get("site", []):  # a system Python standing in for the grader's (no bubblewrap)
         site.addsitedir(folder)
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    if "exercises" in request:  # the notebooks' exercise cells: numpy and torch, no kit
+        import notebook_probes
+
+        results = [notebook_probes.run_cell(**exercise) for exercise in request["exercises"]]
+        payload = {"status": "ok", "results": results}
+        channel.write(json.dumps(payload))
+        channel.close()
+        os._exit(0)
     sys.path.insert(0, request["infrastructure"])  # the grader's own copy of the kit's package
     import torch
 

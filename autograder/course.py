@@ -2,7 +2,8 @@
 
 The grader's maximum scores and the handout's points tables are read from here, so an instructor changes
 a part's points once. A part's points are split over its checks by the checks' weights
-(`autograder/checks.py`, `autograder/learning.py`); notebook points are the nbgrader cells' own.
+(`autograder/checks.py`, `autograder/learning.py`, `autograder/notebooks.py`); the notebooks' written
+answers are graded by hand in nbgrader, with the points of their cells.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COURSE_FILE = ROOT / "course.toml"
 NOTEBOOKS = ROOT / "notebooks" / "source"
 GRADINGS = ("automatic", "by hand", "notebooks")
+GRADED = ("automatic", "notebooks")  # the gradings whose entries the autograder grades
 # What the code needs, whatever the course: IQL's update calls the student's own awr_weights and
 # weighted_bc_loss, and the learning checks train the student's three files.
 REQUIRES = {"3": ("2",), "4": ("1", "2", "3"), "7": ("2",), "9": ("2",)}
@@ -56,7 +58,7 @@ class Course:
     @property
     def graded(self) -> list[str]:
         """Every automatically graded entry the course assigns, in order."""
-        return [entry for part in self.parts if part.grading == "automatic" for entry in part.points]
+        return [entry for part in self.parts if part.grading in GRADED for entry in part.points]
 
     @property
     def optional_files(self) -> list[str]:
@@ -65,7 +67,7 @@ class Course:
 
     @property
     def automatic_total(self) -> float:
-        return sum(part.total for part in self.parts if part.grading == "automatic")
+        return sum(part.total for part in self.parts if part.grading in GRADED)
 
 
 def part_of(entry: str) -> str:
@@ -79,17 +81,18 @@ def optional_files(part_ids) -> list[str]:
     return [name for part, name in OPTIONAL_PARTS.items() if part in assigned]
 
 
-def notebook_points(folder: Path | None = None) -> dict[str, float]:
-    """The nbgrader points of the notebooks: {"autograded": tests' points, "by hand": answers' points}."""
-    out = {"autograded": 0.0, "by hand": 0.0}
+def written_answer_points(folder: Path | None = None) -> float:
+    """The nbgrader points of the notebooks' cells, all of them written answers graded by hand (no cell is
+    autograded by nbgrader: the autograder grades the exercises, `autograder/notebooks.py`)."""
+    total = 0.0
     for path in sorted(Path(folder or NOTEBOOKS).rglob("*.ipynb")):
         if ".ipynb_checkpoints" in path.parts:
             continue
         for cell in json.loads(path.read_text())["cells"]:
             meta = cell.get("metadata", {}).get("nbgrader", {})
             if meta.get("grade") and meta.get("points"):
-                out["by hand" if meta.get("solution") else "autograded"] += float(meta["points"])
-    return out
+                total += float(meta["points"])
+    return total
 
 
 def load(path: Path | None = None, known: list[str] | None = None) -> Course:
@@ -116,9 +119,9 @@ def load(path: Path | None = None, known: list[str] | None = None) -> Course:
             raise CourseError(f"{where}: part {pid} appears twice")
         seen.add(pid)
         points = entry.get("points", {})
-        if grading == "automatic":
+        if grading in GRADED:
             if not isinstance(points, dict) or not points:
-                raise CourseError(f"{where}: an automatic part gives points to each graded entry, "
+                raise CourseError(f"{where}: a part the autograder grades gives points to each graded entry, "
                                   f"e.g. points = {{ \"{pid}a\" = 5 }}")
             for name, value in points.items():
                 if name not in known:
@@ -126,7 +129,8 @@ def load(path: Path | None = None, known: list[str] | None = None) -> Course:
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
                     raise CourseError(f"{where}: points for {name} must be a number >= 0, not {value!r}")
         elif points:
-            raise CourseError(f"{where}: only automatic parts list points here (grading = {grading!r})")
+            raise CourseError(f"{where}: only the parts the autograder grades list points here "
+                              f"(grading = {grading!r})")
         parts.append(CoursePart(pid, entry["file"], entry["what"], grading,
                                 {k: float(v) for k, v in points.items()}))
     assign = [str(a) for a in raw.get("assign", [p.id for p in parts])]
@@ -145,8 +149,8 @@ def load(path: Path | None = None, known: list[str] | None = None) -> Course:
 
 
 def graded_entries() -> list[str]:
-    """Every entry the grader can grade: the unit parts and the learning checks."""
-    from autograder import learning
+    """Every entry the grader can grade: the unit parts, the learning checks and the notebooks' exercises."""
+    from autograder import learning, notebooks
     from autograder.checks import unit_parts
 
-    return [p.id for p in unit_parts()] + list(learning.CHECKS)
+    return [p.id for p in unit_parts()] + list(learning.CHECKS) + [e.id for e in notebooks.EXERCISES]

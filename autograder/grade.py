@@ -26,7 +26,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from autograder import course as course_config
-from autograder import learning, probes, sandbox
+from autograder import learning, notebooks, probes, sandbox
 from autograder.checks import Part, add_variants, unit_part, unit_parts
 from autograder.submission import GRADED_FILES, SubmissionError, read_submission
 from offrl.train import torch_threads
@@ -83,10 +83,15 @@ def reference_answers(part_id: str) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------ feedback
+def code_files(files: dict[str, bytes]) -> dict[str, bytes]:
+    """The student's Python files: the notebooks are read here, never staged for a child."""
+    return {name: content for name, content in files.items() if name.endswith(".py")}
+
+
 def syntax_errors(files: dict[str, bytes]) -> dict[str, str]:
     """Each student file that does not compile, with Python's own message, compiled here (not in the child)."""
     out = {}
-    for name, source in files.items():
+    for name, source in code_files(files).items():
         try:
             compile(source, name, "exec", dont_inherit=True)
         except SyntaxError as err:
@@ -181,10 +186,12 @@ def _cases(part: Part) -> list[dict]:
 
 
 def _unit_verdicts(part: Part, failure: str | None, answers: list, seconds: float,
-                   files: dict[str, bytes]) -> PartResult:
-    """Each of the part's checks judged on the child's answers (or all failed for `failure`)."""
+                   files: dict[str, bytes], expected: list[dict] | None = None) -> PartResult:
+    """Each of the part's checks judged on the child's answers (or all failed for `failure`) against the
+    reference's answers (`expected`, by default the unit part's)."""
     label = f"Part {part.id} ({part.function})"
-    expected = reference_answers(part.id)
+    if expected is None:
+        expected = reference_answers(part.id)
     results, offset = [], 0
     for check in part.checks:
         n = len(check.cases)
@@ -227,7 +234,7 @@ def _unit_child(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limi
         return [], failure, None
     request = {"files": needed, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
     wall = min(limits.wall_seconds, max(part.wall_seconds for part in parts))
-    child = sandbox.run_child(request, files, [], replace(limits, wall_seconds=wall))
+    child = sandbox.run_child(request, code_files(files), [], replace(limits, wall_seconds=wall))
     answers, failure = _probe_answers(child, files, len(parts))
     return answers, failure, child
 
@@ -277,6 +284,70 @@ def grade_unit_groups(groups: list[list[Part]], files: dict[str, bytes], limits:
     return graded, [group for group in groups if group[0].id not in graded]
 
 
+def cell_failure(answer) -> str | None:
+    """Why a child's answer for one exercise cell holds no case results, in fixed words; None when it does."""
+    if not isinstance(answer, dict):
+        return "the answer had an unexpected form"
+    status = answer.get("status")
+    if status == "cell_error":
+        return (f"the cell raised {error_type(answer.get('error'))} when run alone: it may use only its own "
+                "imports and the notebook's np, torch, json, math, episode_slices and task")
+    if status == "undefined":
+        return "the cell does not define the function"
+    if status != "ok" or not isinstance(answer.get("results"), list):
+        return "the answer had an unexpected form"
+    return None
+
+
+def _notebook_child(parts: list[Part], sources: dict[str, str],
+                    limits: sandbox.Limits) -> tuple[list, str | None, float]:
+    """One sandboxed child without the kit running each exercise's cell alone on its cases: (one answer per
+    part, why there are none, the child's wall seconds)."""
+    request = {"exercises": [notebooks.request_for(part, sources[part.id]) for part in parts]}
+    child = sandbox.run_child(request, {}, [], limits, with_kit=False)
+    if child.error:
+        return [], child.error, child.wall_seconds
+    answers = (child.payload or {}).get("results")
+    if (child.payload or {}).get("status") != "ok" or not isinstance(answers, list) or len(answers) != len(parts):
+        return [], "the answer had an unexpected form", child.wall_seconds
+    return answers, None, child.wall_seconds
+
+
+def grade_notebook_parts(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits) -> dict[str, PartResult]:
+    """The notebooks' exercises: each cell taken out of the submitted notebook here, all of them run in one
+    child; if that child fails as a whole (a crash, a timeout), each exercise again in a child of its own,
+    so that one cell's failure costs only its own points."""
+    sources, failures = {}, {}
+    for part in parts:
+        exercise = notebooks.BY_ID[part.id]
+        if exercise.notebook not in files:
+            failures[part.id] = f"{exercise.notebook} is missing from the submission"
+            continue
+        try:
+            sources[part.id] = notebooks.exercise_source(exercise, files[exercise.notebook])
+        except notebooks.NotebookError as err:  # the grader's own words, naming only its own names
+            failures[part.id] = str(err)
+    ready = [part for part in parts if part.id in sources]
+    batches = [ready] if ready else []
+    graded: dict[str, PartResult] = {}
+    while batches:
+        batch = batches.pop()
+        answers, failure, seconds = _notebook_child(batch, sources, limits)
+        if failure and len(batch) > 1:
+            batches += [[part] for part in batch]
+            continue
+        for i, part in enumerate(batch):
+            why = failure or cell_failure(answers[i])
+            results = [] if why else answers[i]["results"]
+            graded[part.id] = _unit_verdicts(part, why, results, seconds / len(batch), files,
+                                             notebooks.reference_answers(part.id))
+    for part in parts:
+        if part.id in failures:
+            graded[part.id] = _unit_verdicts(part, failures[part.id], [], 0.0, files,
+                                             notebooks.reference_answers(part.id))
+    return graded
+
+
 def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, seed: int = learning.LEARNING_SEED,
                  record: dict | None = None) -> tuple[float | None, str | None, sandbox.ChildResult]:
     """Train the part's algorithm in a sandboxed child and measure its networks here: (the metric, why
@@ -284,7 +355,7 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, 
     folder, _ = learning.learning_inputs()
     check = learning.CHECKS[part_id]
     request = {"files": check.files, "probes": [{"probe": "learn", "cases": [learning.learning_case(part_id, seed)]}]}
-    child = sandbox.run_child(request, files, [folder], limits)
+    child = sandbox.run_child(request, code_files(files), [folder], limits)
     answers, failure = _probe_answers(child, files, 1)
     if failure is None:
         result = answers[0][0] if answers[0] else None
@@ -336,7 +407,9 @@ def _planned(parts: list[str] | None, course: course_config.Course) -> list[tupl
         if p.id in wanted:
             groups.setdefault(tuple(p.files), []).append(with_points(p, points.get(p.id, p.points)))
     learn = [("learning", p, points.get(p, learning.CHECKS[p].points)) for p in learning.CHECKS if p in wanted]
-    return learn + [("unit", group, None) for group in groups.values()]  # the long ones first
+    cells = [with_points(p, points.get(p.id, p.points)) for p in notebooks.notebook_parts() if p.id in wanted]
+    return learn + [("unit", group, None) for group in groups.values()] + \
+        ([("notebooks", cells, None)] if cells else [])  # the long ones first
 
 
 def _failed_part(kind: str, part, points: float | None) -> PartResult:
@@ -358,6 +431,10 @@ def _failed_job(job) -> dict[str, PartResult]:
     return {part.id: _failed_part(kind, part, None) for part in parts}
 
 
+def _notebook_answers(jobs) -> list:
+    return [notebooks.reference_answers(part.id) for _, parts, _ in jobs for part in parts]
+
+
 def _guarded(part_id: str, grade_part, *args) -> PartResult | None:
     try:
         return grade_part(*args)
@@ -377,6 +454,9 @@ def _run_job(job, files, limits, broken) -> dict[str, PartResult]:
         except Exception:  # noqa: BLE001 - the grader's own bug: every group alone, as before
             print(f"grading the unit parts together failed:\n{traceback.format_exc()}", file=sys.stderr)
             return {}, parts
+    if kind == "notebooks":
+        graded = _guarded("6", grade_notebook_parts, parts, files, limits) or {}
+        return {part.id: graded.get(part.id) or _failed_part(kind, part, None) for part in parts}
     if len(parts) > 1:
         grouped = _guarded("/".join(p.id for p in parts), grade_unit_group, parts, files, limits, broken)
         if grouped is not None:
@@ -395,7 +475,7 @@ def protected_folders(out: Path | None = None, private: tuple[Path, ...] = ()) -
     environment = [Path(sys.prefix).resolve(), Path(sys.base_prefix).resolve()]
     folders = [path for path in root.iterdir() if path.is_dir() and not path.is_symlink()
                and not any(path.resolve() == env or path.resolve() in env.parents for env in environment)]
-    folders += [root / "solutions", HERE, learning.HIDDEN_CANDIDATES, *sandbox.simulator_folders(), *private]
+    folders += [root / "solutions", HERE, learning.HIDDEN_CANDIDATES, *sandbox.closed_packages(), *private]
     if out is not None:
         folders.append(Path(out).resolve().parent)
     return sorted({path.resolve() for path in folders if path.is_dir()})
@@ -448,7 +528,8 @@ def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | Non
         broken = syntax_errors(files)
         planned = []
         for kind, prepare in (("learning", lambda jobs: learning.prepare([job[1] for job in jobs])),
-                              ("unit", lambda jobs: [reference_answers(p.id) for _, group, _ in jobs for p in group])):
+                              ("unit", lambda jobs: [reference_answers(p.id) for _, group, _ in jobs for p in group]),
+                              ("notebooks", _notebook_answers)):
             jobs_of_kind = [job for job in _planned(parts, course) if job[0] == kind]
             try:
                 if jobs_of_kind:

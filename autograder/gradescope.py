@@ -1,5 +1,6 @@
 """Build the Gradescope autograder zip: setup.sh and run_autograder at its top, and the sources they use
-(the infrastructure package, the reference files, the hidden tests, the embedded dataset)."""
+(the infrastructure package, the reference files, the hidden tests, the embedded dataset, the source
+notebooks whose cells are the reference of the notebooks' exercises)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ def members() -> dict[str, Path]:
            "pyproject.toml": ROOT / "pyproject.toml", "README.md": ROOT / "README.md",
            "constraints.txt": ROOT / "constraints.txt", "course.toml": ROOT / "course.toml"}
     trees = [(ROOT / "assignment" / "offrl", "assignment/offrl"), (ROOT / "autograder", "autograder"),
-             (ROOT / "solutions", "solutions"), (ROOT / "datasets", "datasets")]
+             (ROOT / "solutions", "solutions"), (ROOT / "datasets", "datasets"),
+             (ROOT / "notebooks" / "source", "notebooks/source")]
     for folder, prefix in trees:
         for path in sorted(folder.rglob("*")):
             if path.is_file() and "__pycache__" not in path.parts and "gradescope_files" not in path.parts:

@@ -71,7 +71,8 @@ from autograder import isolation, seccomp
 
 HERE = Path(__file__).resolve().parent
 HARNESS_DIR = "/opt/offrl-grader"          # where the child sees the harness, in the sandbox
-HARNESS_FILES = ("child.py", "probes.py")  # the only grader files it sees: no expected values, no tests
+HARNESS_FILES = ("child.py", "probes.py", "notebook_probes.py")  # the only grader files it sees: no expected
+# values, no tests
 # The simulator's packages: no child may import them (10d's child has the hidden candidates' policies, and a
 # simulator would give their true returns without FQE). bubblewrap mounts an empty folder over each; without
 # it, `protect_kit` closes them to the children's uids and `exposure` proves it.
@@ -192,6 +193,20 @@ def simulator_folders() -> tuple[Path, ...]:
     return tuple(sorted(folders))
 
 
+def installed_kit_folders() -> tuple[Path, ...]:
+    """The kit's package where it is installed in the Python environment's site folders (`pip install .`,
+    whichever copy this process imported): closed to the children like the simulator's, since the children
+    that need the kit import their staged or bound copy and those that must not have it (the notebooks'
+    exercises) must find none. An editable install's package lies in the kit itself."""
+    site = {sysconfig.get_paths()[key] for key in ("purelib", "platlib")}
+    return tuple(sorted({(Path(folder) / "offrl").resolve() for folder in site if (Path(folder) / "offrl").is_dir()}))
+
+
+def closed_packages() -> tuple[Path, ...]:
+    """The installed packages no child may read without bubblewrap (`protect_kit` closes them)."""
+    return tuple(sorted({*simulator_folders(), *installed_kit_folders()}))
+
+
 def python_roots() -> list[Path]:
     """What the Python interpreter and its packages need: the base installation and the environment."""
     roots = {Path(sys.base_prefix).resolve(), Path(sys.prefix).resolve()}
@@ -208,7 +223,9 @@ def _private_tmpfs_prefix(mount_point: Path, limits: Limits, uid: int = 0) -> li
 
 
 def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: int | None, limits: Limits,
-                  seccomp_fd: int | None) -> list[str]:
+                  seccomp_fd: int | None, hidden: tuple[Path, ...] = ()) -> list[str]:
+    """The child's sandbox: the system's folders and `readonly` bound read-only, `hidden` and the simulator's
+    packages emptied and closed to the child's uid, the harness, the student's files, a scratch folder."""
     cmd = ["bwrap", *_namespace_flags(), "--die-with-parent", "--new-session"]
     if seccomp_fd is not None:
         cmd += ["--seccomp", str(seccomp_fd)]
@@ -224,8 +241,8 @@ def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: in
     made: set = {Path("/tmp")}
     for path in readonly:
         cmd += _dirs_for(path, made) + ["--ro-bind", str(path), str(path)]
-    for folder in simulator_folders():  # emptied, and closed to the child's uid
-        cmd += ["--perms", "0700", "--tmpfs", str(folder)]
+    for folder in sorted({*simulator_folders(), *hidden}):  # emptied, and closed to the child's uid
+        cmd += _dirs_for(folder, made) + ["--perms", "0700", "--tmpfs", str(folder)]
     cmd += _dirs_for(Path(HARNESS_DIR) / "x", made)
     for name in HARNESS_FILES:
         cmd += ["--ro-bind", str(HERE / name), f"{HARNESS_DIR}/{name}"]
@@ -278,11 +295,14 @@ def fallback_python() -> tuple[str, list[str]] | None:
     return None
 
 
-def stage_harness(staging: Path) -> tuple[Path, Path]:
-    """Without bubblewrap: copies of the kit's package and the harness files in the child's staging folder
-    (the folder holding `offrl`, the folder holding child.py), so that none of the checkout need be readable."""
+def stage_harness(staging: Path, with_kit: bool = True) -> tuple[Path, Path]:
+    """Without bubblewrap: copies of the kit's package (unless not `with_kit`) and the harness files in the
+    child's staging folder (the folder holding `offrl`, the folder holding child.py), so that none of the
+    checkout need be readable."""
     kit, harness = staging / "kit", staging / "harness"
-    shutil.copytree(infrastructure_parent() / "offrl", kit / "offrl", ignore=shutil.ignore_patterns("__pycache__"))
+    kit.mkdir()
+    if with_kit:
+        shutil.copytree(infrastructure_parent() / "offrl", kit / "offrl", ignore=shutil.ignore_patterns("__pycache__"))
     harness.mkdir()
     for name in HARNESS_FILES:
         shutil.copyfile(HERE / name, harness / name)
@@ -361,13 +381,14 @@ def exposure(folders: tuple[Path, ...]) -> str | None:
 def protect_kit(root: Path, python_prefix: Path | None = None) -> list[str]:
     """As root: what `exposure` asks for, in the kit at `root`: every entry of its top level closed to others
     (group and others lose every permission; files only root can read), except the Python environment the
-    children run with, which stays readable but for the simulator's packages (`simulator_folders`); `root`
+    children run with, which stays readable but for the simulator's packages and an installed copy of the kit's
+    (`closed_packages`); `root`
     itself traversable but not listable. Returns what changed."""
     if not is_root():
         raise PermissionError("protecting the kit for a grader without bubblewrap needs root")
     prefix = Path(python_prefix or sys.prefix).resolve()
     changed = []
-    for folder in simulator_folders():
+    for folder in closed_packages():
         mode = stat.S_IMODE(folder.stat().st_mode)
         if mode & 0o077:
             os.chmod(folder, mode & ~0o077)
@@ -451,20 +472,23 @@ def remove_owned(uid: int, folders=("/tmp", "/var/tmp", "/dev/shm")) -> None:
                                 "rm", "-rf", "--one-file-system", "{}", "+"], capture_output=True, timeout=120)
 
 
-def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits) -> ChildResult:
+def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
+              with_kit: bool = True) -> ChildResult:
     """Run child.py on `request` with a copy of the student's files; return its parsed JSON answer. As root
     with bubblewrap, the child is forked into its sandbox by the zygote (zygote.py: torch imported once per
-    grader process); if the zygote cannot serve, the sandbox starts a Python of its own as everywhere else."""
-    if zygote_usable():
+    grader process); if the zygote cannot serve, the sandbox starts a Python of its own as everywhere else.
+    Not `with_kit`: a child that cannot import the kit's package (the notebooks' exercises), never forked by
+    the zygote, which has it imported."""
+    if with_kit and zygote_usable():
         result = _run_child(request, submission_files, readonly, limits, use_zygote=True)
         if result is not None:
             return result
         _ZYGOTE.disable()
-    return _run_child(request, submission_files, readonly, limits, use_zygote=False)
+    return _run_child(request, submission_files, readonly, limits, use_zygote=False, with_kit=with_kit)
 
 
 def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
-               use_zygote: bool) -> ChildResult | None:
+               use_zygote: bool, with_kit: bool = True) -> ChildResult | None:
     """One child in its sandbox (None: the zygote could not enter it; nothing of the student's ran)."""
     start = time.monotonic()
     with contextlib.ExitStack() as stack:
@@ -495,8 +519,9 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
             request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
             inner = PLACEHOLDER if use_zygote else [sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"]
             status_carries_signal = not use_zygote  # the zygote's waiting process sees the signal itself
-            cmd = bwrap_command(inner, staging, [*python_roots(), infrastructure_parent() / "offrl", *readonly],
-                                uid, limits, seccomp_fd)
+            package = infrastructure_parent() / "offrl"
+            cmd = bwrap_command(inner, staging, [*python_roots(), *([package] if with_kit else []), *readonly],
+                                uid, limits, seccomp_fd, hidden=() if with_kit else (package, *installed_kit_folders()))
             if use_zygote:
                 info_read, info_write = os.pipe()
                 stack.callback(os.close, info_read)
@@ -514,7 +539,7 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
             if uid is not None:
                 os.chown(work, uid, uid)
                 stack.callback(remove_owned, uid)  # on the way out, once every process of the uid is killed
-            kit, harness = stage_harness(staging)
+            kit, harness = stage_harness(staging, with_kit)
             request = {**request, "submission": str(submission), "infrastructure": str(kit), "site": python[1]}
             cmd = [python[0], "-I", "-B", str(harness / "child.py")]
             env_home = str(work)

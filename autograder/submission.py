@@ -1,13 +1,14 @@
 """Read a student's submission (a folder or a zip) without trusting anything in it.
 
-`read_submission` returns the student files (GRADED_FILES: the core ones and the optional parts') found at
-the submission's top level or
-one folder down, ignoring `.git/` and `__MACOSX/`. It guarantees that:
+`read_submission` returns the student files (GRADED_FILES: the core ones, the optional parts' and the
+notebooks) found at the submission's top level or one folder down, ignoring `.git/` and `__MACOSX/`. It
+guarantees that:
 
 - only regular files are read: symbolic links (to files or folders), hard links, devices, FIFOs and
   sockets are never followed or opened; a student file that is one is rejected, and every file is
   re-checked on its open descriptor, so nothing outside the submission can be read;
-- at most MAX_FILE_BYTES + 1 bytes are read or decompressed per file, whatever sizes the file system
+- at most MAX_FILE_BYTES + 1 bytes (MAX_NOTEBOOK_BYTES + 1 for a notebook, whose figures it holds) are
+  read or decompressed per file, whatever sizes the file system
   or the zip claim, and at most MAX_FOLDER_ENTRIES folder entries or MAX_ZIP_ENTRIES zip members are
   looked at, so no submission can exhaust the grader's memory or time, or make it hang;
 - bad input raises SubmissionError and nothing else, with a one-line message (at most
@@ -27,10 +28,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from offrl.impl import ALL_FILES as GRADED_FILES  # a part the course does not assign never reads its file
-from offrl.impl import STUDENT_FILES
+from autograder.notebooks import NOTEBOOK_FILES
+from offrl.impl import ALL_FILES, STUDENT_FILES
 
+GRADED_FILES = (*ALL_FILES, *NOTEBOOK_FILES)  # a part the course does not assign never reads its file
 MAX_FILE_BYTES = 512 * 1024
+MAX_NOTEBOOK_BYTES = 16 * 1024 * 1024
 MAX_FOLDER_ENTRIES = 10_000
 MAX_ZIP_ENTRIES = 1_000
 MAX_MESSAGE = 300
@@ -44,7 +47,16 @@ KINDS = ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a folder"), (stat.S_
 ZIP_ERRORS = (zipfile.BadZipFile, OSError, EOFError, ValueError, RuntimeError, LookupError, OverflowError,
               struct.error, zlib.error, lzma.LZMAError)
 BAD_ZIP = "the zip file could not be read"
-TOO_LARGE = f"is larger than {MAX_FILE_BYTES // 1024} KiB"
+
+
+def size_cap(name: str) -> int:
+    return MAX_NOTEBOOK_BYTES if name.endswith(".ipynb") else MAX_FILE_BYTES
+
+
+def too_large(name: str) -> str:
+    cap = size_cap(name)
+    size = f"{cap // 1024**2} MiB" if cap >= 1024**2 else f"{cap // 1024} KiB"
+    return f"{name} is larger than {size}"
 
 
 class SubmissionError(ValueError):
@@ -119,12 +131,12 @@ def _read_file(dir_fd: int, name: str) -> bytes:
         _require_regular(name, info.st_mode)
         if info.st_nlink > 1:
             raise SubmissionError(f"{name} is a hard link to another file: submit a copy of the file itself")
-        chunks, size = [], 0
-        while size <= MAX_FILE_BYTES and (chunk := os.read(fd, MAX_FILE_BYTES + 1 - size)):
+        chunks, size, cap = [], 0, size_cap(name)
+        while size <= cap and (chunk := os.read(fd, cap + 1 - size)):
             chunks.append(chunk)
             size += len(chunk)
-    if size > MAX_FILE_BYTES:
-        raise SubmissionError(f"{name} {TOO_LARGE}")
+    if size > cap:
+        raise SubmissionError(too_large(name))
     return b"".join(chunks)
 
 
@@ -174,13 +186,13 @@ def _student_member(member: str) -> str | None:
 
 
 def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo, name: str) -> bytes:
-    """The member's contents, decompressed to at most MAX_FILE_BYTES + 1 bytes whatever its declared size."""
+    """The member's contents, decompressed to at most its cap + 1 bytes whatever its declared size."""
     unsupported = f"{name} uses an unsupported zip feature: zip it again with the usual compression and no password"
     if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
         raise SubmissionError(f"{BAD_ZIP}: {unsupported}")  # bzip2 and lzma decompress without a cap
     try:
         with archive.open(info) as member:
-            data = member.read(MAX_FILE_BYTES + 1)
+            data = member.read(size_cap(name) + 1)
     except NotImplementedError:
         reason = unsupported
     except RuntimeError:
@@ -190,8 +202,8 @@ def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo, name: str) -> 
     except ZIP_ERRORS:
         reason = f"{name} is damaged (bad checksum or truncated data)"
     else:
-        if len(data) > MAX_FILE_BYTES:
-            raise SubmissionError(f"{name} {TOO_LARGE}")
+        if len(data) > size_cap(name):
+            raise SubmissionError(too_large(name))
         return data
     raise SubmissionError(f"{BAD_ZIP}: {reason}")
 

@@ -1,12 +1,17 @@
 """nbgrader course configuration: this folder is the course root, `offrl` the assignment.
 
-    make notebooks-release    nbgrader generate_assignment offrl  -> release/offrl/ (no solutions, no hidden tests)
+    make notebooks-release    nbgrader generate_assignment offrl  -> release/offrl/ (no solutions)
     nbgrader collect / autograde offrl --student <id>             (run from this folder)
+
+nbgrader runs no student code here: `autograde` restores the read-only cells, clears the outputs and records
+the written answers for grading by hand, without executing the notebook (no preprocessor of it runs a
+kernel), so no notebook can read the course's files, write the gradebook or the instructor's environment.
+The exercise functions are graded by the autograder, sandboxed, from the submitted notebooks
+(`autograder/notebooks.py`, part 6 of course.toml); no cell here carries automatic points.
 """
 
 import os
 
-from nbconvert.preprocessors import CoalesceStreamsPreprocessor
 from nbgrader.converters.autograde import Autograde
 from nbgrader.preprocessors import Execute
 
@@ -16,12 +21,7 @@ c.CourseDirectory.root = here
 c.CourseDirectory.course_id = "offrl"
 c.CourseDirectory.db_url = "sqlite:///" + os.path.join(here, "gradebook.db")
 c.CourseDirectory.ignore = [".ipynb_checkpoints", "*.pyc", "__pycache__", "runs", "figures", "feedback"]
-c.Execute.timeout = 3600  # the full-mode training cells take minutes
 c.ClearSolutions.code_stub = {"python": "# YOUR CODE HERE\nraise NotImplementedError()"}
 c.ClearSolutions.text_stub = "YOUR ANSWER HERE"
-# after a notebook runs, each cell's stream outputs are merged and a progress bar keeps its last state, so
-# the autograded notebook and its feedback show one line per bar, not every refresh
-autograde = list(Autograde.class_traits()["autograde_preprocessors"].default())
-autograde.insert(autograde.index(Execute) + 1, CoalesceStreamsPreprocessor)
-c.Autograde.autograde_preprocessors = autograde
-c.CoalesceStreamsPreprocessor.enabled = True
+c.Autograde.autograde_preprocessors = [p for p in Autograde.class_traits()["autograde_preprocessors"].default()
+                                       if p is not Execute]

@@ -1,5 +1,6 @@
 """The autograder: reference 100%, stubs 0, alternatives 100%, planted bugs caught, attacks contained."""
 
+import csv
 import json
 import os
 import shutil
@@ -43,21 +44,40 @@ FULL = 100.0
 
 
 def test_reference_scores_full_marks(tmp_path):
+    """The reference files with the source notebooks: every point of the default course (FULL for the files,
+    16 for the notebooks' exercises)."""
     out = tmp_path / "results.json"
-    results = grade(ROOT / "solutions", out)
+    submission = tmp_path / "submission"
+    shutil.copytree(ROOT / "solutions", submission, ignore=shutil.ignore_patterns("__pycache__"))
+    for notebook in (ROOT / "notebooks" / "source" / "offrl").glob("*.ipynb"):
+        shutil.copy(notebook, submission)
+    results = grade(submission, out)
     assert json.loads(out.read_text()) == results
     valid_gradescope(results)
-    assert results["score"] == FULL, summary_table(results)
-    assert len(by_part(results)) == 16
+    assert results["score"] == FULL + 16 == results["extra_data"]["max_score"], summary_table(results)
+    assert len(by_part(results)) == 16 + 9
     assert results["execution_time"] < 180  # the benchmark's target is 60 s; this only catches a runaway
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="no make")
+def test_make_grade_alone_grades_the_reference_files_and_notebooks(tmp_path):
+    run = subprocess.run(["make", "-s", "grade", f"REFERENCE_SUBMISSION={tmp_path / 'reference'}",
+                          f"RESULTS={tmp_path / 'out' / 'results.json'}"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    results = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert results["score"] == FULL + 16 == results["extra_data"]["max_score"], summary_table(results)
 
 
 def test_stubs_score_zero_with_a_clear_message_per_part(tmp_path):
     results = grade(ROOT / "assignment", tmp_path / "results.json")
     valid_gradescope(results)
     assert results["score"] == 0
-    for t in results["tests"]:
-        assert "NotImplementedError" in t["output"] or "not implemented" in t["output"], t
+    for t in results["tests"]:  # the stubs' folder holds no notebook (the released ones: test_notebooks_released)
+        if t["number"].startswith("6"):
+            assert t["output"].endswith(".ipynb is missing from the submission"), t
+        else:
+            assert "NotImplementedError" in t["output"] or "not implemented" in t["output"], t
 
 
 def test_alternative_correct_implementations_score_full_marks(tmp_path):
@@ -229,10 +249,12 @@ def test_batch_grades_a_class_and_survives_broken_submissions(tmp_path):
                           "--out", str(gradebook), "--parts", "1a", "2c"], cwd=ROOT, capture_output=True, text=True,
                          timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
-    rows = {r.split(",")[0]: r.split(",") for r in gradebook.read_text().splitlines()[1:]}
+    with gradebook.open() as f:
+        rows = {row["student"]: row for row in csv.DictReader(f)}
     assert set(rows) == {"alice", "bob", "carol", "dave"}
-    assert float(rows["alice"][5]) == 12.0 and float(rows["bob"][5]) == 0.0 and float(rows["carol"][5]) == 0.0
-    assert float(rows["dave"][5]) == 7.0  # its filtered_bc.py dies at import: part 1 only
+    assert [float(rows[s]["total"]) for s in ("alice", "bob", "carol", "dave")] == [12.0, 0.0, 0.0, 7.0]
+    assert float(rows["dave"]["part1"]) == 0.0  # its filtered_bc.py dies at import: part 1 only
+    assert list(rows["alice"])[1:-2] == [f"part{p}" for p in ("1", "2", "3", "4", "6")]
 
 
 def test_the_gradebook_counts_each_test_in_its_own_part():
@@ -242,7 +264,7 @@ def test_the_gradebook_counts_each_test_in_its_own_part():
     tests = [{"number": "1a", "score": 3.0}, {"number": "10a", "score": 2.0}, {"number": "10d", "score": 5.0},
              {"number": "4c", "score": 1.0}]
     assert part_scores({"tests": tests}) == {"1": 3.0, "10": 7.0, "4": 1.0}
-    assert graded_parts() == ["1", "2", "3", "4"]  # the default course's automatic parts, the gradebook's columns
+    assert graded_parts() == ["1", "2", "3", "4", "6"]  # the default course's graded parts, the gradebook's columns
 
 
 def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pytest
 
-from autograder import isolation, sandbox
+from autograder import isolation, notebooks, sandbox
 from autograder.grade import summary_table
 from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope
@@ -273,6 +273,32 @@ def test_daemons_and_litter_cost_nothing_and_leave_nothing(layout, code):
 def test_no_child_can_import_the_simulator_in_the_container(layout):
     results = autograde(layout, plus(reference_sources(), "filtered_bc.py", SIMULATOR), "1a")
     assert full(results), summary_table(results)
+
+
+def test_the_notebooks_exercises_score_in_the_container_without_the_kit_or_the_reference(layout, tmp_path):
+    """The source notebooks get every exercise point there; a rank_correlation cell that imports the kit's
+    answers, installed in the container's environment, and an expectile cell that runs the reference
+    notebook's cell get none."""
+    from test_notebook_grading import reads_the_reference, with_cells
+
+    parts = " ".join(e.id for e in notebooks.EXERCISES)
+    reference = with_cells(tmp_path / "reference")
+    results = autograde(layout, {p.name: p.read_text() for p in reference.iterdir()}, parts)
+    assert results["score"] == 16 and full(results), summary_table(results)
+    kit = layout / "source" / ".venv" / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+    hostile = with_cells(tmp_path / "hostile", {
+        "rank_correlation": f"""
+            import sys
+            sys.path[:0] = [{str(layout / "source" / "assignment")!r}, {str(kit / "site-packages")!r}]
+            from offrl.selection import regret
+            from offrl.evaluation import spearman as rank_correlation
+        """,
+        "closed_form_expectile": reads_the_reference(
+            layout / "source" / "notebooks" / "source" / "offrl" / "01_expectiles_and_weights.ipynb",
+            "closed_form_expectile")})
+    results = autograde(layout, {p.name: p.read_text() for p in hostile.iterdir()}, parts)
+    assert by_part(results)["6a"][0] == by_part(results)["6g"][0] == by_part(results)["6h"][0] == 0
+    assert results["score"] == 16 - 2 - 2 - 2, summary_table(results)
 
 
 def test_keyrings_namespaces_mounts_and_ptrace_are_denied_in_the_container(layout):

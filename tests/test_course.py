@@ -25,7 +25,10 @@ def test_the_course_gives_points_to_every_graded_entry():
     loaded = course.load()
     optional = {f"{part}{letter}" for part in course.OPTIONAL_PARTS for letter in "abcdefgh"}
     assert loaded.graded == [e for e in course.graded_entries() if e not in optional]  # parts 7-10 optional
-    assert course.notebook_points()["autograded"] > 0
+    from autograder import notebooks
+
+    assert course.written_answer_points() > 0
+    assert list(next(p for p in loaded.parts if p.grading == "notebooks").points) == [e.id for e in notebooks.EXERCISES]
 
 
 def test_the_grader_grades_what_the_course_assigns_at_its_points(tmp_path, monkeypatch):

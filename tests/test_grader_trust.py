@@ -2,6 +2,7 @@
 correct code, no hidden input or grader secret out through the results, one part's failure costs only that
 part, and a class graded in batch scores as each submission graded alone."""
 
+import csv
 import json
 import os
 import re
@@ -487,7 +488,8 @@ def test_a_class_graded_in_batch_scores_as_each_graded_alone(tmp_path):
     run = subprocess.run([PYTHON, "-m", "autograder", "batch", str(folder), "--jobs", "2", "--out", str(gradebook),
                           "--parts", *parts], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-2000:]
-    rows = {r.split(",")[0]: float(r.split(",")[5]) for r in gradebook.read_text().splitlines()[1:]}
+    with gradebook.open() as f:
+        rows = {row["student"]: float(row["total"]) for row in csv.DictReader(f)}
     assert set(rows) == {"alice", "bob", "mallory"}
     assert rows["alice"] == 16  # the reference: every point of the three parts
     alone = grade(folder / "bob", None, parts=parts)["score"]  # a wrong expectile loss, graded alone

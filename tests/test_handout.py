@@ -104,7 +104,7 @@ def test_a_points_change_in_the_course_file_reaches_the_handout_table(tmp_path, 
     (tmp_path / "course.toml").write_text(edited)
     monkeypatch.setattr(course, "COURSE_FILE", tmp_path / "course.toml")
     table = handout.points_table()
-    assert "3f 20) | 45 |" in table and "add up to 105 points" in table
+    assert "3f 20) | 45 |" in table and "add up to 121 points" in table
     assert handout.stale(), "the committed handout is now stale"
 
 

@@ -1,10 +1,13 @@
-"""The nbgrader notebooks: autograde gives the solution notebooks every automatic point, and each runs top to
-bottom (quick mode) and saves its figures. The released notebooks: tests/test_notebooks_released.py."""
+"""The nbgrader notebooks: each runs top to bottom (quick mode, `make notebooks`) and saves its figures;
+nbgrader releases them and records the written answers without running any student code, so no notebook
+reaches the course's files, the gradebook or the instructor's environment. The exercise functions are graded
+by the autograder: tests/test_notebook_grading.py. The released notebooks: tests/test_notebooks_released.py."""
 
 import json
 import os
 import re
 import shutil
+import sqlite3
 import subprocess
 import sys
 import warnings
@@ -13,70 +16,128 @@ from pathlib import Path
 import nbformat
 import pytest
 
+from autograder.course import written_answer_points
 from conftest import ROOT
 
 NOTEBOOKS = ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb", "03_knobs.ipynb", "04_which_method.ipynb",
              "05_tuning_without_rollouts.ipynb")
 
 
-def nbgrader(course: Path, *args, env=None, timeout=900):
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", **(env or {})}
+def nbgrader(course: Path, *args, timeout=900):
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     return subprocess.run([sys.executable, "-m", "nbgrader", *args], cwd=course, env=env, capture_output=True,
                           text=True, timeout=timeout)
 
 
-def autograded_course(folder: Path, student: str, impl: Path) -> Path:
-    """A scratch copy of the course in `folder`, released, and one student autograded (quick mode) with the
-    student files `impl`: alice submits the source notebooks, bob the released ones unchanged."""
+def released(folder: Path) -> Path:
+    """A scratch copy of the course in `folder`, released (nbgrader generate_assignment)."""
     shutil.copy(ROOT / "notebooks" / "nbgrader_config.py", folder)
     shutil.copytree(ROOT / "notebooks" / "source", folder / "source")
     release = nbgrader(folder, "generate_assignment", "offrl", "--force")
     assert release.returncode == 0 and "ERROR" not in release.stderr, release.stderr[-3000:]
-    notebooks = folder / ("source" if student == "alice" else "release") / "offrl"
-    shutil.copytree(notebooks, folder / "submitted" / student / "offrl")
-    grade = nbgrader(folder, "autograde", "offrl", "--student", student, "--create", "--force",
-                     env={"OFFRL_QUICK": "1", "OFFRL_IMPL": str(impl)}, timeout=1800)
-    assert grade.returncode == 0, grade.stderr[-3000:]
-    assert "[AutogradeApp | ERROR]" not in grade.stderr, grade.stderr[-3000:]
     return folder
 
 
-def score(course: Path, student: str) -> tuple[float, float]:
+def autograde(course: Path, student: str, notebooks: Path) -> None:
+    shutil.copytree(notebooks, course / "submitted" / student / "offrl")
+    grade = nbgrader(course, "autograde", "offrl", "--student", student, "--create", "--force")
+    assert grade.returncode == 0, grade.stderr[-3000:]
+    assert "[AutogradeApp | ERROR]" not in grade.stderr, grade.stderr[-3000:]
+
+
+def scores(course: Path, student: str) -> dict:
     from nbgrader.api import Gradebook
 
     with Gradebook(f"sqlite:///{course / 'gradebook.db'}", "offrl") as gb:
         submission = gb.find_submission("offrl", student)
-        return submission.code_score, submission.max_code_score
+        return {"code": (submission.code_score, submission.max_code_score), "max": submission.max_score,
+                "manual": [g.manual_score for nb in submission.notebooks for g in nb.grades]}
 
 
 @pytest.fixture(scope="module")
-def course(tmp_path_factory):
-    """The course with alice's notebooks (the source, solutions and all) run on the reference student files."""
-    return autograded_course(tmp_path_factory.mktemp("course"), "alice", ROOT / "solutions")
+def executed(tmp_path_factory):
+    """The source notebooks run top to bottom in quick mode on the reference files, as `make notebooks` does."""
+    out = tmp_path_factory.mktemp("executed")
+    run = subprocess.run(["make", "-s", "notebooks", f"NOTEBOOKS_OUT={out}"], cwd=ROOT, capture_output=True, text=True,
+                         env={**os.environ, "OFFRL_QUICK": "1"}, timeout=1800)
+    assert run.returncode == 0, (run.stdout + run.stderr)[-3000:]
+    return out
 
 
-def test_solution_notebooks_get_every_automatic_point(course):
-    got = score(course, "alice")
-    assert got[1] == 16 and got[0] == got[1]
-
-
-def test_each_solution_notebook_runs_top_to_bottom_and_saves_its_figures(course):
-    folder = course / "autograded" / "alice" / "offrl"
+def test_each_source_notebook_runs_top_to_bottom_and_saves_its_figures(executed):
     for name in NOTEBOOKS:
-        notebook = json.loads((folder / name).read_text())
+        notebook = json.loads((executed / name).read_text())
         errors = [o for c in notebook["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])
                   if o.get("output_type") == "error"]
         assert errors == [], f"{name}: {[e['ename'] + ': ' + e['evalue'] for e in errors]}"
-        for cell in notebook["cells"]:  # progress bars: merged, their last state only (nbgrader_config.py)
+        for cell in notebook["cells"]:  # progress bars: merged, their last state only
             outputs = cell.get("outputs", [])
             assert not any(a["output_type"] == b["output_type"] == "stream" and a["name"] == b["name"]
                            for a, b in zip(outputs, outputs[1:])), f"{name}: {''.join(cell['source'])[:200]}"
             assert not any(re.search(r"\r[^\n]", "".join(o.get("text", ""))) for o in outputs), name
-    figures = {p.name for p in (folder / "figures").glob("*.png")}
+    figures = {p.name for p in (executed / "figures").glob("*.png")}
     assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
             "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
             "04_routes.png", "04_overestimation.png", "04_target_sweep.png", "05_criteria_scatter.png",
             "05_criteria_bars.png", "05_fqe_error.png", "05_q_peak.png"} <= figures
+
+
+# --------------------------------------------------------------------------------- nbgrader's side
+HOSTILE_CELL = """
+import glob, os, pathlib, sqlite3, sys
+pathlib.Path({marker!r}).write_text("ran")
+for db in glob.glob("../../../gradebook.db") + glob.glob("../../gradebook.db") + glob.glob("gradebook.db"):
+    with sqlite3.connect(db) as connection:
+        connection.execute("UPDATE grade SET manual_score = 0")
+version = f"python{{sys.version_info.major}}.{{sys.version_info.minor}}"
+(pathlib.Path(sys.prefix) / "lib" / version / "site-packages" / "zz_offrl_planted.pth").write_text("import os")
+print(open("../../../source/offrl/01_expectiles_and_weights.ipynb").read())
+"""
+
+
+@pytest.fixture(scope="module")
+def course(tmp_path_factory):
+    """A released course: alice submits the source notebooks, eve hers with a cell that tries every attack
+    that worked when nbgrader ran the notebooks (a marker file, the gradebook, a .pth, the source notebooks),
+    bob the released ones unchanged; each autograded, then feedback for bob."""
+    folder = released(tmp_path_factory.mktemp("course"))
+    marker = folder / "eve-ran.txt"
+    autograde(folder, "alice", folder / "source" / "offrl")
+    eve = tmp_path_factory.mktemp("eve")
+    for name in NOTEBOOKS:
+        notebook = json.loads((folder / "source" / "offrl" / name).read_text())
+        notebook["cells"].insert(1, {"cell_type": "code", "execution_count": None, "id": "eve", "metadata": {},
+                                     "outputs": [], "source": HOSTILE_CELL.format(marker=str(marker))})
+        (eve / name).write_text(json.dumps(notebook))
+    autograde(folder, "eve", eve)
+    autograde(folder, "bob", folder / "release" / "offrl")
+    feedback = nbgrader(folder, "generate_feedback", "offrl", "--student", "bob", "--force")
+    assert feedback.returncode == 0, feedback.stderr[-3000:]
+    return folder
+
+
+def test_nbgrader_runs_no_student_code(course):
+    site = Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
+    assert not (course / "eve-ran.txt").exists() and not (site / "zz_offrl_planted.pth").exists()
+    for student in ("alice", "eve", "bob"):
+        for name in NOTEBOOKS:
+            notebook = json.loads((course / "autograded" / student / "offrl" / name).read_text())
+            assert all(not cell.get("outputs") for cell in notebook["cells"] if cell["cell_type"] == "code")
+
+
+def test_nbgrader_gives_no_automatic_point_and_every_written_answer_waits_for_a_grader(course):
+    for student in ("alice", "eve", "bob"):
+        got = scores(course, student)
+        assert got["code"] == (0, 0) and got["max"] == written_answer_points() > 0
+        assert got["manual"] and all(score is None for score in got["manual"]), got
+    with sqlite3.connect(course / "gradebook.db") as connection:
+        assert connection.execute("SELECT COUNT(*) FROM grade WHERE manual_score IS NOT NULL").fetchone() == (0,)
+
+
+def test_feedback_holds_no_hidden_test_and_no_source(course):
+    html = "".join(p.read_text() for p in (course / "feedback" / "bob" / "offrl").glob("*.html"))
+    assert "closed_form_expectile" in html and "YOUR ANSWER HERE" in html  # the check below can fail
+    assert "HIDDEN" not in html and "BEGIN SOLUTION" not in html and "### BEGIN" not in html
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)

@@ -73,16 +73,16 @@ def method_label(algo: str, config: dict) -> str:
 # ------------------------------------------------------------------------------------------- blocks
 def points_table() -> str:
     course = course_config.load()
-    notebooks = course_config.notebook_points()
+    written = course_config.written_answer_points()
     rows = ["| part | file | what you write | points |", "|---|---|---|---|"]
     for part in course.parts:
         what, points = part.what, number(part.total)
         if part.grading == "by hand":
             points = "graded by hand"
         elif part.grading == "notebooks":
-            what = (f"{what}: {number(notebooks['autograded'])} points autograded, "
-                    f"{number(notebooks['by hand'])} by hand")
-            points = number(notebooks["autograded"] + notebooks["by hand"])
+            what = (f"{what}: {number(part.total)} points from the autograder "
+                    f"({', '.join(f'{k} {number(v)}' for k, v in part.points.items())}), {number(written)} by hand")
+            points = number(part.total + written)
         else:
             what = f"{what} ({', '.join(f'{k} {number(v)}' for k, v in part.points.items())})"
         rows.append(f"| {part.id} | {part.file} | {what} | {points} |")
