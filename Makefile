@@ -45,7 +45,7 @@ demo-all: setup
 # on the package indexes, made the whole run slower: 978 s against 916 s.)
 TEST_JOBS ?= auto
 test: setup
-	$(PY) -m pytest $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
+	$(PY) -m pytest --durations=15 $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
 
 datasets: setup
 	$(PY) datasets/make_pointmaze_stitch.py --out datasets

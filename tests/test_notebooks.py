@@ -75,6 +75,8 @@ def test_each_source_notebook_runs_top_to_bottom_and_saves_its_figures(executed)
             assert not any(a["output_type"] == b["output_type"] == "stream" and a["name"] == b["name"]
                            for a, b in zip(outputs, outputs[1:])), f"{name}: {''.join(cell['source'])[:200]}"
             assert not any(re.search(r"\r[^\n]", "".join(o.get("text", ""))) for o in outputs), name
+            if "nb.save(" in "".join(cell["source"]):  # each figure shown in the notebook, not only saved
+                assert any("image/png" in o.get("data", {}) for o in outputs), f"{name}: no figure shown"
     figures = {p.name for p in (executed / "figures").glob("*.png")}
     assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
             "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",

@@ -400,6 +400,7 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
             members[str(path.relative_to(ROOT))] = path
     for curves in sorted(reference_curves_path().parent.glob("reference_curves*.json")):  # one per dataset
         members[str(curves.relative_to(ROOT))] = curves
+    members["notebooks/cql_q_peak.json"] = ROOT / "notebooks" / "cql_q_peak.json"  # notebook 5's Q-peak study
     members.update({f"notebooks/{name}": text for name, text in released_notebooks().items()})
     return members
 

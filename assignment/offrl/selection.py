@@ -35,7 +35,15 @@ import numpy as np
 import torch
 
 from offrl import impl as impl_loader
-from offrl.data import Normalizer, Transitions, dataset_path, load_metadata, load_transitions, split_validation
+from offrl.data import (
+    Normalizer,
+    Transitions,
+    dataset_path,
+    kit_root,
+    load_metadata,
+    load_transitions,
+    split_validation,
+)
 from offrl.evaluation import spearman
 from offrl.networks import GaussianPolicy, TwinQ, ValueNet
 from offrl.offline_eval import DEFAULT_FQE_STEPS, fit_fqe, initial_observations
@@ -43,6 +51,14 @@ from offrl.train import default_workers, torch_threads
 
 CRITERIA = ("fqe", "q_data", "q_policy", "td_error", "log_likelihood")
 CANDIDATES_FILE = "candidates.json"
+
+
+def kit_relative(folder: Path) -> str:
+    """A folder as the files the kit ships name it: relative to the kit's top, never one machine's path."""
+    try:
+        return str(Path(folder).resolve().relative_to(kit_root()))
+    except ValueError:
+        return Path(folder).name
 
 
 def candidates_folder(dataset: str | os.PathLike) -> Path:
@@ -223,8 +239,8 @@ def main(argv=None) -> int:
     print(f"{len(rows)} candidates in {time.time() - t0:.0f} s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"candidates": str(folder), "fqe_steps": args.fqe_steps, "seed": args.seed,
-                                        "rows": rows, "table": table}, indent=1) + "\n")
+        args.out.write_text(json.dumps({"candidates": kit_relative(folder), "fqe_steps": args.fqe_steps,
+                                        "seed": args.seed, "rows": rows, "table": table}, indent=1) + "\n")
     return 0
 
 
