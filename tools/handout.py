@@ -122,8 +122,8 @@ def reference_table() -> str:
     ref = json.loads(reference_curves_path().read_text())
     seeds, steps = ref["seeds"], ref["steps"]
     k = kilo(steps)
-    rows = [f"Measured with the reference files over seeds {', '.join(map(str, seeds))} (`make reference-curves`: "
-            f"one torch thread per run), {steps:,} gradient steps, {ref['eval_episodes']} deterministic evaluation "
+    rows = [f"Measured with the reference files over seeds {', '.join(map(str, seeds))} (the kit's `make reference-curves`, "
+            f"which the course staff runs: one torch thread per run), {steps:,} gradient steps, {ref['eval_episodes']} deterministic evaluation "
             f"episodes from S every {ref['eval_every']:,} steps:", "",
             f"| method | normalized score at {k} steps: mean +- std (each seed) | success from S at {k} | "
             f"first evaluation at 100% success |", "|---|---|---|---|"]
@@ -248,7 +248,8 @@ def methods_table() -> str:
     first = next(iter(refs.values()))
     algos = list(dict.fromkeys(a for ref in refs.values() for a in ref["curves"]))
     rows = [f"Final normalized score after {first['steps']:,} steps, mean +- std over seeds "
-            f"{', '.join(map(str, first['seeds']))} (each seed in brackets), from `make reference-curves`:", "",
+            f"{', '.join(map(str, first['seeds']))} (each seed in brackets), from the kit's `make reference-curves` "
+            "(`notebooks/reference_curves*.json` in your folder):", "",
             "| method | " + " | ".join(refs) + " |", "|---" * (len(refs) + 1) + "|"]
     for algo in algos:
         cells = []
