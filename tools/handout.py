@@ -122,9 +122,10 @@ def reference_table() -> str:
     ref = json.loads(reference_curves_path().read_text())
     seeds, steps = ref["seeds"], ref["steps"]
     k = kilo(steps)
-    rows = [f"Measured with the reference files over seeds {', '.join(map(str, seeds))} (the kit's `make reference-curves`, "
-            f"which the course staff runs: one torch thread per run), {steps:,} gradient steps, {ref['eval_episodes']} deterministic evaluation "
-            f"episodes from S every {ref['eval_every']:,} steps:", "",
+    rows = [f"Measured with the reference files over seeds {', '.join(map(str, seeds))} (the kit's "
+            f"`make reference-curves`, which the course staff runs: one torch thread per run), {steps:,} gradient "
+            f"steps, {ref['eval_episodes']} deterministic evaluation episodes from S every "
+            f"{ref['eval_every']:,} steps:", "",
             f"| method | normalized score at {k} steps: mean +- std (each seed) | success from S at {k} | "
             f"first evaluation at 100% success |", "|---|---|---|---|"]
     for algo in ALGO_ORDER:
