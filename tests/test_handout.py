@@ -164,7 +164,7 @@ def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_the
                                  timeout=600)
             assert run.returncode == 0, f"part {part}: {command!r} failed:\n{(run.stdout + run.stderr)[-3000:]}"
             ran.append(command)
-    assert {f"python -m pytest tests -k part{p}" for p in "789"} | {"python -m pytest tests -k fqe"} <= set(ran)
+    assert {f"python -m pytest tests -k part{p}" for p in ("7", "8", "9", "10")} <= set(ran)
     assert any("--algo cql" in c for c in ran) and any("--algo rcbc" in c for c in ran)
     assert any(c.startswith("python -m offrl.offline_eval") for c in ran)
     assert any(c.startswith("python -m offrl.selection") for c in ran)

@@ -25,7 +25,7 @@ def _q(seed=0, obs_dim=4, act_dim=2):
     return QNet(obs_dim, act_dim, hidden=16)
 
 
-def test_fqe_10a_target_uses_the_policys_deterministic_next_action(student):
+def test_part10a_fqe_target_uses_the_policys_deterministic_next_action(student):
     fqe = student.fqe
     q_target, policy = _q(), FixedPolicy([0.5, -0.25])
     next_obs = torch.randn(3, 4)
@@ -38,7 +38,7 @@ def test_fqe_10a_target_uses_the_policys_deterministic_next_action(student):
     assert not y.requires_grad, "the TD target must carry no gradient"
 
 
-def test_fqe_10b_update_fits_q_toward_the_target_and_moves_the_target_network(student):
+def test_part10b_fqe_update_fits_q_toward_the_target_and_moves_the_target_network(student):
     fqe = student.fqe
     torch.manual_seed(0)
     policy = GaussianPolicy(4, 2, hidden=16)
@@ -61,7 +61,7 @@ def test_fqe_10b_update_fits_q_toward_the_target_and_moves_the_target_network(st
         "FQE evaluates a fixed policy: its parameters must not change"
 
 
-def test_fqe_10c_estimate_is_the_mean_q_of_the_policys_action_at_the_initial_states(student):
+def test_part10c_fqe_estimate_is_the_mean_q_of_the_policys_action_at_the_initial_states(student):
     fqe = student.fqe
     q, policy = _q(1), FixedPolicy([-0.5, 0.75])
     initial_obs = torch.randn(6, 4)
