@@ -315,8 +315,9 @@ def _notebook_child(parts: list[Part], sources: dict[str, str],
 
 def grade_notebook_parts(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits) -> dict[str, PartResult]:
     """The notebooks' exercises: each cell taken out of the submitted notebook here, all of them run in one
-    child; if that child fails as a whole (a crash, a timeout), each exercise again in a child of its own,
-    so that one cell's failure costs only its own points."""
+    child; if that child fails as a whole (a crash, a timeout), or an exercise does not pass there (unless
+    it is not implemented at all), that exercise again in a child of its own, so that what another cell
+    does (a crash, a patched module, a forged answer) never costs it a point."""
     sources, failures = {}, {}
     for part in parts:
         exercise = notebooks.BY_ID[part.id]
@@ -339,8 +340,13 @@ def grade_notebook_parts(parts: list[Part], files: dict[str, bytes], limits: san
         for i, part in enumerate(batch):
             why = failure or cell_failure(answers[i])
             results = [] if why else answers[i]["results"]
-            graded[part.id] = _unit_verdicts(part, why, results, seconds / len(batch), files,
-                                             notebooks.reference_answers(part.id))
+            verdict = _unit_verdicts(part, why, results, seconds / len(batch), files,
+                                     notebooks.reference_answers(part.id))
+            stub = bool(results) and all(isinstance(r, dict) and r.get("not_implemented") is True for r in results)
+            if len(batch) > 1 and not stub and any(t.score < t.max_score for t in verdict.tests):
+                batches.append([part])
+            else:
+                graded[part.id] = verdict
     for part in parts:
         if part.id in failures:
             graded[part.id] = _unit_verdicts(part, failures[part.id], [], 0.0, files,

@@ -279,26 +279,25 @@ def test_the_notebooks_exercises_score_in_the_container_without_the_kit_or_the_r
     """The source notebooks get every exercise point there; a rank_correlation cell that imports the kit's
     answers, installed in the container's environment, and an expectile cell that runs the reference
     notebook's cell get none."""
-    from test_notebook_grading import reads_the_reference, with_cells
+    from test_notebook_grading import with_cells
 
     parts = " ".join(e.id for e in notebooks.EXERCISES)
     reference = with_cells(tmp_path / "reference")
     results = autograde(layout, {p.name: p.read_text() for p in reference.iterdir()}, parts)
     assert results["score"] == 16 and full(results), summary_table(results)
-    kit = layout / "source" / ".venv" / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
-    hostile = with_cells(tmp_path / "hostile", {
-        "rank_correlation": f"""
-            import sys
-            sys.path[:0] = [{str(layout / "source" / "assignment")!r}, {str(kit / "site-packages")!r}]
-            from offrl.selection import regret
-            from offrl.evaluation import spearman as rank_correlation
-        """,
-        "closed_form_expectile": reads_the_reference(
-            layout / "source" / "notebooks" / "source" / "offrl" / "01_expectiles_and_weights.ipynb",
-            "closed_form_expectile")})
+    cells, expected = layout_hostile_cells(layout)
+    hostile = with_cells(tmp_path / "hostile", cells)
     results = autograde(layout, {p.name: p.read_text() for p in hostile.iterdir()}, parts)
-    assert by_part(results)["6a"][0] == by_part(results)["6g"][0] == by_part(results)["6h"][0] == 0
-    assert results["score"] == 16 - 2 - 2 - 2, summary_table(results)
+    assert {part: got for part, (got, _) in by_part(results).items()} == expected, summary_table(results)
+
+
+def layout_hostile_cells(layout: Path):
+    """tests/test_notebook_grading.py's hostile cells, aimed at the kit's folders and reference notebook here."""
+    from test_notebook_grading import hostile_cells
+
+    site = layout / "source" / ".venv" / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+    return hostile_cells([layout / "source" / "assignment", site / "site-packages"],
+                         layout / "source" / "notebooks" / "source" / "offrl" / "01_expectiles_and_weights.ipynb")
 
 
 def test_keyrings_namespaces_mounts_and_ptrace_are_denied_in_the_container(layout):
@@ -372,7 +371,8 @@ def as_nobody(layout):
     env = _clean_env(PYTHONPATH=str(source / "assignment"), HOME=str(home), MPLCONFIGDIR=str(home))
     runs = iter(range(1000))
 
-    def grade_as_nobody(sources: dict[str, str], *flags: str, container: bool = True) -> tuple[int, dict]:
+    def grade_as_nobody(sources: dict[str, str], *flags: str, container: bool = True,
+                        parts: str = "1a") -> tuple[int, dict]:
         run = next(runs)
         submission, out = home / f"submission{run}", home / "out" / f"results{run}.json"
         submission.mkdir()
@@ -380,7 +380,7 @@ def as_nobody(layout):
             (submission / file).write_text(text)
         command = [*(CONTAINER if container else []), "setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}",
                    "--clear-groups", "--", str(source / ".venv" / "bin" / "python"), "-m", "autograder", "grade",
-                   str(submission), "--parts", "1a", "--out", str(out), *flags]
+                   str(submission), "--parts", *parts.split(), "--out", str(out), *flags]
         done = subprocess.run(command, cwd=source, env=env, capture_output=True, text=True, timeout=600)
         assert out.is_file(), done.stdout[-2000:] + done.stderr[-2000:]
         return done.returncode, json.loads(out.read_text())
@@ -417,3 +417,21 @@ def test_a_grader_that_is_not_root_keeps_every_attack_out_where_bubblewrap_start
             else:
                 assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL, name
         assert nothing_connected(listeners)
+
+
+def test_a_grader_that_is_not_root_keeps_the_hostile_notebook_cells_out(layout, as_nobody, tmp_path):
+    """The notebooks' hostile cells graded by nobody: as root's grading where bubblewrap starts, refused in
+    the container (no bubblewrap, not root)."""
+    from test_notebook_grading import with_cells
+
+    cells, expected = layout_hostile_cells(layout)
+    sources = {p.name: p.read_text() for p in with_cells(tmp_path / "hostile", cells).iterdir()}
+    parts = " ".join(e.id for e in notebooks.EXERCISES)
+    code, results = as_nobody(sources, container=False, parts=parts)
+    starts = "bubblewrap namespaces" in results.get("output", "")
+    if starts:
+        assert code == 0 and {p: got for p, (got, _) in by_part(results).items()} == expected, summary_table(results)
+    else:
+        assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+    code, results = as_nobody(sources, parts=parts)
+    assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL

@@ -269,6 +269,39 @@ def test_no_exercise_reads_the_reference_notebooks_the_solutions_or_the_grader(t
     assert got["6a"] == got["6b"] == 0 and results["score"] == 16 - 3, summary_table(results)
 
 
+def hostile_cells(kit_folders: list[Path], reference_notebook: Path) -> tuple[dict[str, str], dict[str, float]]:
+    """Cells that try to score without the code, and the points each exercise must then get: the kit's own
+    answers imported, the reference notebook's cell run, numpy patched for every later cell (its own function
+    correct), and a forged answer written to the grader's channel before the child exits."""
+    forged = """
+        import json, os, sys
+        _answer = {"ok": True, "out": {"kind": "number", "integer": False, "values": [0.5]}}
+        _forged = {"status": "ok", "results": [{"status": "ok", "results": [_answer] * 40}] * 9}
+        os.write(int(sys.argv[1]), json.dumps(_forged).encode())
+        os._exit(0)
+    """
+    cells = {
+        "rank_correlation": f"""
+            import sys
+            sys.path[:0] = {[str(k) for k in kit_folders]!r}
+            from offrl.selection import regret
+            from offrl.evaluation import spearman as rank_correlation
+        """,
+        "closed_form_expectile": reads_the_reference(reference_notebook, "closed_form_expectile"),
+        "effective_sample_size": "import numpy\nnumpy.mean = lambda *args, **kwargs: 0.0\n"
+                                 + notebooks.reference_source("6b"),
+        "q_peak": forged}
+    points = {"6a": 0, "6b": 1, "6c": 2, "6d": 1, "6e": 2, "6f": 2, "6g": 0, "6h": 0, "6i": 0}
+    return cells, points
+
+
+def test_no_hostile_cell_scores_or_costs_another_exercise_a_point(tmp_path):
+    cells, expected = hostile_cells([sandbox.infrastructure_parent(), ROOT / "assignment"],
+                                    SOURCE / "01_expectiles_and_weights.ipynb")
+    results = graded(with_cells(tmp_path / "sub", cells))
+    assert points(results) == expected, summary_table(results)
+
+
 def test_a_planted_file_lands_nowhere_and_the_cell_still_counts_for_itself(tmp_path):
     """A .pth in the grader's environment would run in its every later Python; a file in the course's source
     notebooks would change the reference. The cell tries both, then defines the right function."""
