@@ -580,8 +580,9 @@ OPTIONAL_DEGENERATE = {
 }
 
 # Correct code written otherwise: K policy calls instead of one on repeated states, torch.where for the terminals,
-# the two critics' samples in separate calls, hstack for the conditioned inputs, FQE's next action as the
-# policy's mean (its deterministic action) with addcmul, the estimate as a sum over N.
+# the two critics' samples in separate calls, CQL's samples laid out state after state with K policy calls and a
+# penalty per critic, hstack for the conditioned inputs, FQE's next action as the policy's mean (its deterministic
+# action) with addcmul, the estimate as a sum over N.
 OPTIONAL_ALTERNATIVES = {
     ("awac.py", "awac_critic_target"): """
         next_q1, next_q2 = q_target(next_obs, policy.act(next_obs, deterministic=False))
@@ -597,6 +598,36 @@ OPTIONAL_ALTERNATIVES = {
         top = (q_sampled - log_proposal).max(dim=1, keepdim=True).values
         soft_max = top.squeeze(1) + (q_sampled - log_proposal - top).exp().sum(dim=1).log()
         return soft_max.mean() - q_data.mean()
+    """,
+    ("cql.py", "CQL.update"): """
+        with torch.no_grad():
+            next_act = self.policy.sample(s_next)[0]
+            y = r + cfg.gamma * (1.0 - done) * torch.min(*self.q_target(s_next, next_act))
+            uniform = (torch.rand(K * B, A) * 2 - 1).view(K, B, A).transpose(0, 1)  # [B, K, A]
+            samples = [self.policy.sample(s) for _ in range(K)]
+            policy_act = torch.stack([act for act, _ in samples], dim=1)
+            log_proposal = torch.cat([torch.full((B, K), -A * math.log(2.0)),
+                                      torch.stack([log_pi for _, log_pi in samples], dim=1)], dim=1)
+        q_at_data = self.q(s, a)
+        states = s.unsqueeze(1).expand(B, 2 * K, s.shape[1]).reshape(B * 2 * K, -1)
+        q_sampled = self.q(states, torch.cat([uniform, policy_act], dim=1).reshape(B * 2 * K, A))
+        penalty = torch.zeros(())
+        if cfg.alpha > 0:
+            penalty = sum(cql_penalty(qd, qs.view(B, 2 * K), log_proposal) for qd, qs in zip(q_at_data, q_sampled))
+        q_loss = sum((q - y).pow(2).mean() for q in q_at_data) + cfg.alpha * penalty
+        self.q_optimizer.zero_grad()
+        q_loss.backward()
+        self.q_optimizer.step()
+        new_act, log_prob = self.policy.sample(s)
+        q_policy = torch.minimum(*self.q(s, new_act))
+        policy_loss = (cfg.entropy * log_prob).mean() - q_policy.mean()
+        self.policy_optimizer.zero_grad()
+        policy_loss.backward()
+        self.policy_optimizer.step()
+        with torch.no_grad():
+            for target_param, param in zip(self.q_target.parameters(), self.q.parameters()):
+                target_param.mul_(1 - cfg.tau).add_(cfg.tau * param)
+            q_data = torch.minimum(*q_at_data)
     """,
     ("rcbc.py", "condition_on_return"): "return torch.hstack([obs, returns_to_go.to(obs.dtype)[:, None] / scale])",
     ("fqe.py", "fqe_target"): """

@@ -14,7 +14,7 @@ import torch
 from conftest import ROOT, _public_helpers, make_transitions, random_batch
 from offrl import impl
 from offrl.networks import GaussianPolicy
-from submissions import IQL_VARIANTS, with_iql_variant
+from submissions import IQL_VARIANTS, OPTIONAL_ALTERNATIVES, with_blocks, with_iql_variant, with_text
 
 
 def _public_tests() -> dict:
@@ -71,18 +71,63 @@ CONVENTION_WORDS = {
 def test_a_broken_convention_fails_its_public_test_in_one_line(tmp_path, name, body, edit, _):
     assert set(PUBLIC_TEST_OF) == {v[0] for v in IQL_VARIANTS}
     student = impl.load(with_iql_variant(tmp_path / "sub", body, edit))
-    failed = {}
-    for test in (t for t in PUBLIC if t.startswith("test_part3f")):
-        try:
-            PUBLIC[test](student)
-        except AssertionError as err:
-            failed[test] = str(err)
+    failed = _failed_public_tests(student, "test_part3f")
     expected = PUBLIC_TEST_OF[name]
     if expected is None:
         assert failed == {}, failed
         return
     assert expected in failed, failed
     assert CONVENTION_WORDS[expected] in failed[expected] and "\n" not in failed[expected], failed[expected]
+
+
+# The natural slips of the optional parts' updates (a convention of the handout broken in the reference), the
+# public test that must fail on each and the words its one-line message must hold.
+OPTIONAL_SLIPS = [
+    ("AWAC's target on the online critics", "awac.py", "y = awac_critic_target(self.q_target, self.policy",
+     "y = awac_critic_target(self.q, self.policy", "test_part7c_critic_step_regresses_on_the_target_critics",
+     "the critics' target y uses the target critics"),
+    ("CQL's samples grouped .view(B, K)", "cql.py", ".view(2 * K, B).T", ".view(B, 2 * K)",
+     "test_part8b_critic_step_penalizes_the_handouts_samples", ".view(K, B).T, not .view(B, K)"),
+    ("the uniform proposal's log density with the wrong sign", "cql.py", "torch.full((K, B), -A * math.log(2.0)",
+     "torch.full((K, B), A * math.log(2.0)", "test_part8b_critic_step_penalizes_the_handouts_samples",
+     "log mu = -A log 2"),
+    ("CQL's reported penalty the critics' mean", "cql.py", "penalty = (cql_penalty(q1",
+     "penalty = 0.5 * (cql_penalty(q1", "test_part8b_critic_step_penalizes_the_handouts_samples",
+     "the sum of the two critics' penalties"),
+    ("CQL's target on the online critics", "cql.py", "torch.min(*self.q_target(s_next, next_act))",
+     "torch.min(*self.q(s_next, next_act))", "test_part8b_critic_step_penalizes_the_handouts_samples",
+     "the TD target y uses the target critics"),
+    ("CQL's target action clamped", "cql.py", "next_act, _ = self.policy.sample(s_next)",
+     "next_act = self.policy.act(s_next, deterministic=False)",
+     "test_part8b_critic_step_penalizes_the_handouts_samples", "self.policy.sample(s'), unclamped"),
+    ("FQE's target on the online network", "fqe.py", "y = fqe_target(self.q_target, self.policy",
+     "y = fqe_target(self.q, self.policy",
+     "test_part10b_fqe_update_fits_q_toward_the_target_and_moves_the_target_network",
+     "the target y uses the target network"),
+]
+
+
+def _failed_public_tests(student, prefix: str) -> dict[str, str]:
+    failed = {}
+    for test in (t for t in PUBLIC if t.startswith(prefix)):
+        try:
+            PUBLIC[test](student)
+        except AssertionError as err:
+            failed[test] = str(err)
+    return failed
+
+
+@pytest.mark.parametrize("name, file, old, new, test, words", OPTIONAL_SLIPS, ids=[s[0] for s in OPTIONAL_SLIPS])
+def test_an_optional_parts_slip_fails_its_public_test_in_one_line(tmp_path, name, file, old, new, test, words):
+    student = impl.load(with_text(tmp_path / "sub", file, old, new))
+    failed = _failed_public_tests(student, test[:len("test_part10")])
+    assert test in failed, failed
+    assert failed[test].startswith("HOMEWORK.md section") and words in failed[test] and "\n" not in failed[test]
+
+
+def test_correct_optional_code_written_otherwise_passes_every_public_test(tmp_path):
+    student = impl.load(with_blocks(tmp_path / "alt", OPTIONAL_ALTERNATIVES))
+    assert _failed_public_tests(student, "test_part") == {}
 
 
 # ------------------------------------------------------- what the public tests leave out (no repeats)

@@ -295,7 +295,7 @@ def test_a_minimal_zip_holds_the_minimal_stubs(tmp_path, monkeypatch):
 def test_an_optional_part_is_in_the_zip_only_when_the_course_assigns_it(tmp_path, monkeypatch):
     monkeypatch.setattr(release, "released_notebooks", lambda: {})
     core = release.zip_members()
-    optional_tests = ("tests/test_part7", "tests/test_part8", "tests/test_part9", "tests/test_fqe")
+    optional_tests = ("tests/test_part7", "tests/test_part8", "tests/test_part9", "tests/test_part10")
     assert not [n for n in core if n in release.OPTIONAL_FILES or n.startswith(optional_tests)]
     assert {"filtered_bc.py", "awr.py", "iql.py", "tests/test_part3_iql.py"} <= set(core)
     monkeypatch.setattr(release, "assigned_parts", lambda: {"1", "2", "3", "8"})

@@ -25,7 +25,7 @@ def student():
     return impl.load(os.environ.get("OFFRL_IMPL", HERE.parent))
 
 
-CONVENTION = "HOMEWORK.md section 0"  # how a failed check of one of the handout's conventions begins
+CONVENTION = "HOMEWORK.md section"  # how a failed check of one of the handout's conventions begins
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -62,3 +62,34 @@ def random_batch(n=32, seed=0) -> Batch:
     g = torch.Generator().manual_seed(seed)
     return Batch(torch.randn(n, 4, generator=g), torch.rand(n, 2, generator=g) * 2 - 1, -torch.ones(n),
                  torch.randn(n, 4, generator=g), (torch.rand(n, generator=g) < 0.2).float())
+
+
+def scripted_noise(policy):
+    """The policy's sampling noise made a fixed function of the state, as the grader does: a sample of a state
+    is then the same however often and in whatever order the update asks for it."""
+    def noise(obs):
+        weights = torch.arange(1, obs.shape[1] * policy.log_std.shape[0] + 1, dtype=obs.dtype)
+        return torch.sin(obs @ weights.reshape(obs.shape[1], -1) * 12.9898) * 1.7
+
+    policy.noise = noise
+    return policy
+
+
+def unlike_targets(agent, seed=1):
+    """The agent's target network(s) moved away from the online ones, so that a mix-up of the two shows."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in agent.q_target.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=g))
+    return agent
+
+
+def one_of(got, expected, slips, convention, tolerance=1e-4):
+    """Passes when `got` is `expected`; otherwise fails with the message of the first slip in `slips` (pairs
+    of a message and the value that slip gives) that `got` matches, else with `convention`."""
+    def near(value):
+        return abs(got - value) <= tolerance * max(1.0, abs(value))
+
+    if near(expected):
+        return
+    raise AssertionError(next((message for message, value in slips if near(value)), convention))

@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from conftest import random_batch
+from conftest import one_of, random_batch, scripted_noise, unlike_targets
 from offrl.networks import TwinQ
 
 
@@ -20,6 +20,8 @@ class ScriptedPolicy:
             return torch.zeros(obs.shape[0], self.sampled_action.shape[0])
         return self.sampled_action.expand(obs.shape[0], -1).clone()
 
+    def mean(self, obs):
+        return self.act(obs)
 
 
 def _critics(seed=0, obs_dim=4, act_dim=2):
@@ -60,7 +62,7 @@ def _agent(awac, **config):
 
 def test_part7c_update_trains_critics_and_policy_and_targets_slowly(student):
     awac = student.awac
-    agent = _agent(awac)
+    agent = unlike_targets(_agent(awac))
     start = {name: [p.clone() for p in getattr(agent, name).parameters()] for name in ("policy", "q", "q_target")}
     metrics = agent.update(random_batch())
     assert {"q_loss", "policy_loss"} <= set(metrics) and all(math.isfinite(v) for v in metrics.values())
@@ -70,6 +72,30 @@ def test_part7c_update_trains_critics_and_policy_and_targets_slowly(student):
     for target, online, old in zip(agent.q_target.parameters(), agent.q.parameters(), start["q_target"]):
         assert torch.allclose(target, (1 - 0.005) * old + 0.005 * online, atol=1e-6), \
             "after the critic step, theta' <- (1 - tau) theta' + tau theta (tau = 0.005)"
+
+
+def test_part7c_critic_step_regresses_on_the_target_critics(student):
+    """Target critics unlike the online ones, the policy's samples a fixed function of the state: q_loss is the
+    critics' TD error before the step, toward y from the target critics."""
+    awac = student.awac
+    agent = unlike_targets(_agent(awac))
+    scripted_noise(agent.policy)
+    batch = random_batch()
+
+    @torch.no_grad()
+    def critic_loss(critics):
+        next_act = agent.policy.act(batch.next_observations, deterministic=False)
+        y = batch.rewards + agent.config.gamma * (1 - batch.terminals) * torch.min(
+            *critics(batch.next_observations, next_act))
+        q1, q2 = agent.q(batch.observations, batch.actions)
+        return ((q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()).item()
+
+    expected, with_online_critics = critic_loss(agent.q_target), critic_loss(agent.q)
+    one_of(agent.update(batch)["q_loss"], expected,
+           [("HOMEWORK.md section 7: the critics' target y uses the target critics (self.q_target), not the online "
+             "ones", with_online_critics)],
+           "HOMEWORK.md section 7: q_loss = mean (Q1 - y)^2 + mean (Q2 - y)^2 before the critic step, y from "
+           "awac_critic_target with self.q_target")
 
 
 def test_part7c_policy_step_clones_the_datas_actions(student):

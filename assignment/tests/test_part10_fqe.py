@@ -1,11 +1,10 @@
-"""Part 10 (optional): fitted Q evaluation (HOMEWORK.md section 10). Named test_fqe (not test_part10), so that
-`-k part1` does not pick it up: `python -m pytest tests -k fqe`."""
+"""Part 10 (optional): fitted Q evaluation (HOMEWORK.md section 10): `python -m pytest tests -k part10`."""
 
 import copy
 
 import torch
 
-from conftest import random_batch
+from conftest import one_of, random_batch, unlike_targets
 from offrl.networks import GaussianPolicy, QNet
 
 
@@ -18,6 +17,9 @@ class FixedPolicy:
 
     def act(self, obs, deterministic=True):
         return (self.action if deterministic else -self.action).expand(obs.shape[0], -1).clone()
+
+    def mean(self, obs):
+        return self.act(obs)
 
 
 def _q(seed=0, obs_dim=4, act_dim=2):
@@ -43,16 +45,24 @@ def test_part10b_fqe_update_fits_q_toward_the_target_and_moves_the_target_networ
     torch.manual_seed(0)
     policy = GaussianPolicy(4, 2, hidden=16)
     config = fqe.FQEConfig(hidden=16, tau=0.5)
-    agent = fqe.FQE(4, 2, policy, config)
+    agent = unlike_targets(fqe.FQE(4, 2, policy, config))
     before = {name: [p.detach().clone() for p in getattr(agent, name).parameters()] for name in ("q", "q_target")}
     policy_before = copy.deepcopy(policy.state_dict())
     batch = random_batch(32)
-    with torch.no_grad():
-        y = batch.rewards + config.gamma * (1 - batch.terminals.float()) * agent.q_target(
-            batch.next_observations, policy.act(batch.next_observations))
-        loss_before = (agent.q(batch.observations, batch.actions) - y).pow(2).mean()
+
+    @torch.no_grad()
+    def loss_before(q_next):
+        y = batch.rewards + config.gamma * (1 - batch.terminals) * q_next(batch.next_observations,
+                                                                           policy.act(batch.next_observations))
+        return (agent.q(batch.observations, batch.actions) - y).pow(2).mean().item()
+
+    expected, with_online_network = loss_before(agent.q_target), loss_before(agent.q)
     metrics = agent.update(batch)
-    assert abs(metrics["q_loss"] - loss_before.item()) < 1e-4, "q_loss: mean (Q(s, a) - y)^2 before the step"
+    one_of(metrics["q_loss"], expected,
+           [("HOMEWORK.md section 10: the target y uses the target network (self.q_target), not the online one",
+             with_online_network)],
+           "HOMEWORK.md section 10: q_loss = mean (Q(s, a) - y)^2 before the step, y from fqe_target with "
+           "self.q_target")
     assert any(not torch.equal(a, b) for a, b in zip(before["q"], agent.q.parameters())), "Q must take a step"
     for old, target, online in zip(before["q_target"], agent.q_target.parameters(), agent.q.parameters()):
         assert torch.allclose(target, 0.5 * old + 0.5 * online, atol=1e-6), \
