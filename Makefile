@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 setup: $(STAMP)
 
@@ -127,6 +127,10 @@ notebooks: setup
 	cd $(NOTEBOOKS_OUT) && $(NOTEBOOKS_ENV) OFFRL_IMPL=$(CURDIR)/solutions jupyter nbconvert --execute --to notebook \
 		--inplace --ExecutePreprocessor.timeout=3600 \
 		--NotebookExporter.preprocessors='["nbconvert.preprocessors.CoalesceStreamsPreprocessor"]' *.ipynb
+
+# Every method's steps/s at the kit's size on one thread, idle: the handout's run-times table (`make release`).
+throughput: setup
+	$(PY) -m offrl.bench --hidden 128 --threads 1 --load 0 --out benchmarks/throughput.json
 
 bench: setup
 	$(PY) -m offrl.bench

@@ -10,33 +10,18 @@ that measured it: another CPU's float sums give other digits (within CPU_TOLERAN
 from __future__ import annotations
 
 import json
-import platform
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
 from tqdm import tqdm
 
 from autograder import learning, sandbox
 from autograder.grade import run_learning
+from offrl.bench import cpu
 from offrl.impl import ALL_FILES
 
 MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25, "10d": 0.25}  # x for "max" metrics, - for "min" metrics
 CONDITION_MARGIN = {"error": 2.0, "agreement": 0.25}  # 10d's conditions, the same way
 CPU_TOLERANCE = 0.01  # relative: how far a reference value may move on a CPU other than the calibration's
-
-
-def cpu() -> str:
-    """The CPU's model and widest vector unit: what decides the digits of a float sum."""
-    info = {}
-    try:
-        with open("/proc/cpuinfo") as lines:
-            for line in lines:
-                key, _, value = line.partition(":")
-                info.setdefault(key.strip(), value.strip())
-    except OSError:
-        pass
-    flags = set(info.get("flags", info.get("Features", "")).split())
-    vector = next((name for name in ("avx512f", "avx2", "avx", "asimd", "sve") if name in flags), "none")
-    return f"{info.get('model name', platform.processor() or platform.machine())} ({vector})"
 
 
 def measure_reference(runs: list[tuple[str, int]], jobs: int,

@@ -51,6 +51,7 @@ from autograder.checks import one_digit, shape_of, values
 from autograder.probes import TRANSITION_FIELDS, initial_networks
 from offrl.data import DEFAULT_DATASET, ROUTES_DATASET, load_preset
 from offrl.evaluation import spearman
+from offrl.offline_eval import RANKING_FQE_CONFIG, RANKING_FQE_STEPS
 
 HERE = Path(__file__).resolve().parent
 THRESHOLDS = HERE / "thresholds.json"
@@ -106,9 +107,9 @@ CHECKS = {
                         "corridor", ("policy", "value", "q"), 1500, 5,
                         "rank correlation of V with minus the distance along the corridor (the lower of whole "
                         "corridor and far arm)", "min"),
-    # FQE of each hidden candidate, a faster target and step size than FQEConfig's defaults: 1000 steps a policy
+    # FQE of each hidden candidate with the kit's ranking settings (those of the public stand-in too)
     "10d": LearningCheck("10d", "your FQE ranks policies it has never seen by their true returns", "fqe", "FQE",
-                         "FQEConfig", {"hidden": 128, "tau": 0.1, "lr": 1e-3}, "candidates", ("q",), 1000, 5,
+                         "FQEConfig", RANKING_FQE_CONFIG, "candidates", ("q",), RANKING_FQE_STEPS, 5,
                          "rank correlation of your FQE's estimates with the true discounted returns", "min"),
 }
 

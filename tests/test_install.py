@@ -128,7 +128,11 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
             assert (folder / command.split()[-1]).is_dir(), f"{command!r}: no such folder in the release"
             served = _jupyter_serves(command, folder, env)
             assert re.search(r"http://(127\.0\.0\.1|localhost):\d+/lab", served), served[-3000:]
-        left = [c for c in commands if c not in setup + tests + runs and "offrl.compare" not in c
+        benches = [c for c in commands if c.startswith("python -m offrl.bench")]
+        for command in benches:
+            code, out = run(command + " --steps 20")
+            assert code == 0 and "steps/s" in out, f"{command!r} failed ({code}):\n{out[-3000:]}"
+        left = [c for c in commands if c not in setup + tests + runs + benches and "offrl.compare" not in c
                 and "jupyter lab" not in c]
         assert not left, f"handout commands this test does not run: {left}"
     finally:

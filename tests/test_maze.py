@@ -1,6 +1,8 @@
 """The PointMaze task, the waypoint controller and the embedded dataset's stitching property."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 
@@ -100,3 +102,13 @@ def test_generated_summary_counts(tmp_path):
     assert summary["transitions"] == sum(len(e["actions"]) for e in episodes) <= 30 * 25
     assert all(e["start_cell"] != (6, 1) for e in episodes)
     assert summary["best_trajectory_task_return"] == -120.0 and summary["best_trajectory_normalized_score"] == 0.0
+
+
+def test_the_kit_silences_gymnasium_robotics_adroit_notice():
+    """gymnasium-robotics prints a notice about Adroit's rewards when first imported; after `import offrl` (every
+    entry point's first import, a spawned worker's too) it prints nothing."""
+    def stderr_of(code: str) -> str:
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120).stderr
+
+    assert "Adroit" in stderr_of("import gymnasium_robotics")
+    assert stderr_of("import offrl, gymnasium_robotics") == ""

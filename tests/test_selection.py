@@ -11,12 +11,16 @@ import numpy as np
 import pytest
 import torch
 
+from autograder import learning
 from conftest import ROOT
 from offrl import selection
 from offrl.data import ROUTES_DATASET, Normalizer, load_transitions, split_validation
+from offrl.offline_eval import RANKING_FQE_CONFIG, RANKING_FQE_STEPS
+from submissions import with_text
 
 PUBLIC = selection.candidates_folder(ROUTES_DATASET)
 HIDDEN = ROOT / "autograder" / "candidates" / "pointmaze-medium-routes-v0"
+STANDIN = selection.standin_folder(ROUTES_DATASET)
 
 
 def candidates_tool():
@@ -63,6 +67,43 @@ def test_the_graders_set_is_other_policies_far_enough_apart_and_only_their_weigh
     for c in hidden:
         assert set(torch.load(HIDDEN / f"{c['name']}.pt", weights_only=True)) == {"policy"}
     assert sorted(p.stem for p in HIDDEN.glob("*.pt")) == sorted(c["name"] for c in hidden)
+
+
+def test_the_standin_is_the_graders_recipe_on_another_seed_with_10ds_marks():
+    tool = candidates_tool()
+    plans = tool.RUNS
+    assert plans["standin"]["runs"] == plans["hidden"]["runs"]
+    assert plans["standin"]["seed"] not in (plans["hidden"]["seed"], plans["public"]["seed"])
+    standin = json.loads((STANDIN / "candidates.json").read_text())["candidates"]
+    assert len(standin) >= 6 and {c["seed"] for c in standin} == {plans["standin"]["seed"]}
+    returns = sorted((c["discounted_return"] for c in standin), reverse=True)
+    assert all(a - b >= tool.HIDDEN_GAP for a, b in zip(returns, returns[1:]))
+    assert all(set(torch.load(STANDIN / f"{c['name']}.pt", weights_only=True)) == {"policy"} for c in standin)
+    limits = learning.thresholds()["10d"]
+    assert selection.standin_marks(STANDIN) == {"spearman": limits["threshold"],
+                                                 "error": limits["conditions"]["error"]["limit"]}
+    assert learning.CHECKS["10d"].steps == RANKING_FQE_STEPS and learning.CHECKS["10d"].config == RANKING_FQE_CONFIG
+
+
+@pytest.mark.parametrize("fqe, code, verdict", [
+    (None, 0, "PASS"),
+    (("return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q", "return rewards + 0.0 * next_q"), 1,
+     "FAIL"),
+], ids=["correct", "no bootstrap"])
+def test_the_standin_passes_a_correct_fqe_and_fails_one_that_does_not_bootstrap(tmp_path, fqe, code, verdict):
+    folder = ROOT / "solutions" if fqe is None else with_text(tmp_path / "sub", "fqe.py", *fqe)
+    run = subprocess.run([sys.executable, "-m", "offrl.selection", "--standin", "--impl", str(folder)],
+                         capture_output=True, text=True, timeout=600)
+    last = run.stdout.strip().splitlines()[-1]
+    assert run.returncode == code and last.startswith("part 10d stand-in") and last.endswith(verdict), \
+        run.stdout[-2000:] + run.stderr[-2000:]
+
+
+def test_the_standin_of_an_unfinished_fqe_says_so_in_one_line():
+    run = subprocess.run([sys.executable, "-m", "offrl.selection", "--standin", "--impl", str(ROOT / "assignment")],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 2 and "is not implemented yet" in run.stderr and "Traceback" not in run.stderr, \
+        run.stderr[-2000:]
 
 
 def test_spread_out_keeps_returns_a_gap_apart_from_the_best_down():

@@ -11,8 +11,10 @@ outside the blocks is prose written by hand. The sources:
     notebooks/reference_curves.json        the reference learning curves (`make reference-curves`)
     datasets/<id>/preset.json              the maze's hyperparameters (the CLI and the grader read it)
     notebooks/source/**/*.ipynb            the notebooks' nbgrader points
+    benchmarks/throughput.json             every method's steps/s (`make throughput`)
 
-`make release` runs `write`, `make release-check` runs `check`.
+`write` also writes part 10d's pass marks (thresholds.json) beside the public stand-in of its candidates, for
+`python -m offrl.selection --standin`. `make release` runs `write`, `make release-check` runs `check`.
 """
 
 from __future__ import annotations
@@ -118,6 +120,25 @@ def _first_full_success(curve: dict) -> int | None:
     return None
 
 
+def result_cells(curves: list[dict]) -> tuple[str, str, str]:
+    """A method's reference runs on one dataset: its final normalized score (mean +- std, each seed), its final
+    success from S, and the first evaluation at 100% success."""
+    finals = [c["normalized_score"][-1] for c in curves]
+    mean, std = mean_std(finals)
+    score = f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.1f}' for f in finals)})" if max(finals) > 0 else "0.0"
+    success = [c["success_rate"][-1] for c in curves]
+    success_text = (f"{100 * success[0]:.0f}% on every seed" if len(set(success)) == 1
+                    else ", ".join(f"{100 * s:.0f}%" for s in success))
+    firsts = [_first_full_success(c) for c in curves]
+    if all(f is None for f in firsts):
+        first = "never"
+    elif len(set(firsts)) == 1:
+        first = f"{kilo(firsts[0])} steps on every seed"
+    else:
+        first = ", ".join("never" if f is None else kilo(f) for f in firsts) + " steps"
+    return score, success_text, first
+
+
 def reference_table() -> str:
     ref = json.loads(reference_curves_path().read_text())
     seeds, steps = ref["seeds"], ref["steps"]
@@ -129,21 +150,45 @@ def reference_table() -> str:
             f"| method | normalized score at {k} steps: mean +- std (each seed) | success from S at {k} | "
             f"first evaluation at 100% success |", "|---|---|---|---|"]
     for algo in ALGO_ORDER:
-        curves = ref["curves"][algo]
-        finals = [c["normalized_score"][-1] for c in curves]
-        mean, std = mean_std(finals)
-        score = f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.1f}' for f in finals)})" if max(finals) > 0 else "0.0"
-        success = [c["success_rate"][-1] for c in curves]
-        success_text = (f"{100 * success[0]:.0f}% on every seed" if len(set(success)) == 1
-                        else ", ".join(f"{100 * s:.0f}%" for s in success))
-        firsts = [_first_full_success(c) for c in curves]
-        if all(f is None for f in firsts):
-            first = "never"
-        elif len(set(firsts)) == 1:
-            first = f"{kilo(firsts[0])} steps on every seed"
-        else:
-            first = ", ".join("never" if f is None else kilo(f) for f in firsts) + " steps"
-        rows.append(f"| {method_label(algo, ref['configs'][algo])} | {score} | {success_text} | {first} |")
+        cells = result_cells(ref["curves"][algo])
+        rows.append(f"| {method_label(algo, ref['configs'][algo])} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def expected_table(algos: tuple[str, ...]) -> str:
+    """What a correct run of an optional part's methods shows on each dataset, from the reference curves; for a
+    method with critics, its Q at S beside the discounted return it really gets."""
+    from offrl.data import ROUTES_DATASET
+
+    refs = {name: json.loads(reference_curves_path(d).read_text())
+            for name, d in (("stitching maze", DEFAULT_DATASET), ("full routes", ROUTES_DATASET))}
+    first = refs["stitching maze"]
+    k = kilo(first["steps"])
+    critics = all("q_initial" in ref["curves"][algo][0] for ref in refs.values() for algo in algos)
+    rows = [f"What a correct run shows: the reference files over seeds {', '.join(map(str, first['seeds']))}, "
+            f"{first['steps']:,} steps with the dataset's preset, {first['eval_episodes']} evaluation episodes every "
+            f"{first['eval_every']:,} (`make reference-curves`; the curves are `notebooks/reference_curves*.json` in "
+            "your folder):", "",
+            f"| method | dataset | normalized score at {k}: mean +- std (each seed) | success from S at {k} "
+            "| first evaluation at 100% success |" + (f" Q at S against the discounted return it gets, at {k} "
+                                                      "(each seed) |" if critics else ""),
+            "|---|---|---|---|---|" + ("---|" if critics else "")]
+    for algo in algos:
+        for name, ref in refs.items():
+            curves = ref["curves"][algo]
+            cells = list(result_cells(curves))
+            if critics:
+                cells.append(", ".join(f"{c['q_initial'][-1]:.0f} against {c['discounted_return'][-1]:.0f}"
+                                       for c in curves))
+            rows.append(f"| {method_label(algo, ref['configs'][algo])} | {name} | " + " | ".join(cells) + " |")
+    if "rcbc" in algos:
+        sweeps = {name: ref["target_sweep"] for name, ref in refs.items()}
+        rows += ["", f"Success from S at {k} by the target return given at evaluation (`--target-return`; each seed):",
+                 "", "| target return | " + " | ".join(sweeps) + " |", "|---|" + "---|" * len(sweeps)]
+        for i, target in enumerate(sweeps["stitching maze"]["target_returns"]):
+            rows.append(f"| {number(target)} | " + " | ".join(
+                ", ".join(f"{100 * run['success_rate'][i]:.0f}%" for run in sweep["runs"]) for sweep in sweeps.values())
+                + " |")
     return "\n".join(rows)
 
 
@@ -268,10 +313,54 @@ def methods_table() -> str:
     return "\n".join(rows)
 
 
-BLOCKS = {"points": points_table, "methods": methods_table, "maze-preset": preset_text,
+THROUGHPUT = ROOT / "benchmarks" / "throughput.json"
+
+
+def run_times_table() -> str:
+    """Steps/s of every method at the kit's network size on one thread (`make throughput`), and what a default
+    run, the demo, the selection and 10d's stand-in cost at that rate."""
+    from offrl.offline_eval import DEFAULT_FQE_STEPS, RANKING_FQE_STEPS
+    from offrl.selection import standin_folder
+    from offrl.train import DEFAULT_STEPS
+
+    bench = json.loads(THROUGHPUT.read_text())
+    ref = json.loads(reference_curves_path().read_text())
+    rate = {r["algo"]: r["steps_per_second"] for r in bench["updates"]
+            if r["hidden"] == 128 and r["threads"] == 1 and r["load"] == 0}
+    evaluations = DEFAULT_STEPS // ref["eval_every"] + 1
+    one = max(bench["evaluation_20_episodes_seconds"].values(), key=float)
+    fast = min(bench["evaluation_20_episodes_seconds"].values(), key=float)
+
+    def minutes(seconds: float) -> str:
+        return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.1f} min"
+
+    rows = [f"Measured by the kit's `make throughput` (the course staff runs it) on an idle {bench['cpu']}, torch "
+            f"{bench['torch']}, one thread, 2x128 networks; an evaluation (20 episodes of at most 120 decisions) took "
+            f"{fast:.2f} s on the kit's vectorized environments ({one:.2f} s on one). `python -m offrl.bench --impl "
+            "assignment --hidden 128 --threads 1 --load 0 --algos bc awr iql` measures your own machine once those "
+            "files work (add the optional parts' methods your course assigns).", "",
+            f"| method | steps/s | a run of the default {DEFAULT_STEPS:,} steps with its {evaluations} evaluations |",
+            "|---|---|---|"]
+    optional = {"awac": "AWAC (part 7)", "cql": "CQL (part 8)", "actor_critic": "actor-critic (part 8, alpha 0)",
+                "rcbc": "return-conditioned BC (part 9)"}
+    for algo in ("bc", "filtered_bc", "awr", "iql", *optional):
+        label = NAMES.get(algo) or optional[algo]
+        rows.append(f"| {label} | {rate[algo]:.0f} | {minutes(DEFAULT_STEPS / rate[algo] + evaluations * fast)} |")
+    standin = len(json.loads((standin_folder() / "candidates.json").read_text())["candidates"])
+    selection = len(json.loads((standin_folder().parent / "candidates" / "candidates.json").read_text())["candidates"])
+    rows.append(f"| FQE (part 10) | {rate['fqe']:.0f} | `offrl.selection`: {selection} fits of "
+                f"{DEFAULT_FQE_STEPS:,} steps, {minutes(selection * DEFAULT_FQE_STEPS / rate['fqe'])} on one core, "
+                f"about half on two; `--standin`: {standin} fits of {RANKING_FQE_STEPS:,} steps, "
+                f"{minutes(standin * RANKING_FQE_STEPS / rate['fqe'])} on one core |")
+    return "\n".join(rows)
+
+
+BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": methods_table, "maze-preset": preset_text,
           "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table,
           "fqe-ranking-check": lambda: learning_table("10"), "selection-results": selection_table,
-          "q-peak-results": q_peak_table}
+          "q-peak-results": q_peak_table, "expected-awac": lambda: expected_table(("awac",)),
+          "expected-cql": lambda: expected_table(("cql", "actor_critic")),
+          "expected-rcbc": lambda: expected_table(("rcbc",))}
 
 
 # ------------------------------------------------------------------------------------------ write / check
@@ -284,13 +373,25 @@ def render(text: str, where: str = "document") -> str:
     return BLOCK.sub(fill, text)
 
 
+def standin_marks() -> tuple[Path, str]:
+    """The stand-in's pass marks file and its text: 10d's threshold and error limit."""
+    from offrl.selection import STANDIN_CHECK_FILE, standin_folder
+
+    limits = learning.thresholds()["10d"]
+    marks = {"spearman": limits["threshold"], "error": limits["conditions"]["error"]["limit"]}
+    return standin_folder() / STANDIN_CHECK_FILE, json.dumps(marks, indent=1) + "\n"
+
+
 def stale() -> list[str]:
-    """The documents whose generated blocks differ from their sources."""
+    """The documents whose generated blocks differ from their sources, and the stand-in's marks file if stale."""
     out = []
     for path in DOCUMENTS:
         text = path.read_text()
         if render(text, str(path.relative_to(ROOT))) != text:
             out.append(f"{path.relative_to(ROOT)}: a generated block differs from its source: run `make release`")
+    path, marks = standin_marks()
+    if not path.is_file() or path.read_text() != marks:
+        out.append(f"{path.relative_to(ROOT)}: not 10d's pass marks of thresholds.json: run `make release`")
     return out
 
 
@@ -301,6 +402,10 @@ def write() -> None:
         if new != text:
             path.write_text(new)
             print(f"wrote the generated blocks of {path.relative_to(ROOT)}")
+    path, marks = standin_marks()
+    if not path.is_file() or path.read_text() != marks:
+        path.write_text(marks)
+        print(f"wrote {path.relative_to(ROOT)}")
 
 
 def main(argv=None) -> int:

@@ -2,13 +2,15 @@
 
     python tools/make_candidates.py              # the public set: datasets/offrl/<dataset>/candidates/
     python tools/make_candidates.py --hidden     # the grader's own set: autograder/candidates/<dataset>/
+    python tools/make_candidates.py --standin    # 10d's public stand-in: datasets/offrl/<dataset>/candidates-10d/
 
 Trains the reference methods on the training split (the validation tenth held out: `split_validation`)
 with checkpoints, keeps the checkpoints each run names, and rolls each kept policy out
 `--episodes` times from the task's start (seeds EVAL_SEED + i, as every evaluation): its true discounted and
 undiscounted return. Writes <name>.pt (the policy's and, where the method has them, its critics' and value's
 weights) per candidate and candidates.json (settings, true returns, the normalizer). The hidden set trains
-other seeds and other settings, so its policies are ones the public set never shows.
+other seeds and other settings, so its policies are ones the public set never shows. The stand-in is the
+hidden set's recipe on another seed: what 10d grades, in a set a student can check a FQE on before submitting.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ sys.path.insert(0, str(ROOT / "assignment"))
 from offrl.data import ROUTES_DATASET, Normalizer, dataset_path, load_metadata  # noqa: E402
 from offrl.evaluation import evaluate_policy, normalized_score  # noqa: E402
 from offrl.networks import GaussianPolicy  # noqa: E402
+from offrl.selection import STANDIN_FOLDER  # noqa: E402
 from offrl.train import EVAL_SEED, make_eval_envs, train_many  # noqa: E402
 
 # Per set: the seed of its runs and its runs, (method, settings, training steps, the steps whose checkpoints are
@@ -51,6 +54,8 @@ RUNS = {
         ("bc", {}, 3_000, (500, 1_500, 3_000)), ("awr", {"temperature": 1.0}, 3_000, (1_000, 3_000)),
         ("iql", {}, 15_000, (15_000,)), ("cql", {}, 15_000, (15_000,)), ("awr", {}, 15_000, (15_000,))]},
 }
+RUNS["standin"] = {**RUNS["hidden"], "seed": 2}
+SPREAD_OUT = ("hidden", "standin")  # the sets kept HIDDEN_GAP apart, their files the policy's weights alone
 HIDDEN_GAP = 2.0  # discounted return; FQE's error on such policies is a few units (section 10's table)
 
 
@@ -91,7 +96,7 @@ def make_candidates(which: str, dataset: str, out: Path, episodes: int, workers:
                                         saved["config"]["hidden"], saved["config"]["layers"])
                 policy.load_state_dict(networks["policy"])
                 name = candidate_name(algo, settings, step)
-                if which == "hidden":  # the grader's children get the policy only
+                if which in SPREAD_OUT:  # the grader's children get the policy only
                     networks = {"policy": networks["policy"]}
                 torch.save(networks, out / f"{name}.pt")
                 listed.append({"name": name, "algo": algo, "settings": settings, "step": step,
@@ -101,7 +106,7 @@ def make_candidates(which: str, dataset: str, out: Path, episodes: int, workers:
                 print(f"{name:40s} discounted {listed[-1]['discounted_return']:7.1f}  "
                       f"normalized {listed[-1]['normalized_score']:6.1f}", flush=True)
     assert len(normalizers) == 1, "every run normalizes by the same training split"
-    if which == "hidden":
+    if which in SPREAD_OUT:
         listed = spread_out(listed, HIDDEN_GAP)
         for path in out.glob("*.pt"):
             if path.stem not in {c["name"] for c in listed}:
@@ -124,14 +129,17 @@ def spread_out(candidates: list[dict], gap: float) -> list[dict]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--hidden", action="store_true", help="the grader's set (autograder/candidates/)")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--hidden", action="store_true", help="the grader's set (autograder/candidates/)")
+    which.add_argument("--standin", action="store_true", help="10d's public stand-in (candidates-10d/)")
     parser.add_argument("--dataset", default=ROUTES_DATASET)
     parser.add_argument("--episodes", type=int, default=100, help="rollouts per candidate for its true return")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args(argv)
-    which = "hidden" if args.hidden else "public"
+    which = "hidden" if args.hidden else "standin" if args.standin else "public"
     name = Path(dataset_path(args.dataset)).name
-    out = (ROOT / "autograder" / "candidates" / name) if args.hidden else dataset_path(args.dataset) / "candidates"
+    out = {"hidden": ROOT / "autograder" / "candidates" / name, "standin": dataset_path(args.dataset) / STANDIN_FOLDER,
+           "public": dataset_path(args.dataset) / "candidates"}[which]
     t0 = time.time()
     listed = make_candidates(which, args.dataset, out, args.episodes, args.workers)
     print(f"wrote {len(listed)} candidates to {out} in {time.time() - t0:.0f} s")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import platform
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,6 +26,34 @@ from offrl.data import DEFAULT_DATASET, Normalizer, load_metadata, load_transiti
 from offrl.evaluation import EVAL_ENVS, evaluate_policy
 from offrl.networks import GaussianPolicy
 from offrl.train import ALGOS, make_config, make_eval_envs
+
+METHODS = (*ALGOS, "fqe")  # fqe: part 10's fit of one untrained policy, as `offrl.selection` runs it
+
+
+def make_agent(implementation, method: str, dataset: str, hidden: int, obs_dim: int, act_dim: int):
+    """The method's agent with the dataset's preset at this network size, from seed 0."""
+    torch.manual_seed(0)
+    if method == "fqe":
+        module = implementation.fqe
+        return module.FQE(obs_dim, act_dim, GaussianPolicy(obs_dim, act_dim, hidden), module.FQEConfig(hidden=hidden))
+    module = getattr(implementation, ALGOS[method][0])
+    config = make_config(method, module, dataset, {"hidden": hidden})
+    return getattr(module, ALGOS[method][1])(obs_dim, act_dim, config)
+
+
+def cpu() -> str:
+    """The CPU's model and widest vector unit: what decides the digits of a float sum."""
+    info = {}
+    try:
+        with open("/proc/cpuinfo") as lines:
+            for line in lines:
+                key, _, value = line.partition(":")
+                info.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    flags = set(info.get("flags", info.get("Features", "")).split())
+    vector = next((name for name in ("avx512f", "avx2", "avx", "asimd", "sve") if name in flags), "none")
+    return f"{info.get('model name', platform.processor() or platform.machine())} ({vector})"
 
 
 def steps_per_second(agent, sampler, steps: int, warmup: int = 20, max_seconds: float = 10.0) -> float:
@@ -109,7 +138,7 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch CPU thread counts")
     parser.add_argument("--hidden", type=int, nargs="+", default=[128, 256])
     parser.add_argument("--load", type=int, nargs="+", default=[0, 2], help="competing busy processes")
-    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
+    parser.add_argument("--algos", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--out", type=Path, default=Path("results/bench.json"))
     args = parser.parse_args(argv)
     implementation = impl_loader.load(args.impl)
@@ -123,11 +152,8 @@ def main(argv=None) -> int:
                 for threads in args.threads:
                     torch.set_num_threads(threads)
                     for algo in args.algos:
-                        module = getattr(implementation, ALGOS[algo][0])
-                        config = make_config(algo, module, args.dataset, {"hidden": hidden})
-                        torch.manual_seed(0)
-                        agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1],
-                                                                config)
+                        agent = make_agent(implementation, algo, args.dataset, hidden, data.observations.shape[1],
+                                           data.actions.shape[1])
                         rate = steps_per_second(agent, agent.sampler(normalized, 0), args.steps)
                         rows.append({"algo": algo, "hidden": hidden, "threads": threads, "load": load,
                                      "steps_per_second": round(rate, 1), "seconds_per_1k_steps": round(1000 / rate, 2)})
@@ -157,7 +183,7 @@ def main(argv=None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"updates": rows, "iql_matmul_floor": floors,
                                     "evaluation_20_episodes_seconds": evaluation,
-                                    "torch": torch.__version__}, indent=2) + "\n")
+                                    "torch": torch.__version__, "cpu": cpu()}, indent=2) + "\n")
     print("\n" + markdown_table(rows))
     return 0
 

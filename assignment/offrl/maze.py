@@ -29,13 +29,6 @@ from dataclasses import dataclass
 import gymnasium as gym
 import mujoco
 import numpy as np
-
-try:  # gymnasium-robotics 1.4.2 prints a notice about Adroit's rewards at import; this kit uses no Adroit env
-    from farama_notifications import notifications
-
-    notifications.pop("gymnasium_robotics", None)
-except ImportError:
-    pass
 from gymnasium_robotics.envs.maze import maps
 from gymnasium_robotics.envs.maze.point_maze import PointMazeEnv
 

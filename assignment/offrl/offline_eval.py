@@ -26,6 +26,9 @@ from offrl.data import SPLITS, Normalizer, Transitions, load_metadata, load_spli
 from offrl.train import EVAL_SEED, load_run_policy, make_eval_env, seed_everything, torch_threads
 
 DEFAULT_FQE_STEPS = 10_000
+# Part 10d's FQE, a faster target and step size than FQEConfig's defaults for a short fit of each policy: the grader's
+# settings, those of the public stand-in (`python -m offrl.selection --standin`) and of notebook 5's quick mode
+RANKING_FQE_STEPS, RANKING_FQE_CONFIG = 1000, {"hidden": 128, "tau": 0.1, "lr": 1e-3}
 
 
 def initial_observations(metadata: dict, episodes: int = 20, seed: int = EVAL_SEED) -> np.ndarray:

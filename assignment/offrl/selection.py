@@ -1,6 +1,7 @@
 """Choosing among trained policies without rollouts (HOMEWORK.md section 10): offline selection criteria.
 
     python -m offrl.selection --dataset offrl/pointmaze-medium-routes-v0
+    python -m offrl.selection --standin --impl assignment     # part 10d's public stand-in, with your fqe.py
 
 A dataset's candidate set (`candidates/` beside its data, made by `tools/make_candidates.py`) holds policies
 trained on the training split, each with its true discounted return measured in rollouts. Each criterion
@@ -18,6 +19,10 @@ minus that of the candidate the criterion ranks first:
 Only methods with critics (IQL, CQL, AWAC, the actor-critic) have q_data, q_policy and td_error; the others
 are left out of those criteria's correlations. The CQL paper's heuristic for early stopping reads q_data
 along training: stop where it peaks before it declines.
+
+`--standin` runs part 10d as the grader does, on a public set made by the grader's recipe with another seed
+(candidates-10d/): your FQE with 10d's settings fitted to each policy, ranked against their true returns, and
+judged by 10d's published pass marks (STANDIN_CHECK_FILE, written with the handout's tables).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import torch
 
 from offrl import impl as impl_loader
 from offrl.data import (
+    ROUTES_DATASET,
     Normalizer,
     Transitions,
     dataset_path,
@@ -46,11 +52,19 @@ from offrl.data import (
 )
 from offrl.evaluation import spearman
 from offrl.networks import GaussianPolicy, TwinQ, ValueNet
-from offrl.offline_eval import DEFAULT_FQE_STEPS, fit_fqe, initial_observations
+from offrl.offline_eval import (
+    DEFAULT_FQE_STEPS,
+    RANKING_FQE_CONFIG,
+    RANKING_FQE_STEPS,
+    fit_fqe,
+    initial_observations,
+)
 from offrl.train import default_workers, torch_threads
 
 CRITERIA = ("fqe", "q_data", "q_policy", "td_error", "log_likelihood")
 CANDIDATES_FILE = "candidates.json"
+STANDIN_FOLDER = "candidates-10d"  # beside candidates/: the grader's recipe for 10d on another seed
+STANDIN_CHECK_FILE = "check.json"  # in it: 10d's pass marks, from autograder/thresholds.json
 
 
 def kit_relative(folder: Path) -> str:
@@ -64,6 +78,11 @@ def kit_relative(folder: Path) -> str:
 def candidates_folder(dataset: str | os.PathLike) -> Path:
     """The dataset's public candidate set: candidates/ beside its data."""
     return dataset_path(dataset) / "candidates"
+
+
+def standin_folder(dataset: str | os.PathLike = ROUTES_DATASET) -> Path:
+    """Part 10d's public stand-in set, beside the dataset's candidates/."""
+    return dataset_path(dataset) / STANDIN_FOLDER
 
 
 @dataclass
@@ -136,9 +155,10 @@ def data_criteria(candidate: Candidate, validation: Transitions, gamma: float) -
 
 
 def fqe_criterion(candidate: Candidate, module, training: Transitions, normalizer: Normalizer, initial: np.ndarray,
-                  steps: int, seed: int, gamma: float) -> float:
-    """FQE's estimate of the candidate's discounted return from the start states (`module`: an fqe.py)."""
-    agent = fit_fqe(module, candidate.policy, training, normalizer, steps, seed, {"gamma": gamma}, progress=False)
+                  steps: int, seed: int, config: dict) -> float:
+    """FQE's estimate of the candidate's discounted return from the start states (`module`: an fqe.py; `config`:
+    FQEConfig's settings that differ from its defaults)."""
+    agent = fit_fqe(module, candidate.policy, training, normalizer, steps, seed, config, progress=False)
     return float(module.fqe_estimate(agent.q, candidate.policy, torch.as_tensor(normalizer(initial))))
 
 
@@ -174,8 +194,8 @@ def _init(folder: str, fqe_impl: str | None) -> None:
                  initial=initial_observations(load_metadata(listing["dataset"])))
 
 
-def _score(job: tuple[str, int, int]) -> dict:
-    name, fqe_steps, seed = job
+def _score(job: tuple[str, int, dict, int]) -> dict:
+    name, fqe_steps, fqe_config, seed = job
     w, candidate = _WORK, _WORK["candidates"][name]
     gamma = candidate.info.get("gamma", 0.99)
     t0 = time.time()
@@ -183,17 +203,19 @@ def _score(job: tuple[str, int, int]) -> dict:
            **data_criteria(candidate, w["validation"], gamma)}
     if w["module"] is not None:
         row["fqe"] = fqe_criterion(candidate, w["module"], w["training"], w["normalizer"], w["initial"],
-                                   fqe_steps, seed, gamma)
+                                   fqe_steps, seed, {**fqe_config, "gamma": gamma})
     row["seconds"] = round(time.time() - t0, 1)
     return row
 
 
 def score_candidates(folder: str | os.PathLike, fqe_impl: str | None = "solutions",
-                     fqe_steps: int = DEFAULT_FQE_STEPS, seed: int = 0, workers: int | None = None) -> list[dict]:
+                     fqe_steps: int = DEFAULT_FQE_STEPS, seed: int = 0, workers: int | None = None,
+                     fqe_config: dict | None = None) -> list[dict]:
     """Every criterion for every candidate of the set in `folder`, the FQE fits (with `fqe_impl`'s fqe.py;
-    None: no FQE) spread over worker processes, one torch thread each; a row per candidate, in the set's order."""
+    None: no FQE; `fqe_config`: FQEConfig settings other than the kit's) spread over worker processes, one torch
+    thread each; a row per candidate, in the set's order."""
     names = [info["name"] for info in read_listing(folder)["candidates"]]
-    jobs = [(name, fqe_steps, seed) for name in names]
+    jobs = [(name, fqe_steps, fqe_config or {}, seed) for name in names]
     workers = 1 if fqe_impl is None else max(1, min(workers or default_workers(), len(jobs)))
     if workers == 1:
         with torch_threads(1):
@@ -209,21 +231,49 @@ def criteria_table(rows: list[dict]) -> dict:
     return {criterion: judge(rows, criterion) for criterion in CRITERIA}
 
 
+def standin_marks(folder: Path) -> dict:
+    """10d's pass marks for the stand-in in `folder`: {"spearman": at least, "error": at most}."""
+    path = folder / STANDIN_CHECK_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: the stand-in's pass marks come with the handout "
+                                "(`make release` writes them)")
+    return json.loads(path.read_text())
+
+
+def judge_standin(rows: list[dict], marks: dict) -> dict:
+    """10d's verdict on the stand-in's rows: the estimates' rank correlation with the true returns and their
+    mean absolute error to them, each against its mark."""
+    estimates, truth = np.array([r["fqe"] for r in rows]), np.array([r["discounted_return"] for r in rows])
+    measured = {"spearman": spearman(estimates, truth), "error": float(np.mean(np.abs(estimates - truth)))}
+    return {**measured, "passed": measured["spearman"] >= marks["spearman"] and measured["error"] <= marks["error"]}
+
+
+def standin_report(rows: list[dict], marks: dict) -> str:
+    verdict = judge_standin(rows, marks)
+    return (f"part 10d stand-in, {len(rows)} policies: Spearman {verdict['spearman']:.2f} (pass if at least "
+            f"{marks['spearman']:.3g}), mean absolute error {verdict['error']:.1f} (pass if at most "
+            f"{marks['error']:.3g}): {'PASS' if verdict['passed'] else 'FAIL'}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default="offrl/pointmaze-medium-routes-v0")
     parser.add_argument("--candidates", type=Path, help="a candidate folder (default: the dataset's own set)")
+    parser.add_argument("--standin", action="store_true",
+                        help="part 10d's public stand-in: its set, 10d's FQE settings and pass marks")
     parser.add_argument("--impl", default="solutions", help="whose fqe.py: solutions, assignment or a folder")
     parser.add_argument("--fqe-steps", type=int, default=DEFAULT_FQE_STEPS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--out", type=Path, help="write the rows and the table as JSON here")
     args = parser.parse_args(argv)
-    folder = args.candidates or candidates_folder(args.dataset)
+    folder = args.candidates or (standin_folder(args.dataset) if args.standin else candidates_folder(args.dataset))
+    steps, config = (RANKING_FQE_STEPS, RANKING_FQE_CONFIG) if args.standin else (args.fqe_steps, None)
     try:
         t0 = time.time()
-        rows = score_candidates(folder, args.impl, args.fqe_steps, args.seed, args.workers)
-    except (FileNotFoundError, ValueError, impl_loader.ImplementationError) as err:
+        marks = standin_marks(folder) if args.standin else None
+        rows = score_candidates(folder, args.impl, steps, args.seed, args.workers, config)
+    except (FileNotFoundError, ValueError, NotImplementedError, impl_loader.ImplementationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"{'candidate':36s} {'true':>7s} " + " ".join(f"{c:>14s}" for c in CRITERIA))
@@ -237,11 +287,13 @@ def main(argv=None) -> int:
         print(f"{criterion:15s} Spearman {verdict['spearman']:5.2f}  regret {verdict['regret']:5.1f}  "
               f"over {verdict['candidates']:2d}  picks {verdict['picked']}")
     print(f"{len(rows)} candidates in {time.time() - t0:.0f} s")
+    if marks is not None:
+        print(standin_report(rows, marks))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"candidates": kit_relative(folder), "fqe_steps": args.fqe_steps,
+        args.out.write_text(json.dumps({"candidates": kit_relative(folder), "fqe_steps": steps,
                                         "seed": args.seed, "rows": rows, "table": table}, indent=1) + "\n")
-    return 0
+    return 0 if marks is None or judge_standin(rows, marks)["passed"] else 1
 
 
 if __name__ == "__main__":

@@ -57,7 +57,7 @@ ALGOS = {
 # keeps the cores busy (a laptop with a browser open) two threads wait on each other and run 10x or more
 # slower than one (`make bench` measures both).
 DEFAULT_THREADS = 1
-DEFAULT_STEPS = 20_000
+DEFAULT_STEPS = 15_000  # the reference curves' budget: a default run is comparable with them
 PROGRESS_EVERY = 100  # steps between a run's reports to `train_many`'s progress bar
 EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
 
