@@ -1,14 +1,15 @@
 """Train one algorithm on one offline dataset with one implementation of the student files.
 
-    python -m offrl.train --algo iql --dataset offrl/pointmaze-medium-stitch-v0 --impl solutions --steps 20000 --seed 0
+    python -m offrl.train --algo iql --dataset offrl/pointmaze-medium-stitch-v0 --impl solutions --steps 15000 --seed 0
 
 `--impl` is `solutions` (the reference), `assignment` (your files) or a folder holding `filtered_bc.py`,
 `awr.py` and `iql.py`. Every field of the algorithm's config dataclass is a flag (`--expectile 0.9`);
 `python -m offrl.train --algo iql --help` lists them. A run writes to `--out` (default
 results/runs/<dataset>/<algo>/seed<seed>): progress.csv (one row per evaluation), config.json,
-final.json, policy.pt and rollouts.npz (the final policy's evaluation paths); with `--checkpoints`, the
-networks at every evaluation in checkpoints/step<k>.pt. `--split training` holds out the dataset's
-validation tenth (`offrl.data.split_validation`).
+final.json, policy.pt, networks.pt (every network, the target critics too: what `offrl.finetune --from`
+starts from) and rollouts.npz (the final policy's evaluation paths); with `--checkpoints`, the networks at
+every evaluation in checkpoints/step<k>.pt. `--split training` holds out the dataset's validation tenth
+(`offrl.data.split_validation`).
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ DEFAULT_THREADS = 1
 DEFAULT_STEPS = 15_000  # the reference curves' budget: a default run is comparable with them
 PROGRESS_EVERY = 100  # steps between a run's reports to `train_many`'s progress bar
 EVAL_SEED = 1_000_000  # every evaluation starts from the same initial states: checkpoints are comparable
+NETWORKS_FILE = "networks.pt"  # a run's every network as it ends (fine-tuning starts from it)
 
 
 def make_config(algo: str, module, dataset: str | Path = DEFAULT_DATASET, overrides: dict | None = None):
@@ -181,6 +183,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
                 reported = step
         bar.close()
         torch.save(agent.policy.state_dict(), out / "policy.pt")
+        torch.save(final_networks(agent), out / NETWORKS_FILE)
         np.savez_compressed(out / "rollouts.npz", *result.paths, successes=result.successes)
         final = {"algo": algo, "seed": seed, "steps": steps, "normalized_score": rows[-1]["normalized_score"],
                  "return": rows[-1]["return"], "success_rate": rows[-1]["success_rate"],
@@ -224,21 +227,34 @@ def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
                            getattr(agent, "policy_input", None))
 
 
-def load_run_agent(run_dir: str | Path) -> tuple:
-    """A run's agent with every network it trained (policy, and value / critics where it has them) as at its
-    last step, from a run with `checkpoints`; and the run's Normalizer."""
+def load_run_agent(run_dir: str | Path, **overrides) -> tuple:
+    """A run's agent with every network it trained as at its last step (networks.pt, or the last checkpoint of
+    a run that has no networks.pt); target critics saved with it, else copies of the critics; its config the
+    run's with `overrides`; and the run's Normalizer."""
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
-    state = torch.load(run_dir / "checkpoints" / f"step{saved['steps']}.pt", weights_only=True)
-    agent = _untrained_agent(saved, state["policy"]["log_std"].shape[0])
+    path = run_dir / NETWORKS_FILE
+    if not path.is_file():
+        path = run_dir / "checkpoints" / f"step{saved['steps']}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} holds no {NETWORKS_FILE} (a run of `offrl.train` writes it when it ends)")
+    state = torch.load(path, weights_only=True)
+    agent = _untrained_agent(saved, state["policy"]["log_std"].shape[0], **overrides)
     for name, network in state.items():
         getattr(agent, name).load_state_dict(network)
+    if hasattr(agent, "q_target") and "q_target" not in state:
+        agent.q_target.load_state_dict(agent.q.state_dict())
     return agent, Normalizer.from_json(saved["normalizer"])
 
 
 def networks(agent) -> dict:
     """The state of every network an agent trains (policy, and value / critics where it has them)."""
     return {name: getattr(agent, name).state_dict() for name in ("policy", "value", "q") if hasattr(agent, name)}
+
+
+def final_networks(agent) -> dict:
+    """Every network of the agent as the run ends, its target critics too: what fine-tuning starts from."""
+    return {**networks(agent), **({"q_target": agent.q_target.state_dict()} if hasattr(agent, "q_target") else {})}
 
 
 @torch.no_grad()
@@ -350,6 +366,33 @@ def parse_value(text: str, default):
     return kind(text)
 
 
+def parse_with_config_flags(parser: argparse.ArgumentParser, known: argparse.Namespace,
+                            argv: list[str] | None) -> tuple[argparse.Namespace, dict]:
+    """Parse `argv` with a flag for every field of the config of `known.algo` (its defaults for `known.dataset`
+    in the help); returns the arguments and the config fields given, as typed values. A file that does not
+    load is reported after `--help` had its chance."""
+    config_fields, defaults = [], None
+    try:
+        module = impl_loader.load(known.impl).module(ALGOS[known.algo][0])
+        defaults = make_config(known.algo, module, known.dataset)
+        group = parser.add_argument_group(f"{ALGOS[known.algo][2]} (defaults for this dataset)")
+        for field in dataclasses.fields(defaults):
+            if field.name in ALGOS[known.algo][3]:
+                continue
+            config_fields.append(field.name)
+            group.add_argument(f"--{field.name.replace('_', '-')}", type=str, default=None,
+                               help=f"default {getattr(defaults, field.name)}")
+    except Exception as err:
+        load_error = err
+    else:
+        load_error = None
+    args = parser.parse_args(argv)
+    if load_error is not None:
+        parser.exit(2, f"error: {load_error}\n")
+    return args, {name: parse_value(getattr(args, name), getattr(defaults, name))
+                  for name in config_fields if getattr(args, name) is not None}
+
+
 def main(argv: list[str] | None = None) -> int:
     base = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                    add_help=False)
@@ -373,27 +416,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="train on all episodes or on the training split (the validation tenth held out)")
     parser.add_argument("--checkpoints", action="store_true", help="save the networks at every evaluation")
     parser.add_argument("--no-progress", action="store_true")
-    config_fields = []
-    try:
-        module = impl_loader.load(known.impl).module(ALGOS[known.algo][0])
-        defaults = make_config(known.algo, module, known.dataset)
-        group = parser.add_argument_group(f"{ALGOS[known.algo][2]} (defaults for this dataset)")
-        for field in dataclasses.fields(defaults):
-            if field.name in ALGOS[known.algo][3]:
-                continue
-            config_fields.append(field.name)
-            value = getattr(defaults, field.name)
-            group.add_argument(f"--{field.name.replace('_', '-')}", type=str, default=None,
-                               help=f"default {value}")
-    except Exception as err:  # the error is reported below, after --help had its chance
-        load_error = err
-    else:
-        load_error = None
-    args = parser.parse_args(argv)
-    if load_error is not None:
-        parser.exit(2, f"error: {load_error}\n")
-    overrides = {name: parse_value(getattr(args, name), getattr(defaults, name))
-                 for name in config_fields if getattr(args, name) is not None}
+    args, overrides = parse_with_config_flags(parser, known, argv)
     try:
         dataset_path(args.dataset)
         final = train(args.algo, args.dataset, args.impl, args.steps, args.seed, args.eval_every,

@@ -1,0 +1,286 @@
+"""Offline pre-training, then online fine-tuning: the lecture's last recommendation ("if you want offline
+pre-training + online fine-tuning: implicit Q-learning seems most performant"), run on the maze.
+
+    python -m offrl.finetune --algo iql --from results/runs/pointmaze-medium-stitch-v0/iql/seed0
+    python -m offrl.finetune --algo iql --pretrain-steps 15000      # the offline run first, in this command
+    python -m offrl.finetune --algo iql --scratch                   # the baseline: the same agent, no data
+
+The agent starts from a finished offline run (`--from`, its networks.pt), from an offline run made here, or
+(`--scratch`) from fresh networks. Then, for `--env-steps` environment steps in `--envs` environments side by
+side:
+
+    a_t  = policy.act(s_t, deterministic=False)        a sample of pi(.|s_t), clamped to [-1, 1]
+    D_on <- D_on + (s_t, a_t, r_t, s_t+1, terminal, timeout)     the env's terminated and truncated, apart
+    then `--updates-per-step` updates per environment step, on batches of which a fraction
+    `--online-fraction` comes from D_on and the rest from the offline data D (uniform within each)
+
+A timeout stays a timeout in D_on as in D: only a terminal stops the bootstrap. From scratch, D is empty and
+the updates wait for `--warmup` transitions (and a whole batch). Every `--eval-every` environment steps the
+deterministic policy is evaluated as `offrl.train` does. The run folder is `offrl.train`'s (config.json,
+progress.csv with an `env_step` column beside `step`, the number of updates, final.json, policy.pt,
+networks.pt, rollouts.npz) and online_transitions.npz, the buffer's transitions (observations normalized).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from offrl import impl as impl_loader
+from offrl.data import DEFAULT_DATASET, Batch, DatasetError, Normalizer, Transitions, load_metadata, load_split
+from offrl.evaluation import evaluate_policy, normalized_score
+from offrl.train import (
+    ALGOS,
+    DEFAULT_THREADS,
+    EVAL_SEED,
+    NETWORKS_FILE,
+    final_networks,
+    initial_q,
+    load_run_agent,
+    make_config,
+    make_eval_env,
+    make_eval_envs,
+    parse_with_config_flags,
+    pick_device,
+    seed_everything,
+    torch_threads,
+    train,
+    write_progress,
+)
+
+FINETUNE_ALGOS = ("iql", "cql", "awac", "actor_critic")  # the methods with critics learned by TD
+DEFAULT_ENV_STEPS = 20_000
+DEFAULT_ONLINE_FRACTION = 0.5
+ONLINE_FILE = "online_transitions.npz"  # the run's environment steps as stored in the buffer (normalized)
+TRANSITION_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+@dataclass
+class OnlineSettings:
+    env_steps: int = DEFAULT_ENV_STEPS
+    online_fraction: float = DEFAULT_ONLINE_FRACTION  # of each batch, from the online buffer once it has enough
+    updates_per_step: int = 1
+    envs: int = 1                                     # environments stepped side by side
+    warmup: int = 1_000                               # transitions collected before the first update from scratch
+    eval_every: int = 2_000                           # environment steps
+    eval_episodes: int = 20
+
+
+class ReplayBuffer:
+    """The online transitions as rows of one preallocated tensor, in the order the environment gave them."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.widths = [obs_dim, act_dim, 1, obs_dim, 1, 1]
+        self.rows = torch.zeros(capacity, sum(self.widths))
+        self.size = 0
+
+    def add(self, obs: np.ndarray, act: np.ndarray, reward: float, next_obs: np.ndarray, terminal: bool,
+            timeout: bool) -> None:
+        if self.size == len(self.rows):
+            raise ValueError(f"the online buffer is full ({len(self.rows)} transitions)")
+        self.rows[self.size] = torch.as_tensor(np.concatenate(
+            [obs, act, [reward], next_obs, [float(terminal)], [float(timeout)]]).astype(np.float32))
+        self.size += 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The stored transitions as Transitions' fields (observations normalized); the last episode may still
+        be running."""
+        obs, act, rew, next_obs, term, timeout = (p.numpy() for p in self.rows[:self.size].split(self.widths, 1))
+        return dict(zip(TRANSITION_FIELDS, (obs, act, rew[:, 0], next_obs, term[:, 0] > 0, timeout[:, 0] > 0)))
+
+
+class MixedSampler:
+    """Batches of `batch_size` transitions, round(fraction * batch_size) of them from the online buffer (once it
+    holds that many) and the rest from the offline data, each drawn uniformly with replacement."""
+
+    def __init__(self, offline: Transitions | None, online: ReplayBuffer, batch_size: int, fraction: float,
+                 seed: int):
+        self.online, self.batch_size = online, batch_size
+        self.offline = None if offline is None or len(offline) == 0 else torch.as_tensor(np.concatenate(
+            [offline.observations, offline.actions, offline.rewards[:, None], offline.next_observations,
+             offline.terminals[:, None], offline.timeouts[:, None]], axis=1).astype(np.float32))
+        self.online_count = batch_size if self.offline is None else int(round(fraction * batch_size))
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def ready(self) -> bool:
+        return self.offline is not None or self.online.size >= self.online_count
+
+    def sample(self) -> Batch:
+        from_online = self.online_count if self.online.size >= self.online_count else 0
+        parts = []
+        if from_online:
+            parts.append(self.online.rows[torch.randint(self.online.size, (from_online,), generator=self.generator)])
+        if from_online < self.batch_size:
+            parts.append(self.offline[torch.randint(len(self.offline), (self.batch_size - from_online,),
+                                                    generator=self.generator)])
+        obs, act, rew, next_obs, term, _ = torch.cat(parts).split(self.online.widths, 1)
+        return Batch(obs, act, rew[:, 0], next_obs, term[:, 0])
+
+
+def start_agent(algo: str, dataset: str, impl: str, seed: int, source: str | Path | None, scratch: bool,
+                overrides: dict, device) -> tuple:
+    """(agent, normalizer, where it started): a finished run's networks (its config with `overrides`), or fresh
+    ones from scratch; the normalizer is the run's, from scratch the dataset's statistics (the inputs the
+    offline agents get). Agents loaded from a run live on the CPU."""
+    if source is not None:
+        if not (Path(source) / "config.json").is_file():
+            raise FileNotFoundError(f"{source} is not a run folder of offrl.train (no config.json)")
+        saved = json.loads((Path(source) / "config.json").read_text())
+        if saved["algo"] != algo:
+            raise ValueError(f"{source} is a run of {saved['algo']}, not of {algo}")
+        agent, normalizer = load_run_agent(source, **overrides)
+        return agent, normalizer, str(source)
+    module = impl_loader.load(impl).module(ALGOS[algo][0])
+    data = load_split(dataset, "all")
+    seed_everything(seed)
+    agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1],
+                                            make_config(algo, module, dataset, overrides), device)
+    return agent, Normalizer.fit(data.observations), "scratch" if scratch else "fresh"
+
+
+def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "solutions", seed: int = 0,
+             source: str | Path | None = None, scratch: bool = False, pretrain_steps: int = 0,
+             settings: OnlineSettings | None = None, out: str | Path | None = None, overrides: dict | None = None,
+             device: str = "auto", progress: bool = True, threads: int | None = DEFAULT_THREADS) -> dict:
+    """Fine-tune online (or train from scratch) and evaluate against environment steps; returns the final
+    evaluation (also written to `out`/final.json)."""
+    settings = settings or OnlineSettings()
+    if algo not in FINETUNE_ALGOS:
+        raise ValueError(f"fine-tuning takes a method with TD critics: {', '.join(FINETUNE_ALGOS)}, not {algo!r}")
+    if sum((source is not None, scratch, pretrain_steps > 0)) != 1:
+        raise ValueError("start from one of: --from RUN, --pretrain-steps N, --scratch")
+    if not 0.0 <= settings.online_fraction <= 1.0:
+        raise ValueError(f"--online-fraction must lie in [0, 1], got {settings.online_fraction}")
+    kind = "scratch" if scratch else "finetune"
+    out = Path(out or Path("results") / "runs" / Path(dataset).name / f"{algo}-{kind}" / f"seed{seed}")
+    with torch_threads(threads):
+        t0 = time.time()
+        dev = pick_device(device)
+        if pretrain_steps:
+            train(algo, dataset, impl, pretrain_steps, seed, out=out / "pretrain", overrides=overrides, device=device,
+                  progress=progress, threads=threads)
+            source = out / "pretrain"
+        agent, normalizer, started = start_agent(algo, dataset, impl, seed, source, scratch, overrides or {}, dev)
+        if source is not None:
+            dataset = json.loads((Path(source) / "config.json").read_text())["dataset"]
+        metadata = load_metadata(dataset)
+        offline = None if scratch else normalizer.apply(load_split(dataset, "all"))
+        obs_dim, act_dim = len(normalizer.mean), agent.policy.log_std.shape[0]
+        buffer = ReplayBuffer(settings.env_steps, obs_dim, act_dim)
+        sampler = MixedSampler(offline, buffer, agent.config.batch_size, settings.online_fraction, seed)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(
+            {"algo": algo, "dataset": str(dataset), "impl": impl, "seed": seed, "start": started,
+             "online": vars(settings), "steps": settings.env_steps * settings.updates_per_step,
+             "eval_every": settings.eval_every, "eval_episodes": settings.eval_episodes, "device": str(dev),
+             "torch_threads": torch.get_num_threads(), "config": vars(agent.config),
+             "normalizer": normalizer.to_json()}, indent=2) + "\n")
+
+        seed_everything(seed)
+        envs = [make_eval_env(metadata) for _ in range(settings.envs)]
+        eval_envs = make_eval_envs(metadata, settings.eval_episodes)
+        gamma = getattr(agent.config, "gamma", 0.99)
+        rows, episodes, updates, train_seconds = [], [], 0, 0.0
+
+        def evaluate(env_step: int, metrics: dict):
+            result = evaluate_policy(agent.policy, eval_envs, normalizer, settings.eval_episodes, EVAL_SEED, dev)
+            recent = episodes[-20:]
+            rows.append({"env_step": env_step, "step": updates,
+                         "normalized_score": normalized_score(result.mean_return, metadata["ref_min_score"],
+                                                              metadata["ref_max_score"]),
+                         "return": result.mean_return, "success_rate": result.success_rate,
+                         "discounted_return": round(float(result.discounted_returns(gamma).mean()), 6),
+                         **initial_q(agent, normalizer, result, dev),
+                         "online_return": round(float(np.mean(recent)), 3) if recent else None,
+                         "online_episodes": len(episodes), "train_seconds": round(train_seconds, 2),
+                         "wall_seconds": round(time.time() - t0, 2), **{k: round(v, 6) for k, v in metrics.items()}})
+            write_progress(out / "progress.csv", rows)
+            return result
+
+        result = evaluate(0, {})
+        obs = [normalizer(env.reset(seed=seed * 10_000 + i)[0]) for i, env in enumerate(envs)]
+        returns = [0.0] * len(envs)
+        metrics: dict = {}
+        bar = tqdm(total=settings.env_steps, desc=f"{algo} {kind} seed {seed}", unit="env step",
+                   disable=not progress, dynamic_ncols=True, file=sys.stdout)
+        for env_step in range(1, settings.env_steps + 1):
+            i = (env_step - 1) % len(envs)
+            with torch.no_grad():
+                action = agent.policy.act(torch.as_tensor(obs[i][None], device=dev), deterministic=False)[0]
+            action = action.cpu().numpy()
+            next_obs, reward, terminated, truncated, _ = envs[i].step(action)
+            next_obs = normalizer(next_obs)
+            buffer.add(obs[i], action, reward, next_obs, terminated, truncated and not terminated)
+            returns[i] += reward
+            obs[i] = next_obs
+            if terminated or truncated:
+                episodes.append(returns[i])
+                returns[i] = 0.0
+                obs[i] = normalizer(envs[i].reset(seed=seed * 10_000 + len(envs) + len(episodes))[0])
+            if sampler.ready() and (not scratch or buffer.size >= settings.warmup):
+                tick = time.perf_counter()
+                for _ in range(settings.updates_per_step):
+                    metrics = agent.update(sampler.sample())
+                updates += settings.updates_per_step
+                train_seconds += time.perf_counter() - tick
+            if env_step % settings.eval_every == 0 or env_step == settings.env_steps:
+                result = evaluate(env_step, metrics)
+                bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
+            bar.update(1)
+        bar.close()
+        torch.save(agent.policy.state_dict(), out / "policy.pt")
+        torch.save(final_networks(agent), out / NETWORKS_FILE)
+        np.savez_compressed(out / "rollouts.npz", *result.paths, successes=result.successes)
+        np.savez_compressed(out / ONLINE_FILE, **buffer.arrays())
+        final = {"algo": algo, "start": started, "seed": seed, "env_steps": settings.env_steps, "updates": updates,
+                 "normalized_score": rows[-1]["normalized_score"], "return": rows[-1]["return"],
+                 "success_rate": rows[-1]["success_rate"], "online_episodes": len(episodes),
+                 "wall_seconds": round(time.time() - t0, 2), "out": str(out)}
+        (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
+        return final
+
+
+def main(argv: list[str] | None = None) -> int:
+    base = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                   add_help=False)
+    base.add_argument("--algo", choices=FINETUNE_ALGOS, default="iql")
+    base.add_argument("--dataset", default=DEFAULT_DATASET, help="a dataset id under datasets/ or a Minari folder")
+    base.add_argument("--impl", default="solutions", help="solutions | assignment | PATH to a folder")
+    known, _ = base.parse_known_args(argv)
+    parser = argparse.ArgumentParser(parents=[base], description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    start = parser.add_mutually_exclusive_group(required=True)
+    start.add_argument("--from", dest="source", type=Path, help="a finished run of offrl.train (its networks.pt)")
+    start.add_argument("--pretrain-steps", type=int, default=0, help="pre-train offline here first, this many steps")
+    start.add_argument("--scratch", action="store_true", help="online from scratch: fresh networks, no offline data")
+    defaults = OnlineSettings()
+    for name, value in vars(defaults).items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS)
+    parser.add_argument("--no-progress", action="store_true")
+    args, overrides = parse_with_config_flags(parser, known, argv)
+    settings = OnlineSettings(**{name: getattr(args, name) for name in vars(defaults)})
+    try:
+        final = finetune(args.algo, args.dataset, args.impl, args.seed, args.source, args.scratch,
+                         args.pretrain_steps, settings, args.out, overrides, args.device, not args.no_progress,
+                         args.threads)
+    except (NotImplementedError, impl_loader.ImplementationError, DatasetError, FileNotFoundError,
+            ValueError) as err:
+        parser.exit(2, f"error: {err}\n")
+    print(json.dumps(final, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
