@@ -50,6 +50,7 @@ test: setup
 datasets: setup
 	$(PY) datasets/make_pointmaze_stitch.py --out datasets
 	$(PY) datasets/make_pointmaze_routes.py --out datasets
+	$(PY) datasets/make_pointmaze_gap.py --out datasets
 
 # Every method on both datasets over seeds 0 1 2 (exits 1 unless each dataset's claim holds on every seed);
 # the curves become the reference curves that notebooks and `python -m offrl.compare` plot against

@@ -21,6 +21,7 @@ import torch
 # The embedded dataset, as a Minari id (namespace/name-vN): datasets/offrl/pointmaze-medium-stitch-v0/.
 DEFAULT_DATASET = "offrl/pointmaze-medium-stitch-v0"
 ROUTES_DATASET = "offrl/pointmaze-medium-routes-v0"  # whole start-to-goal routes of mixed quality
+GAP_DATASET = "offrl/pointmaze-medium-gap-v0"  # the stitching segments less those through one corridor cell
 PRESET_FILE = "preset.json"  # beside data/: the hyperparameters the kit uses on that dataset
 
 
