@@ -13,13 +13,18 @@ stitching data's.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from make_pointmaze_stitch import generate_episodes, reference_scores, summarize, write_minari  # noqa: E402
+from make_pointmaze_stitch import (  # noqa: E402
+    generate_episodes,
+    reference_scores,
+    summarize,
+    write_minari,
+    write_summary,
+)
 
 from offrl.data import GAP_DATASET as DATASET_ID  # noqa: E402
 from offrl.maze import MazeTask, PointMazeTask, shortest_path  # noqa: E402
@@ -60,14 +65,7 @@ def main(argv=None):
     write_minari(episodes, args.out, args.id, refs, horizon, description,
                  algorithm_name=f"noisy BFS waypoint controller, 1-{max_hops} cell hops, none through {GAP_CELL}",
                  code_permalink="datasets/make_pointmaze_gap.py")
-    summary.update({"dataset_id": args.id, "gap_cell": list(GAP_CELL),
-                    "generator": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-                                  if k != "out"},
-                    "task": {"maze": task.maze, "start_cell": task.start_cell, "goal_cell": task.goal_cell,
-                             "action_repeat": task.action_repeat, "max_decisions": task.max_decisions}})
-    (args.out / args.id / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {args.out / args.id} in {time.time() - t0:.1f} s")
+    write_summary({**summary, "gap_cell": list(GAP_CELL)}, args, task, t0)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ up into the maze's top, where half the episodes go.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -29,7 +28,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from make_pointmaze_stitch import record_episode, reference_scores, summarize, write_minari  # noqa: E402
+from make_pointmaze_stitch import (  # noqa: E402
+    record_episode,
+    reference_scores,
+    summarize,
+    write_minari,
+    write_summary,
+)
 
 from offrl.maze import MazeTask, PointMazeTask, WaypointController, free_cells  # noqa: E402
 
@@ -128,13 +133,7 @@ def main(argv=None):
     write_minari(episodes, args.out, args.id, refs, task.max_decisions, description,
                  algorithm_name="waypoint controller, whole routes of mixed quality",
                  code_permalink="datasets/make_pointmaze_routes.py")
-    summary.update({"dataset_id": args.id, "generator": {k: (str(v) if isinstance(v, Path) else v)
-                                                         for k, v in vars(args).items() if k != "out"},
-                    "task": {"maze": task.maze, "start_cell": task.start_cell, "goal_cell": task.goal_cell,
-                             "action_repeat": task.action_repeat, "max_decisions": task.max_decisions}})
-    (args.out / args.id / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {args.out / args.id} in {time.time() - t0:.1f} s")
+    write_summary(summary, args, task, t0)
 
 
 if __name__ == "__main__":

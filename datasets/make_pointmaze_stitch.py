@@ -157,6 +157,17 @@ def compact_hdf5(path: Path) -> None:
     tmp.replace(path)
 
 
+def write_summary(summary: dict, args: argparse.Namespace, task: MazeTask, started: float) -> None:
+    """The dataset's summary.json beside its data: `summary`, the generator's arguments and the task; printed."""
+    summary.update({"dataset_id": args.id, "generator": {k: (str(v) if isinstance(v, Path) else v)
+                                                         for k, v in vars(args).items() if k != "out"},
+                    "task": {"maze": task.maze, "start_cell": task.start_cell, "goal_cell": task.goal_cell,
+                             "action_repeat": task.action_repeat, "max_decisions": task.max_decisions}})
+    (args.out / args.id / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {args.out / args.id} in {time.time() - started:.1f} s")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
@@ -181,13 +192,7 @@ def main(argv=None):
                    f"No episode joins start and goal.")
     args.out.mkdir(parents=True, exist_ok=True)
     write_minari(episodes, args.out, args.id, refs, args.horizon, description)
-    summary.update({"dataset_id": args.id, "generator": {k: (str(v) if isinstance(v, Path) else v)
-                                                         for k, v in vars(args).items() if k != "out"},
-                    "task": {"maze": task.maze, "start_cell": task.start_cell, "goal_cell": task.goal_cell,
-                             "action_repeat": task.action_repeat, "max_decisions": task.max_decisions}})
-    (args.out / args.id / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {args.out / args.id} in {time.time() - t0:.1f} s")
+    write_summary(summary, args, task, t0)
 
 
 if __name__ == "__main__":
