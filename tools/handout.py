@@ -208,7 +208,7 @@ CRITERION_TEXT = {"fqe": "FQE's estimate of J(pi) from S", "q_data": "own critic
                   "log_likelihood": "mean log pi(a \\| s) of held-out actions"}
 
 
-def selection_table() -> str:
+def selection_table(per_candidate: bool = True) -> str:
     """The criteria over the full routes' public candidates (`make selection`), and FQE's error per candidate."""
     from offrl.data import ROUTES_DATASET
     from offrl.selection import candidates_folder
@@ -231,6 +231,8 @@ def selection_table() -> str:
     out.append(f"| FQE, only the candidates that weight or filter the data's actions (AWR, BC, filtered BC) | "
                f"{imitating['candidates']} | {imitating['spearman']:.2f} | {imitating['regret']:.1f} | "
                f"{imitating['picked']} |")
+    if not per_candidate:
+        return "\n".join(out)
     out += ["", "| candidate | true discounted return | FQE estimate | FQE error |", "|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['name']} | {r['discounted_return']:.1f} | {r['fqe']:.1f} | "
@@ -358,6 +360,7 @@ def run_times_table() -> str:
 BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": methods_table, "maze-preset": preset_text,
           "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table,
           "fqe-ranking-check": lambda: learning_table("10"), "selection-results": selection_table,
+          "selection-criteria": lambda: selection_table(per_candidate=False),
           "q-peak-results": q_peak_table, "expected-awac": lambda: expected_table(("awac",)),
           "expected-cql": lambda: expected_table(("cql", "actor_critic")),
           "expected-rcbc": lambda: expected_table(("rcbc",))}
