@@ -15,7 +15,7 @@ import zipfile
 from pathlib import Path
 
 from conftest import ROOT
-from offrl.impl import STUDENT_FILES
+from offrl.impl import ALL_FILES, STUDENT_FILES
 
 HOMEWORK = ROOT / "assignment" / "HOMEWORK.md"
 
@@ -108,23 +108,32 @@ def test_a_points_change_in_the_course_file_reaches_the_handout_table(tmp_path, 
     assert handout.stale(), "the committed handout is now stale"
 
 
+SHORT_FINETUNE = " --env-steps 60 --eval-every 60 --eval-episodes 2"
+
+
 def test_the_readmes_training_commands_work_as_typed(tmp_path):
-    """README's "Going further" block, from the checkout after `make setup` (short runs, out of the tree)."""
+    """README's commands run with the kit's Python, from the checkout after `make setup`: the training and
+    fine-tuning runs short and out of the tree (an `--out` or `--from` folder moved under tmp_path), the
+    10d stand-in in full, with the reference files in `path/to/folder`."""
     commands = [c for c in handout_commands((ROOT / "README.md").read_text()) if c.startswith(".venv/bin/python -m")]
-    assert len(commands) == 4 and all("-m offrl.train" in c for c in commands)
+    modules = [c.split()[2] for c in commands]
+    assert modules.count("offrl.train") == 5 and modules.count("offrl.finetune") == 2, modules
+    assert set(modules) == {"offrl.train", "offrl.finetune", "offrl.selection"}
     python = ROOT / ".venv" / "bin" / "python"
     folder = tmp_path / "mine"
     folder.mkdir()
-    for name in STUDENT_FILES:
+    for name in ALL_FILES:
         shutil.copy(ROOT / "solutions" / name, folder / name)
     for i, command in enumerate(commands):
-        if python.is_file():  # `make setup` made it; a suite run by another interpreter uses that one
-            argv = command.split()
-        else:
-            argv = [sys.executable] + command.split()[1:]
+        words = command.split()
+        argv = words if python.is_file() else [sys.executable] + words[1:]  # another interpreter runs the suite
         argv = [str(folder) if a == "path/to/folder" else a for a in argv]
-        if "--help" not in argv:
-            argv += SHORT_RUN.split() + ["--out", str(tmp_path / f"run{i}"), "--no-progress"]
+        argv = [str(tmp_path / a) if b in ("--out", "--from") else a for b, a in zip([""] + argv, argv)]
+        module, out = words[2], (tmp_path / argv[argv.index("--out") + 1] if "--out" in argv else tmp_path / f"run{i}")
+        if module == "offrl.train" and "--help" not in argv:
+            argv += SHORT_RUN.split() + ["--no-progress"] + ([] if "--out" in argv else ["--out", str(out)])
+        if module == "offrl.finetune":
+            argv += SHORT_FINETUNE.split() + ["--no-progress", "--out", str(out)]
         done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
         if "assignment" in argv:  # the checkout's student files are the stubs: one clear line, no traceback
             assert done.returncode == 2 and "is not implemented yet" in done.stderr, done.stderr[-3000:]
@@ -133,8 +142,12 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
         assert done.returncode == 0, f"{command!r}:\n{done.stderr[-3000:]}"
         if "--help" in argv:
             assert "--expectile" in done.stdout
+        elif module == "offrl.train":
+            assert json.loads((out / "final.json").read_text())["steps"] == 200
+        elif module == "offrl.finetune":
+            assert json.loads((out / "final.json").read_text())["env_steps"] == 60
         else:
-            assert json.loads((tmp_path / f"run{i}" / "final.json").read_text())["steps"] == 200
+            assert done.stdout.strip().splitlines()[-1].endswith("PASS"), done.stdout[-2000:]
 
 
 def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_them(tmp_path, monkeypatch):
