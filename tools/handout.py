@@ -120,6 +120,15 @@ def _first_full_success(curve: dict) -> int | None:
     return None
 
 
+def reference_files() -> dict[str, dict]:
+    """Each dataset's reference curves that exist, by the name the tables give the dataset."""
+    from offrl.data import ROUTES_DATASET
+
+    return {name: json.loads(reference_curves_path(d).read_text())
+            for name, d in (("stitching maze", DEFAULT_DATASET), ("full routes", ROUTES_DATASET))
+            if reference_curves_path(d).is_file()}
+
+
 def result_cells(curves: list[dict]) -> tuple[str, str, str]:
     """A method's reference runs on one dataset: its final normalized score (mean +- std, each seed), its final
     success from S, and the first evaluation at 100% success."""
@@ -158,10 +167,7 @@ def reference_table() -> str:
 def expected_table(algos: tuple[str, ...]) -> str:
     """What a correct run of an optional part's methods shows on each dataset, from the reference curves; for a
     method with critics, its Q at S beside the discounted return it really gets."""
-    from offrl.data import ROUTES_DATASET
-
-    refs = {name: json.loads(reference_curves_path(d).read_text())
-            for name, d in (("stitching maze", DEFAULT_DATASET), ("full routes", ROUTES_DATASET))}
+    refs = reference_files()
     first = refs["stitching maze"]
     k = kilo(first["steps"])
     critics = all("q_initial" in ref["curves"][algo][0] for ref in refs.values() for algo in algos)
@@ -288,11 +294,7 @@ def learning_table(part: str = "4") -> str:
 
 def methods_table() -> str:
     """Every method's final normalized score on each dataset whose reference curves hold it."""
-    from offrl.data import ROUTES_DATASET
-
-    refs = {name: json.loads(reference_curves_path(d).read_text())
-            for name, d in (("stitching maze", DEFAULT_DATASET), ("full routes", ROUTES_DATASET))
-            if reference_curves_path(d).is_file()}
+    refs = reference_files()
     first = next(iter(refs.values()))
     algos = list(dict.fromkeys(a for ref in refs.values() for a in ref["curves"]))
     rows = [f"Final normalized score after {first['steps']:,} steps, mean +- std over seeds "
@@ -376,7 +378,7 @@ def render(text: str, where: str = "document") -> str:
     return BLOCK.sub(fill, text)
 
 
-def standin_marks() -> tuple[Path, str]:
+def standin_marks_file() -> tuple[Path, str]:
     """The stand-in's pass marks file and its text: 10d's threshold and error limit."""
     from offrl.selection import STANDIN_CHECK_FILE, standin_folder
 
@@ -392,7 +394,7 @@ def stale() -> list[str]:
         text = path.read_text()
         if render(text, str(path.relative_to(ROOT))) != text:
             out.append(f"{path.relative_to(ROOT)}: a generated block differs from its source: run `make release`")
-    path, marks = standin_marks()
+    path, marks = standin_marks_file()
     if not path.is_file() or path.read_text() != marks:
         out.append(f"{path.relative_to(ROOT)}: not 10d's pass marks of thresholds.json: run `make release`")
     return out
@@ -405,7 +407,7 @@ def write() -> None:
         if new != text:
             path.write_text(new)
             print(f"wrote the generated blocks of {path.relative_to(ROOT)}")
-    path, marks = standin_marks()
+    path, marks = standin_marks_file()
     if not path.is_file() or path.read_text() != marks:
         path.write_text(marks)
         print(f"wrote {path.relative_to(ROOT)}")

@@ -27,7 +27,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +60,16 @@ FINETUNE_ALGOS = ("iql", "cql", "awac", "actor_critic")  # the methods with crit
 DEFAULT_ENV_STEPS = 20_000
 DEFAULT_ONLINE_FRACTION = 0.5
 ONLINE_FILE = "online_transitions.npz"  # the run's environment steps as stored in the buffer (normalized)
-TRANSITION_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+TRANSITION_FIELDS = tuple(f.name for f in fields(Transitions))
+
+
+def transition_rows(obs, act, reward, next_obs, terminal, timeout) -> np.ndarray:
+    """Transitions as float32 rows [s, a, r, s', terminal, timeout]: one row, or one per leading index."""
+    def column(x):
+        return np.asarray(x, np.float32)[..., None]
+
+    return np.concatenate([np.asarray(obs, np.float32), np.asarray(act, np.float32), column(reward),
+                           np.asarray(next_obs, np.float32), column(terminal), column(timeout)], axis=-1)
 
 
 @dataclass
@@ -86,8 +95,7 @@ class ReplayBuffer:
             timeout: bool) -> None:
         if self.size == len(self.rows):
             raise ValueError(f"the online buffer is full ({len(self.rows)} transitions)")
-        self.rows[self.size] = torch.as_tensor(np.concatenate(
-            [obs, act, [reward], next_obs, [float(terminal)], [float(timeout)]]).astype(np.float32))
+        self.rows[self.size] = torch.as_tensor(transition_rows(obs, act, reward, next_obs, terminal, timeout))
         self.size += 1
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -104,9 +112,8 @@ class MixedSampler:
     def __init__(self, offline: Transitions | None, online: ReplayBuffer, batch_size: int, fraction: float,
                  seed: int):
         self.online, self.batch_size = online, batch_size
-        self.offline = None if offline is None or len(offline) == 0 else torch.as_tensor(np.concatenate(
-            [offline.observations, offline.actions, offline.rewards[:, None], offline.next_observations,
-             offline.terminals[:, None], offline.timeouts[:, None]], axis=1).astype(np.float32))
+        self.offline = None if offline is None or len(offline) == 0 else torch.as_tensor(
+            transition_rows(*(getattr(offline, name) for name in TRANSITION_FIELDS)))
         self.online_count = batch_size if self.offline is None else int(round(fraction * batch_size))
         self.generator = torch.Generator().manual_seed(seed)
 
@@ -125,11 +132,12 @@ class MixedSampler:
         return Batch(obs, act, rew[:, 0], next_obs, term[:, 0])
 
 
-def start_agent(algo: str, dataset: str, impl: str, seed: int, source: str | Path | None, scratch: bool,
-                overrides: dict, device) -> tuple:
-    """(agent, normalizer, where it started): a finished run's networks (its config with `overrides`), or fresh
-    ones from scratch; the normalizer is the run's, from scratch the dataset's statistics (the inputs the
-    offline agents get). Agents loaded from a run live on the CPU."""
+def start_agent(algo: str, dataset: str, impl: str, seed: int, source: str | Path | None, overrides: dict,
+                device) -> tuple:
+    """(agent, normalizer, where it started, its dataset): a finished run's networks (its config with
+    `overrides`) on the run's dataset, or fresh ones from scratch on `dataset`; the normalizer is the run's,
+    from scratch the dataset's statistics (the inputs the offline agents get). Agents loaded from a run live
+    on the CPU."""
     if source is not None:
         if not (Path(source) / "config.json").is_file():
             raise FileNotFoundError(f"{source} is not a run folder of offrl.train (no config.json)")
@@ -137,13 +145,13 @@ def start_agent(algo: str, dataset: str, impl: str, seed: int, source: str | Pat
         if saved["algo"] != algo:
             raise ValueError(f"{source} is a run of {saved['algo']}, not of {algo}")
         agent, normalizer = load_run_agent(source, **overrides)
-        return agent, normalizer, str(source)
+        return agent, normalizer, str(source), saved["dataset"]
     module = impl_loader.load(impl).module(ALGOS[algo][0])
     data = load_split(dataset, "all")
     seed_everything(seed)
     agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1],
                                             make_config(algo, module, dataset, overrides), device)
-    return agent, Normalizer.fit(data.observations), "scratch" if scratch else "fresh"
+    return agent, Normalizer.fit(data.observations), "scratch", dataset
 
 
 def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "solutions", seed: int = 0,
@@ -168,9 +176,7 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "sol
             train(algo, dataset, impl, pretrain_steps, seed, out=out / "pretrain", overrides=overrides, device=device,
                   progress=progress, threads=threads)
             source = out / "pretrain"
-        agent, normalizer, started = start_agent(algo, dataset, impl, seed, source, scratch, overrides or {}, dev)
-        if source is not None:
-            dataset = json.loads((Path(source) / "config.json").read_text())["dataset"]
+        agent, normalizer, started, dataset = start_agent(algo, dataset, impl, seed, source, overrides or {}, dev)
         metadata = load_metadata(dataset)
         offline = None if scratch else normalizer.apply(load_split(dataset, "all"))
         obs_dim, act_dim = len(normalizer.mean), agent.policy.log_std.shape[0]

@@ -248,9 +248,8 @@ def judge_standin(rows: list[dict], marks: dict) -> dict:
     return {**measured, "passed": measured["spearman"] >= marks["spearman"] and measured["error"] <= marks["error"]}
 
 
-def standin_report(rows: list[dict], marks: dict) -> str:
-    verdict = judge_standin(rows, marks)
-    return (f"part 10d stand-in, {len(rows)} policies: Spearman {verdict['spearman']:.2f} (pass if at least "
+def standin_report(verdict: dict, policies: int, marks: dict) -> str:
+    return (f"part 10d stand-in, {policies} policies: Spearman {verdict['spearman']:.2f} (pass if at least "
             f"{marks['spearman']:.3g}), mean absolute error {verdict['error']:.1f} (pass if at most "
             f"{marks['error']:.3g}): {'PASS' if verdict['passed'] else 'FAIL'}")
 
@@ -287,13 +286,14 @@ def main(argv=None) -> int:
         print(f"{criterion:15s} Spearman {verdict['spearman']:5.2f}  regret {verdict['regret']:5.1f}  "
               f"over {verdict['candidates']:2d}  picks {verdict['picked']}")
     print(f"{len(rows)} candidates in {time.time() - t0:.0f} s")
-    if marks is not None:
-        print(standin_report(rows, marks))
+    verdict = None if marks is None else judge_standin(rows, marks)
+    if verdict is not None:
+        print(standin_report(verdict, len(rows), marks))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"candidates": kit_relative(folder), "fqe_steps": steps,
                                         "seed": args.seed, "rows": rows, "table": table}, indent=1) + "\n")
-    return 0 if marks is None or judge_standin(rows, marks)["passed"] else 1
+    return 0 if verdict is None or verdict["passed"] else 1
 
 
 if __name__ == "__main__":
