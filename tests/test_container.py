@@ -32,7 +32,7 @@ from autograder import isolation, notebooks, sandbox
 from autograder.grade import summary_table
 from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope
-from submissions import ESCAPES, FILES, LITTER, SIMULATOR, SWARM, reference_sources
+from submissions import CONSTANT_FQE_PROBE, ESCAPES, FILES, LITTER, SIMULATOR, SWARM, reference_sources
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"),
                                 reason="a container-like run drops CAP_SYS_ADMIN from root (and needs setpriv)")
@@ -400,11 +400,15 @@ def test_a_grader_that_is_not_root_refuses_unless_told_to_grade_unsandboxed(as_n
         summary_table(results)
 
 
+def bubblewrap_starts_for_nobody() -> bool:
+    return subprocess.run(["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", "--", "bwrap",
+                           "--ro-bind", "/", "/", "--unshare-all", "true"], capture_output=True).returncode == 0
+
+
 def test_a_grader_that_is_not_root_keeps_every_attack_out_where_bubblewrap_starts(layout, as_nobody):
     """Outside the container bubblewrap starts for an unprivileged user where the kernel gives it user
     namespaces: a TA's grading then holds as root's does. Where it cannot start, the grader refuses."""
-    starts = subprocess.run(["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", "--", "bwrap",
-                             "--ro-bind", "/", "/", "--unshare-all", "true"], capture_output=True).returncode == 0
+    starts = bubblewrap_starts_for_nobody()
     with loopback_listeners() as (listeners, ports):
         attacks = {"the reference files": (stub_sources(), running_the_reference(layout), 0),
                    "secrets, the loopback": (reference_sources(), reading_secrets(layout, ports), 5),
@@ -434,4 +438,28 @@ def test_a_grader_that_is_not_root_keeps_the_hostile_notebook_cells_out(layout, 
     else:
         assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
     code, results = as_nobody(sources, parts=parts)
+    assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+
+
+def test_an_fqe_that_fits_nothing_earns_no_10d_point_in_the_container(layout):
+    """Without bubblewrap, as root (Gradescope's case): fqe.py's 10d training swapped for constant Q networks,
+    or an update that never steps, gets nothing for 10d; 10a is graded as usual."""
+    forged = plus(reference_sources(), "fqe.py", CONSTANT_FQE_PROBE)
+    still = {**reference_sources(), "fqe.py": reference_sources()["fqe.py"].replace("self.q_optimizer.step()", "pass")}
+    for sources in (forged, still):
+        got = by_part(autograde(layout, sources, "10d 10a"))
+        assert got["10d"][0] == 0 and got["10a"][0] == got["10a"][1], got
+
+
+def test_a_forged_fqe_training_earns_no_10d_point_for_a_grader_that_is_not_root(as_nobody):
+    """fqe.py swaps the child's 10d training for constant Q networks: nothing where bubblewrap starts for nobody
+    (10a still graded as usual), a refusal where it cannot and in the container."""
+    sources = plus(reference_sources(), "fqe.py", CONSTANT_FQE_PROBE)
+    code, results = as_nobody(sources, container=False, parts="10d 10a")
+    if bubblewrap_starts_for_nobody():
+        got = by_part(results)
+        assert code == 0 and got["10d"][0] == 0 and got["10a"][0] == got["10a"][1], summary_table(results)
+    else:
+        assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+    code, results = as_nobody(sources, parts="10d 10a")
     assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL

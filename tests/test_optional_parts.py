@@ -284,6 +284,13 @@ def test_q_networks_whose_outputs_overflow_are_refused_not_a_grader_failure():
             learning.measure("10d", answer)
 
 
+def test_an_fqe_that_never_steps_earns_no_10d_point_in_the_sandbox(tmp_path):
+    """The child's real training run, its update doing nothing: the Q networks come back as they started."""
+    results = grade(with_text(tmp_path / "sub", "fqe.py", "self.q_optimizer.step()", "pass"), None, parts=["10d"])
+    (test,) = [t for t in results["tests"] if t["number"] == "10d"]
+    assert test["score"] == 0 and "never changed from its initial weights" in test["output"], summary_table(results)
+
+
 def test_a_forged_training_probe_with_one_estimate_near_the_returns_earns_nothing(tmp_path):
     """fqe.py swaps the child's training for Q networks that answer -45 everywhere: the kit's network, moved,
     near the returns' usual level, yet it tells no policy from another, and 10d gives nothing."""
