@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves bench throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves bench throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 setup: $(STAMP)
 
@@ -57,6 +57,12 @@ datasets: setup
 # (notebooks/reference_curves.json for the stitching maze, reference_curves_<dataset>.json for the others).
 reference-curves: setup
 	$(PY) -m offrl.demo --algos all --datasets $(DATASETS) --out results/reference --seeds $(SEEDS) --save-reference
+
+# IQL, CQL and AWAC pre-trained offline, then fine-tuned online, on the gap and routes datasets over SEEDS
+# (IQL also from scratch on the gap); exits 1 unless fine-tuning beats offline and scratch IQL on every seed.
+# Writes notebooks/reference_finetune.json, which notebook 6 and the handout's section 11 read.
+finetune-curves: setup
+	$(PY) -m offrl.finetune_demo --seeds $(SEEDS) --out results/finetune-reference --save-reference
 
 # The student files in assignment/ are generated from solutions/ (the single source).
 release: setup

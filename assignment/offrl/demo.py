@@ -37,10 +37,11 @@ TARGET_RETURNS = (-120.0, -90.0, -60.0, -45.0, -30.0, -20.0, -10.0, 0.0)
 
 def read_curve(run_dir: Path) -> dict:
     """A run's evaluations: step, normalized score, success rate, return, discounted return and, for methods
-    with critics, q_initial (the critics' estimate of that discounted return)."""
+    with critics, q_initial (the critics' estimate of that discounted return); for fine-tuning runs also
+    env_step (`offrl.finetune`)."""
     with open(run_dir / "progress.csv") as f:
         rows = list(csv.DictReader(f))
-    curve = {"step": [int(r["step"]) for r in rows]}
+    curve = {key: [int(r[key]) for r in rows] for key in ("env_step", "step") if not rows or rows[0].get(key)}
     for key in ("normalized_score", "success_rate", "return", "discounted_return", "q_initial"):
         if rows and rows[0].get(key) not in (None, ""):
             curve[key] = [float(r[key]) for r in rows]

@@ -27,6 +27,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -42,6 +43,7 @@ from offrl.train import (
     DEFAULT_THREADS,
     EVAL_SEED,
     NETWORKS_FILE,
+    PROGRESS_EVERY,
     final_networks,
     initial_q,
     load_run_agent,
@@ -157,9 +159,11 @@ def start_agent(algo: str, dataset: str, impl: str, seed: int, source: str | Pat
 def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "solutions", seed: int = 0,
              source: str | Path | None = None, scratch: bool = False, pretrain_steps: int = 0,
              settings: OnlineSettings | None = None, out: str | Path | None = None, overrides: dict | None = None,
-             device: str = "auto", progress: bool = True, threads: int | None = DEFAULT_THREADS) -> dict:
+             device: str = "auto", progress: bool = True, threads: int | None = DEFAULT_THREADS,
+             on_progress: Callable[[int], None] | None = None) -> dict:
     """Fine-tune online (or train from scratch) and evaluate against environment steps; returns the final
-    evaluation (also written to `out`/final.json)."""
+    evaluation (also written to `out`/final.json). `on_progress` hears of every PROGRESS_EVERY pre-training
+    updates and environment steps (`offrl.train.train_many`'s progress bar)."""
     settings = settings or OnlineSettings()
     if algo not in FINETUNE_ALGOS:
         raise ValueError(f"fine-tuning takes a method with TD critics: {', '.join(FINETUNE_ALGOS)}, not {algo!r}")
@@ -170,13 +174,13 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "sol
     kind = "scratch" if scratch else "finetune"
     out = Path(out or Path("results") / "runs" / Path(dataset).name / f"{algo}-{kind}" / f"seed{seed}")
     with torch_threads(threads):
-        t0 = time.time()
         dev = pick_device(device)
         if pretrain_steps:
             train(algo, dataset, impl, pretrain_steps, seed, out=out / "pretrain", overrides=overrides, device=device,
-                  progress=progress, threads=threads)
+                  progress=progress, threads=threads, on_progress=on_progress)
             source = out / "pretrain"
         agent, normalizer, started, dataset = start_agent(algo, dataset, impl, seed, source, overrides or {}, dev)
+        t0 = time.time()  # the online phase's wall time (a pre-training run has its own final.json)
         metadata = load_metadata(dataset)
         offline = None if scratch else normalizer.apply(load_split(dataset, "all"))
         obs_dim, act_dim = len(normalizer.mean), agent.policy.log_std.shape[0]
@@ -215,6 +219,7 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "sol
         obs = [normalizer(env.reset(seed=seed * 10_000 + i)[0]) for i, env in enumerate(envs)]
         returns = [0.0] * len(envs)
         metrics: dict = {}
+        reported = 0
         bar = tqdm(total=settings.env_steps, desc=f"{algo} {kind} seed {seed}", unit="env step",
                    disable=not progress, dynamic_ncols=True, file=sys.stdout)
         for env_step in range(1, settings.env_steps + 1):
@@ -241,6 +246,9 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "sol
                 result = evaluate(env_step, metrics)
                 bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
             bar.update(1)
+            if on_progress and (env_step % PROGRESS_EVERY == 0 or env_step == settings.env_steps):
+                on_progress(env_step - reported)
+                reported = env_step
         bar.close()
         torch.save(agent.policy.state_dict(), out / "policy.pt")
         torch.save(final_networks(agent), out / NETWORKS_FILE)

@@ -108,3 +108,46 @@ def plot_rollouts(paths_by_algo: dict[str, list[np.ndarray]], maze_map, start_ce
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def draw_finetune_panel(ax, curves: dict[str, dict[str, list[dict]]], key: str) -> None:
+    """One panel of `key` against environment steps: per method its fine-tuned runs (solid) and runs from
+    scratch (dotted), mean over seeds with a min-max band, and its offline runs' final value (dashed line at
+    0 env steps and on: where the agent would stay without the environment)."""
+    scale = 100 if key == "success_rate" else 1
+    for i, (algo, starts) in enumerate(curves.items()):
+        style = curve_style(algo, i)
+        for start, ls in (("finetune", "-"), ("scratch", ":")):
+            if start not in starts:
+                continue
+            runs = starts[start]
+            steps = np.asarray(runs[0]["env_step"])
+            values = np.asarray([r[key] for r in runs], dtype=float) * scale
+            ax.plot(steps, values.mean(0), ls=ls, color=style["color"], marker=style["marker"], ms=4, lw=2,
+                    label=f"{LABELS.get(algo, algo)} {'fine-tuned' if start == 'finetune' else 'from scratch'}"
+                          f" ({len(runs)} seed{'s' * (len(runs) > 1)})")
+            ax.fill_between(steps, values.min(0), values.max(0), color=style["color"], alpha=0.15)
+        if "offline" in starts and key in starts["offline"][0]:
+            final = np.mean([r[key][-1] for r in starts["offline"]]) * scale
+            ax.axhline(final, color=style["color"], ls="--", lw=1.2, label=f"{LABELS.get(algo, algo)} offline only")
+    ax.set_xlabel("environment steps online")
+    ax.set_ylabel("episodes reaching the goal (%)" if key == "success_rate" else
+                  "normalized score (0 = random, 100 = controller)")
+    if key == "success_rate":
+        ax.set_ylim(-5, 105)
+    ax.grid(alpha=0.3)
+
+
+def plot_finetune_curves(results: dict[str, dict], path: Path) -> None:
+    """`offrl.finetune_demo`'s results: one row per dataset, success rate and normalized score against
+    environment steps."""
+    fig, axes = plt.subplots(len(results), 2, figsize=(12, 4.2 * len(results)), squeeze=False)
+    for row, (dataset, result) in zip(axes, results.items()):
+        for ax, key in zip(row, ("success_rate", "normalized_score")):
+            draw_finetune_panel(ax, result["curves"], key)
+            ax.set_title(f"{Path(dataset).name}: {'success from the start' if key == 'success_rate' else 'score'}",
+                         fontsize=10)
+        row[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

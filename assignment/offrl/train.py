@@ -306,13 +306,16 @@ def _end_with_parent() -> None:
             pass
 
 
-def _train_in_worker(run: dict) -> dict:
-    return train(**run, progress=False, threads=1, on_progress=_progress_queue.put)
+def _train_in_worker(function: Callable, run: dict) -> dict:
+    return function(**run, progress=False, threads=1, on_progress=_progress_queue.put)
 
 
-def train_many(runs: list[dict], workers: int | None = None, desc: str = "training") -> list[dict]:
+def train_many(runs: list[dict], workers: int | None = None, desc: str = "training", function: Callable = train,
+               total: int | None = None, unit: str = "step") -> list[dict]:
     """Several `train` runs (each a dict of its keyword arguments) spread over worker processes, one torch
     thread each, under one progress bar over all their steps; returns their finals in the order of `runs`.
+    `function` may be another module-level function with `train`'s progress, threads and on_progress
+    arguments (`offrl.finetune.finetune`), `total` then the sum of what its runs report.
 
     A run's results do not depend on where it ran: `workers=1` trains them one after another in this
     process, with the same numbers. The first run that fails raises here, with its own traceback."""
@@ -321,19 +324,19 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
     from multiprocessing.managers import SyncManager
 
     workers = max(1, min(workers or _workers_for(len(runs)), len(runs)))
-    total = sum(run.get("steps", DEFAULT_STEPS) for run in runs)
+    total = total or sum(run.get("steps", DEFAULT_STEPS) for run in runs)
     with tqdm(total=total, desc=f"{desc}: {len(runs)} run{'s' * (len(runs) != 1)} on {workers} "
-              f"worker{'s' * (workers != 1)}", unit="step", dynamic_ncols=True, file=sys.stdout,
+              f"worker{'s' * (workers != 1)}", unit=unit, dynamic_ncols=True, file=sys.stdout,
               mininterval=1.0) as bar:
         if workers == 1:
-            return [train(**run, progress=False, threads=1, on_progress=bar.update) for run in runs]
+            return [function(**run, progress=False, threads=1, on_progress=bar.update) for run in runs]
         ctx = mp.get_context("spawn")
         manager = SyncManager(ctx=ctx)
         manager.start(_end_with_parent)  # the progress queue's server process, which must not outlive us either
         with manager:
             queue = manager.Queue()
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
-                futures = [pool.submit(_train_in_worker, run) for run in runs]
+                futures = [pool.submit(_train_in_worker, function, run) for run in runs]
                 pending = set(futures)
                 while pending:
                     done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
