@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves bench throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves finetune-checkpoint bench throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 setup: $(STAMP)
 
@@ -63,6 +63,13 @@ reference-curves: setup
 # Writes notebooks/reference_finetune.json, which notebook 6 and the handout's section 11 read.
 finetune-curves: setup
 	$(PY) -m offrl.finetune_demo --seeds $(SEEDS) --out results/finetune-reference --save-reference
+
+# The offline IQL run that notebook 6 and part 11 fine-tune (seed 0 on the gap dataset), shipped beside the
+# data: its config, networks and curve, without its rollouts.
+GAP_CHECKPOINT := datasets/offrl/pointmaze-medium-gap-v0/iql-offline
+finetune-checkpoint: setup
+	$(PY) -m offrl.train --algo iql --dataset offrl/pointmaze-medium-gap-v0 --seed 0 --threads 1 --out $(GAP_CHECKPOINT) --no-progress
+	rm -f $(GAP_CHECKPOINT)/rollouts.npz
 
 # The student files in assignment/ are generated from solutions/ (the single source).
 release: setup

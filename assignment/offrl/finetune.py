@@ -134,21 +134,21 @@ class MixedSampler:
         return Batch(obs, act, rew[:, 0], next_obs, term[:, 0])
 
 
-def start_agent(algo: str, dataset: str, impl: str, seed: int, source: str | Path | None, overrides: dict,
+def start_agent(algo: str, dataset: str, impl: str | None, seed: int, source: str | Path | None, overrides: dict,
                 device) -> tuple:
     """(agent, normalizer, where it started, its dataset): a finished run's networks (its config with
-    `overrides`) on the run's dataset, or fresh ones from scratch on `dataset`; the normalizer is the run's,
-    from scratch the dataset's statistics (the inputs the offline agents get). Agents loaded from a run live
-    on the CPU."""
+    `overrides`; its student files unless `impl` names others) on the run's dataset, or fresh ones from
+    scratch on `dataset`; the normalizer is the run's, from scratch the dataset's statistics (the inputs the
+    offline agents get). Agents loaded from a run live on the CPU."""
     if source is not None:
         if not (Path(source) / "config.json").is_file():
             raise FileNotFoundError(f"{source} is not a run folder of offrl.train (no config.json)")
         saved = json.loads((Path(source) / "config.json").read_text())
         if saved["algo"] != algo:
             raise ValueError(f"{source} is a run of {saved['algo']}, not of {algo}")
-        agent, normalizer = load_run_agent(source, **overrides)
+        agent, normalizer = load_run_agent(source, impl, **overrides)
         return agent, normalizer, str(source), saved["dataset"]
-    module = impl_loader.load(impl).module(ALGOS[algo][0])
+    module = impl_loader.load(impl or "solutions").module(ALGOS[algo][0])
     data = load_split(dataset, "all")
     seed_everything(seed)
     agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1],
@@ -156,7 +156,7 @@ def start_agent(algo: str, dataset: str, impl: str, seed: int, source: str | Pat
     return agent, Normalizer.fit(data.observations), "scratch", dataset
 
 
-def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "solutions", seed: int = 0,
+def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None = None, seed: int = 0,
              source: str | Path | None = None, scratch: bool = False, pretrain_steps: int = 0,
              settings: OnlineSettings | None = None, out: str | Path | None = None, overrides: dict | None = None,
              device: str = "auto", progress: bool = True, threads: int | None = DEFAULT_THREADS,
@@ -176,10 +176,11 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str = "sol
     with torch_threads(threads):
         dev = pick_device(device)
         if pretrain_steps:
-            train(algo, dataset, impl, pretrain_steps, seed, out=out / "pretrain", overrides=overrides, device=device,
-                  progress=progress, threads=threads, on_progress=on_progress)
+            train(algo, dataset, impl or "solutions", pretrain_steps, seed, out=out / "pretrain", overrides=overrides,
+                  device=device, progress=progress, threads=threads, on_progress=on_progress)
             source = out / "pretrain"
         agent, normalizer, started, dataset = start_agent(algo, dataset, impl, seed, source, overrides or {}, dev)
+        impl = impl or (json.loads((Path(source) / "config.json").read_text())["impl"] if source else "solutions")
         t0 = time.time()  # the online phase's wall time (a pre-training run has its own final.json)
         metadata = load_metadata(dataset)
         offline = None if scratch else normalizer.apply(load_split(dataset, "all"))
@@ -267,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
                                    add_help=False)
     base.add_argument("--algo", choices=FINETUNE_ALGOS, default="iql")
     base.add_argument("--dataset", default=DEFAULT_DATASET, help="a dataset id under datasets/ or a Minari folder")
-    base.add_argument("--impl", default="solutions", help="solutions | assignment | PATH to a folder")
+    base.add_argument("--impl", default=None, help="solutions | assignment | PATH to a folder (default: the "
+                      "--from run's student files, else solutions)")
     known, _ = base.parse_known_args(argv)
     parser = argparse.ArgumentParser(parents=[base], description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -283,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS)
     parser.add_argument("--no-progress", action="store_true")
-    args, overrides = parse_with_config_flags(parser, known, argv)
+    flags_from = argparse.Namespace(**{**vars(known), "impl": known.impl or "solutions"})  # the same config fields
+    args, overrides = parse_with_config_flags(parser, flags_from, argv)
     settings = OnlineSettings(**{name: getattr(args, name) for name in vars(defaults)})
     try:
         final = finetune(args.algo, args.dataset, args.impl, args.seed, args.source, args.scratch,

@@ -49,6 +49,12 @@ class Implementation:
         raise AttributeError(name)
 
 
+def portable_name(impl: str | Path) -> str:
+    """What a run's config.json records: `solutions` or `assignment` as such (a run folder that moves to another
+    checkout still loads), any other folder as its absolute path."""
+    return str(impl) if str(impl) in ("solutions", "assignment") else str(resolve(impl))
+
+
 def resolve(impl: str | Path) -> Path:
     """`assignment`: the student files beside this package; `solutions`: the reference (instructors'
     checkout only); anything else is a path to a folder."""

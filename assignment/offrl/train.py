@@ -144,8 +144,8 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         envs = make_eval_envs(metadata, eval_episodes)
         ref_min, ref_max = metadata["ref_min_score"], metadata["ref_max_score"]
         (out / "config.json").write_text(json.dumps(
-            {"algo": algo, "dataset": str(dataset), "impl": str(implementation.source), "steps": steps, "seed": seed,
-             "eval_every": eval_every, "eval_episodes": eval_episodes, "split": split, "device": str(dev),
+            {"algo": algo, "dataset": str(dataset), "impl": impl_loader.portable_name(impl), "steps": steps,
+             "seed": seed, "eval_every": eval_every, "eval_episodes": eval_episodes, "split": split, "device": str(dev),
              "torch_threads": torch.get_num_threads(), "config": dataclasses.asdict(config),
              "normalizer": normalizer.to_json()}, indent=2) + "\n")
 
@@ -206,10 +206,11 @@ def load_run_policy(run_dir: str | Path) -> tuple:
     return policy, Normalizer.from_json(saved["normalizer"])
 
 
-def _untrained_agent(saved: dict, act_dim: int, **test_time):
-    """A fresh agent built as the run whose config.json is `saved` built its own (same files, same config)."""
+def _untrained_agent(saved: dict, act_dim: int, impl: str | Path | None = None, **test_time):
+    """A fresh agent built as the run whose config.json is `saved` built its own (same config; the run's
+    student files, or `impl`'s)."""
     algo = saved["algo"]
-    module = impl_loader.load(saved["impl"]).module(ALGOS[algo][0])
+    module = impl_loader.load(impl or saved["impl"]).module(ALGOS[algo][0])
     config = make_config(algo, module, saved["dataset"], {**saved["config"], **test_time})
     return getattr(module, ALGOS[algo][1])(len(saved["normalizer"]["mean"]), act_dim, config, "cpu")
 
@@ -227,10 +228,11 @@ def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
                            getattr(agent, "policy_input", None))
 
 
-def load_run_agent(run_dir: str | Path, **overrides) -> tuple:
+def load_run_agent(run_dir: str | Path, impl: str | Path | None = None, **overrides) -> tuple:
     """A run's agent with every network it trained as at its last step (networks.pt, or the last checkpoint of
     a run that has no networks.pt); target critics saved with it, else copies of the critics; its config the
-    run's with `overrides`; and the run's Normalizer."""
+    run's with `overrides`; and the run's Normalizer. The agent's class comes from the run's student files or,
+    with `impl`, from those (a shipped run continued with a student's own `iql.py`)."""
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
     path = run_dir / NETWORKS_FILE
@@ -239,7 +241,7 @@ def load_run_agent(run_dir: str | Path, **overrides) -> tuple:
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} holds no {NETWORKS_FILE} (a run of `offrl.train` writes it when it ends)")
     state = torch.load(path, weights_only=True)
-    agent = _untrained_agent(saved, state["policy"]["log_std"].shape[0], **overrides)
+    agent = _untrained_agent(saved, state["policy"]["log_std"].shape[0], impl, **overrides)
     for name, network in state.items():
         getattr(agent, name).load_state_dict(network)
     if hasattr(agent, "q_target") and "q_target" not in state:
