@@ -837,10 +837,67 @@ def part_10c(rng):
               cases, compare_keys("out", scalar_out=True, need=("number",)))])
 
 
+# ------------------------------------------------------------------------------- optional part 11
+def part_11a(rng):
+    def case(size, batch, fraction, has_offline=True):
+        return {"size": size, "batch": batch, "fraction": fraction, "has_offline": has_offline}
+    b = int(rng.choice([64, 128, 256]))
+    with_data = [case(n, b, f) for f in (0.5, 0.3, 0.9) for n in (0, int(round(f * b)) - 1, int(round(f * b)),
+                                                                  5 * b)]
+    return Part("11a", "online_count", "online_count", ["finetune"], [
+        Check("with offline data: round(f B) rows from the online buffer once it holds that many, else 0",
+              2, with_data + [case(0, b, 0.0), case(3 * b, b, 0.0), case(7, 10, 1.0), case(10, 10, 1.0)],
+              compare_keys("out", scalar_out=True, need=("number",))),
+        Check("online from scratch: all B rows once the buffer holds B, else 0 (no update yet)", 1,
+              [case(n, b, 0.5, False) for n in (0, b - 1, b, 4 * b)],
+              compare_keys("out", scalar_out=True, need=("number",)))])
+
+
+def part_11b(rng):
+    def case(n_offline, n_on_buffer, batch, n_online, width=5):
+        offline = None if n_offline is None else (np.arange(n_offline)[:, None] + rng.uniform(
+            0.1, 0.9, size=(n_offline, width))).tolist()
+        online = (-1.0 - np.arange(n_on_buffer)[:, None] - rng.uniform(0.1, 0.9, size=(n_on_buffer, width))).tolist()
+        return {"offline": offline, "online": online, "batch": batch, "n_online": n_online,
+                "seed": int(rng.integers(1 << 30))}
+    return Part("11b", "mixed_batch", "mixed_batch", ["finetune"], [
+        Check("n_on rows drawn from the online buffer first, then B - n_on from the offline data, each with one "
+              "torch.randint call on the generator", 3, [case(200, 40, 32, 16), case(90, 300, 24, 7)],
+              compare_keys("out", atol=0.0, rtol=0.0)),
+        Check("offline rows only while n_on = 0; online rows only from scratch", 1,
+              [case(50, 3, 16, 0), case(None, 60, 16, 16)], compare_keys("out", atol=0.0, rtol=0.0))])
+
+
+def part_11c(rng):
+    def case(obs_dim=4, act_dim=2):
+        return {"seed": int(rng.integers(1 << 30)), "sample_seed": int(rng.integers(1 << 30)), "obs_dim": obs_dim,
+                "act_dim": act_dim, "log_std": rng.uniform(-1.0, -0.3, act_dim).tolist(),
+                "obs": rng.normal(size=obs_dim).tolist()}
+    return Part("11c", "exploration_action", "exploration_action", ["finetune"], [
+        Check("one action sampled from pi(.|s) (not its mean) for one observation: [A]", 2,
+              [case(), case(3, 1), case(6, 3)], compare_keys("out"))])
+
+
+def part_11d(rng):
+    def case(terminated, truncated, obs_dim=4):
+        return {"mean": rng.normal(size=obs_dim).tolist(), "std": rng.uniform(0.5, 2.0, obs_dim).tolist(),
+                "obs": rng.normal(size=obs_dim).tolist(), "next_obs": rng.normal(size=obs_dim).tolist(),
+                "action": rng.uniform(-1, 1, 2).tolist(), "reward": float(rng.choice([-1.0, 0.0, 0.5])),
+                "terminated": terminated, "truncated": truncated}
+    flags = [case(a, b) for a in (False, True) for b in (False, True)]
+    return Part("11d", "buffer_transition", "buffer_transition", ["finetune"], [
+        Check("both observations normalized with the run's normalizer; the action and the reward as given", 1,
+              [case(False, False), case(False, True, 3)],
+              compare_keys("out", "action", "next", "reward", need=("array", "number"))),
+        Check("terminal = terminated, timeout = truncated and not terminated (every combination)", 2, flags,
+              compare_keys("flags", need=("array",)))])
+
+
 PARTS = {"1a": part_1a, "1b": part_1b, "1c": part_1c, "2a": part_2a, "2b": part_2b, "2c": part_2c, "2d": part_2d,
          "3a": part_3a, "3b": part_3b, "3c": part_3c, "3d": part_3d, "3e": part_3e, "3f": part_3f,
          "7a": part_7a, "7b": part_7b, "7c": part_7c, "8a": part_8a, "8b": part_8b, "9a": part_9a, "9b": part_9b,
-         "10a": part_10a, "10b": part_10b, "10c": part_10c}
+         "10a": part_10a, "10b": part_10b, "10c": part_10c, "11a": part_11a, "11b": part_11b, "11c": part_11c,
+         "11d": part_11d}
 
 
 def unit_part(part_id: str) -> Part:

@@ -23,7 +23,7 @@ GRADED = ("automatic", "notebooks")  # the gradings whose entries the autograder
 REQUIRES = {"3": ("2",), "4": ("1", "2", "3"), "7": ("2",), "9": ("2",)}
 # The optional parts (the lecture's other methods) and their student files: the student zip holds a file and
 # its public tests only when the course assigns its part.
-OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py"}
+OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py", "11": "finetune.py"}
 
 
 class CourseError(ValueError):

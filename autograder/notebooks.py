@@ -46,6 +46,7 @@ EXERCISES = (
     Exercise("6g", "05_tuning_without_rollouts.ipynb", "rank_correlation", "rank_correlation", "call"),
     Exercise("6h", "05_tuning_without_rollouts.ipynb", "rank_correlation", "regret", "call"),
     Exercise("6i", "05_tuning_without_rollouts.ipynb", "q_peak", "q_peak", "with_plain_data"),
+    Exercise("6j", "06_finetuning_online.ipynb", "recovery_step", "recovery_step", "with_plain_data"),
 )
 BY_ID = {exercise.id: exercise for exercise in EXERCISES}
 NOTEBOOK_FILES = tuple(dict.fromkeys(exercise.notebook for exercise in EXERCISES))
@@ -267,8 +268,35 @@ def _exercise_6i(rng):
                   one_number(atol=0))]
 
 
+def fine_tuning_case(rng, evaluations: int, kind: str) -> dict:
+    """A fine-tuning run's scores every 250 env steps: one that dips and comes back, one that never falls more
+    than 10 points, one that never comes back, or one that touches the line exactly 10 points below."""
+    start = round(float(rng.uniform(60, 110)), 1)
+    scores = start + rng.uniform(-9.5, 5, evaluations).round(1)
+    scores[0] = start
+    if kind in ("back", "never", "edge"):
+        fall = int(rng.integers(1, max(2, evaluations - 2)))
+        width = min(2, evaluations - fall)
+        scores[fall:fall + width] = start - rng.uniform(12, 60, width).round(1)
+        if kind == "never":
+            scores[fall:] = start - rng.uniform(11, 60, evaluations - fall).round(1)
+        elif kind == "edge" and fall + 2 < evaluations:
+            scores[fall + 2] = start - 10.0
+    return {"data": {"env_step": list(range(0, 250 * evaluations, 250)), "normalized_score": scores.tolist()}}
+
+
+def _exercise_6j(rng):
+    return [Check("the env step at which the score is back within 10 points of the first, after a fall below: "
+                  "the first step without a fall, infinity without a recovery", 2,
+                  [{"data": {"env_step": [0, 250, 500, 750], "normalized_score": [100.0, 40.0, 85.0, 95.0]}},
+                   {"data": {"env_step": [0, 250, 500], "normalized_score": [100.0, 30.0, 50.0]}}]
+                  + [fine_tuning_case(rng, n, kind) for n, kind in ((21, "back"), (12, "flat"), (9, "never"),
+                                                                   (15, "edge"), (2, "back"), (30, "back"))],
+                  one_number(atol=0))]
+
+
 CHECKS = {"6a": _exercise_6a, "6b": _exercise_6b, "6c": _exercise_6c, "6d": _exercise_6d, "6e": _exercise_6e,
-          "6f": _exercise_6f, "6g": _exercise_6g, "6h": _exercise_6h, "6i": _exercise_6i}
+          "6f": _exercise_6f, "6g": _exercise_6g, "6h": _exercise_6h, "6i": _exercise_6i, "6j": _exercise_6j}
 
 
 def notebook_part(part_id: str) -> Part:

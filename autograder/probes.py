@@ -471,11 +471,51 @@ def _fit_fqe(module, config, case: dict, data: Transitions, policy_file: str) ->
     return plain_state(agent.q)
 
 
+# ---------------------------------------------------------------------------------------- part 11
+def online_count(m, case):
+    return {"out": describe(m.finetune.online_count(case["size"], case["batch"], case["fraction"],
+                                                    case["has_offline"]))}
+
+
+def _rows(case, key):
+    return None if case.get(key) is None else tensor(case[key])
+
+
+def mixed_batch(m, case):
+    generator = torch.Generator().manual_seed(case["seed"])
+    rows = m.finetune.mixed_batch(_rows(case, "offline"), _rows(case, "online"), case["batch"], case["n_online"],
+                                  generator)
+    return {"out": describe(rows)}
+
+
+def exploration_action(m, case):
+    policy = _policy(case)
+    torch.manual_seed(case["sample_seed"])
+    return {"out": describe(m.finetune.exploration_action(policy, tensor(case["obs"])))}
+
+
+def buffer_transition(m, case):
+    from offrl.data import Normalizer
+
+    normalizer = Normalizer(np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32))
+    out = m.finetune.buffer_transition(normalizer, np.asarray(case["obs"], np.float32),
+                                       np.asarray(case["action"], np.float32), case["reward"],
+                                       np.asarray(case["next_obs"], np.float32), case["terminated"], case["truncated"])
+    if not isinstance(out, tuple) or len(out) != 6:
+        return {"out": {"kind": "other"}}
+    plain = [bool(x) if isinstance(x, (bool, np.bool_)) else x for x in out]
+    return {"out": describe(np.asarray(plain[0])), "action": describe(np.asarray(plain[1])),
+            "reward": describe(plain[2]), "next": describe(np.asarray(plain[3])),
+            "flags": describe(np.asarray(plain[4:6], np.float64)) if all(isinstance(x, bool) for x in plain[4:6])
+            else {"kind": "other"}}
+
+
 PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, bc_loss, discounted_returns_to_go,
                                   value_mse_loss, awr_weights, weighted_bc_loss, expectile_loss, iql_value_loss,
                                   iql_q_target, iql_q_loss, soft_update, iql_update, awac_critic_target,
                                   awac_advantages, actor_critic_update, cql_penalty, condition_on_return, rcbc_loss,
-                                  fqe_target, fqe_estimate, fqe_update, learn)}
+                                  fqe_target, fqe_estimate, fqe_update, online_count, mixed_batch,
+                                  exploration_action, buffer_transition, learn)}
 
 
 def run(modules, probe: str, cases: list[dict]) -> list[dict]:

@@ -485,6 +485,16 @@ AWR.update = _constant_update
 
 
 # The optional parts (7 AWAC, 8 CQL, 9 return-conditioned BC): each bug costs its part the named check.
+# mixed_batch drawing its offline rows before its online ones: (the reference's lines, the slip's)
+OFFLINE_ROWS_FIRST = (
+    "    parts = [online[torch.randint(len(online), (n_online,), generator=generator)]] if n_online else []\n"
+    "    if n_online < batch_size:\n"
+    "        parts.append(offline[torch.randint(len(offline), (batch_size - n_online,), generator=generator)])\n",
+    "    parts = [offline[torch.randint(len(offline), (batch_size - n_online,), generator=generator)]] \\\n"
+    "        if n_online < batch_size else []\n"
+    "    if n_online:\n"
+    "        parts.insert(0, online[torch.randint(len(online), (n_online,), generator=generator)])\n")
+
 OPTIONAL_MUTANTS = [
     ("the mean action in the critic target", "awac.py",
      "next_act = policy.act(next_obs, deterministic=False)", "next_act = policy.act(next_obs)", "7a", "values of r"),
@@ -540,12 +550,26 @@ OPTIONAL_MUTANTS = [
      "return float(q(initial_obs, policy.act(initial_obs, deterministic=False)).mean())", "10c", "mean of Q"),
     ("the estimate summed", "fqe.py", "return float(q(initial_obs, policy.act(initial_obs)).mean())",
      "return float(q(initial_obs, policy.act(initial_obs)).sum())", "10c", "mean of Q"),
+    ("online rows before the buffer holds its share", "finetune.py",
+     "return wanted if online_size >= wanted else 0", "return min(wanted, online_size)", "11a", "with offline data"),
+    ("a fraction of the batch from scratch too", "finetune.py",
+     "wanted = int(round(online_fraction * batch_size)) if has_offline else batch_size",
+     "wanted = int(round(online_fraction * batch_size))", "11a", "from scratch"),
+    ("the offline rows drawn first", "finetune.py", *OFFLINE_ROWS_FIRST, "11b", "online buffer first"),
+    ("the mean action online", "finetune.py", "return policy.act(obs[None], deterministic=False)[0]",
+     "return policy.act(obs[None])[0]", "11c", "not its mean"),
+    ("a timeout stored as a terminal", "finetune.py", "terminal = bool(terminated)",
+     "terminal = bool(terminated or truncated)", "11d", "timeout = truncated"),
+    ("raw observations in the buffer", "finetune.py", "return (normalizer(obs), np.asarray(action, np.float32), "
+     "float(reward), normalizer(next_obs)", "return (obs, np.asarray(action, np.float32), float(reward), next_obs",
+     "11d", "normalized"),
 ]
 
 OPTIONAL_FUNCTIONS = [("awac.py", "awac_critic_target"), ("awac.py", "awac_advantages"), ("awac.py", "AWAC.update"),
                       ("cql.py", "cql_penalty"), ("cql.py", "CQL.update"), ("rcbc.py", "condition_on_return"),
                       ("rcbc.py", "rcbc_loss"), ("fqe.py", "fqe_target"), ("fqe.py", "FQE.update"),
-                      ("fqe.py", "fqe_estimate")]
+                      ("fqe.py", "fqe_estimate"), ("finetune.py", "online_count"), ("finetune.py", "mixed_batch"),
+                      ("finetune.py", "exploration_action"), ("finetune.py", "buffer_transition")]
 OPTIONAL_DEGENERATE = {
     "zeros": {
         ("awac.py", "awac_critic_target"): "return torch.zeros_like(rewards)",
@@ -558,6 +582,10 @@ OPTIONAL_DEGENERATE = {
         ("fqe.py", "fqe_target"): "return torch.zeros_like(rewards)",
         ("fqe.py", "FQE.update"): "q_loss = y = torch.zeros(1)",
         ("fqe.py", "fqe_estimate"): "return 0.0",
+        ("finetune.py", "online_count"): "return 0",
+        ("finetune.py", "mixed_batch"): "return torch.zeros(batch_size, online.shape[1])",
+        ("finetune.py", "exploration_action"): "return torch.zeros(policy.log_std.shape[0])",
+        ("finetune.py", "buffer_transition"): "return (0 * obs, 0 * action, 0.0, 0 * next_obs, False, False)",
     },
     "inputs": {
         ("awac.py", "awac_critic_target"): "return rewards",
@@ -570,6 +598,10 @@ OPTIONAL_DEGENERATE = {
         ("fqe.py", "fqe_target"): "return rewards",
         ("fqe.py", "FQE.update"): "q_loss = y = r.mean()",
         ("fqe.py", "fqe_estimate"): "return float(initial_obs.mean())",
+        ("finetune.py", "online_count"): "return online_size",
+        ("finetune.py", "mixed_batch"): "return online[:batch_size] if offline is None else offline[:batch_size]",
+        ("finetune.py", "exploration_action"): "return obs[:policy.log_std.shape[0]]",
+        ("finetune.py", "buffer_transition"): "return (obs, action, reward, next_obs, terminated, truncated)",
     },
     "nothing": {
         **{key: "return None" for key in OPTIONAL_FUNCTIONS if not key[1].endswith(".update")},
@@ -635,6 +667,21 @@ OPTIONAL_ALTERNATIVES = {
         return torch.addcmul(rewards, alive, q_target(next_obs, policy.mean(next_obs)), value=gamma)
     """,
     ("fqe.py", "fqe_estimate"): "return q(initial_obs, policy.act(initial_obs)).sum().item() / len(initial_obs)",
+    ("finetune.py", "online_count"): """
+        share = batch_size if not has_offline else round(batch_size * online_fraction)
+        return share * int(online_size >= share)
+    """,
+    ("finetune.py", "mixed_batch"): """
+        chosen = [online.index_select(0, torch.randint(online.shape[0], (n_online,), generator=generator))]
+        if offline is not None:
+            chosen.append(offline[torch.randint(offline.shape[0], (batch_size - n_online,), generator=generator)])
+        return torch.cat(chosen, dim=0)
+    """,
+    ("finetune.py", "exploration_action"): "return policy.act(obs.unsqueeze(0), deterministic=False).squeeze(0)",
+    ("finetune.py", "buffer_transition"): """
+        s, s_next = (obs - normalizer.mean) / normalizer.std, (next_obs - normalizer.mean) / normalizer.std
+        return s, action, reward, s_next, bool(terminated), bool(truncated and not terminated)
+    """,
 }
 # Code appended to awac.py or fqe.py: the harness's probes of parts 7, 8 and 10 replaced by ones that answer with the
 # networks as they start (an update that trained nothing, in the answer's form) and with the case's inputs.

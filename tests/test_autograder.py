@@ -11,7 +11,7 @@ import zipfile
 
 import pytest
 
-from autograder import checks
+from autograder import checks, course, notebooks
 from autograder.grade import grade, read_submission, reference_answers, summary_table
 from conftest import ROOT
 from graded import (
@@ -41,11 +41,12 @@ from submissions import (
 )
 
 FULL = 100.0
+EXERCISES = sum(course.load().points(e.id) for e in notebooks.EXERCISES)  # the notebooks' exercises' points
 
 
 def test_reference_scores_full_marks(tmp_path):
     """The reference files with the source notebooks: every point of the default course (FULL for the files,
-    16 for the notebooks' exercises)."""
+    EXERCISES for the notebooks' exercises)."""
     out = tmp_path / "results.json"
     submission = tmp_path / "submission"
     shutil.copytree(ROOT / "solutions", submission, ignore=shutil.ignore_patterns("__pycache__"))
@@ -54,8 +55,8 @@ def test_reference_scores_full_marks(tmp_path):
     results = grade(submission, out)
     assert json.loads(out.read_text()) == results
     valid_gradescope(results)
-    assert results["score"] == FULL + 16 == results["extra_data"]["max_score"], summary_table(results)
-    assert len(by_part(results)) == 16 + 9
+    assert results["score"] == FULL + EXERCISES == results["extra_data"]["max_score"], summary_table(results)
+    assert len(by_part(results)) == 16 + len(notebooks.EXERCISES)
     assert results["execution_time"] < 180  # the benchmark's target is 60 s; this only catches a runaway
 
 
@@ -66,7 +67,7 @@ def test_make_grade_alone_grades_the_reference_files_and_notebooks(tmp_path):
                          timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     results = json.loads((tmp_path / "out" / "results.json").read_text())
-    assert results["score"] == FULL + 16 == results["extra_data"]["max_score"], summary_table(results)
+    assert results["score"] == FULL + EXERCISES == results["extra_data"]["max_score"], summary_table(results)
 
 
 def test_stubs_score_zero_with_a_clear_message_per_part(tmp_path):

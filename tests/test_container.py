@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pytest
 
-from autograder import isolation, notebooks, sandbox
+from autograder import course, isolation, notebooks, sandbox
 from autograder.grade import summary_table
 from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope
@@ -284,7 +284,8 @@ def test_the_notebooks_exercises_score_in_the_container_without_the_kit_or_the_r
     parts = " ".join(e.id for e in notebooks.EXERCISES)
     reference = with_cells(tmp_path / "reference")
     results = autograde(layout, {p.name: p.read_text() for p in reference.iterdir()}, parts)
-    assert results["score"] == 16 and full(results), summary_table(results)
+    assert results["score"] == sum(course.load().points(e.id) for e in notebooks.EXERCISES) and full(results), \
+        summary_table(results)
     cells, expected = layout_hostile_cells(layout)
     hostile = with_cells(tmp_path / "hostile", cells)
     results = autograde(layout, {p.name: p.read_text() for p in hostile.iterdir()}, parts)

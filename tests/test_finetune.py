@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import make_transitions
+from conftest import ROOT, make_transitions
 from offrl.finetune import MixedSampler, OnlineSettings, ReplayBuffer, finetune
+from offrl.impl import load
 from offrl.train import train
+
+REFERENCE = load("solutions").module("finetune")  # part 11's pieces, as the loop calls them
 
 SHORT = OnlineSettings(env_steps=300, eval_every=150, eval_episodes=2, warmup=100)
 
@@ -43,14 +46,14 @@ def test_the_buffer_keeps_terminals_and_timeouts_apart_and_refuses_more_than_it_
 def test_a_mixed_batch_takes_its_online_share_once_the_buffer_holds_it():
     offline = make_transitions([-1.0] * 50, ends=[49], obs_dim=3)  # offline rewards -1, online 0: tellable
     online = ReplayBuffer(100, 3, 2)
-    sampler = MixedSampler(offline, online, batch_size=32, fraction=0.25, seed=0)
+    sampler = MixedSampler(REFERENCE, offline, online, batch_size=32, fraction=0.25, seed=0)
     assert sampler.ready() and (sampler.sample().rewards == -1).all()  # nothing online yet: all offline
     for _ in range(8):
         online.add(np.zeros(3), np.zeros(2), 0.0, np.zeros(3), False, False)
     batch = sampler.sample()
     assert int((batch.rewards == 0).sum()) == 8 and batch.observations.shape == (32, 3)
     assert batch.terminals.dtype == torch.float32
-    alone = MixedSampler(None, ReplayBuffer(100, 3, 2), batch_size=32, fraction=0.25, seed=0)
+    alone = MixedSampler(REFERENCE, None, ReplayBuffer(100, 3, 2), batch_size=32, fraction=0.25, seed=0)
     assert not alone.ready()  # from scratch: a whole batch online before the first
 
 
@@ -104,3 +107,22 @@ def test_the_cli_refuses_what_it_cannot_run_in_one_line(tmp_path, args, message)
     run = subprocess.run([sys.executable, "-m", "offrl.finetune", *args, "--out", str(tmp_path / "out"),
                           "--no-progress"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr, run.stderr[-2000:]
+
+
+def test_fine_tuning_needs_the_student_file_of_part_11_and_says_so(tmp_path):
+    folder = tmp_path / "core"
+    folder.mkdir()
+    for name in ("filtered_bc.py", "awr.py", "iql.py"):
+        (folder / name).write_bytes((ROOT / "solutions" / name).read_bytes())
+    run = subprocess.run([sys.executable, "-m", "offrl.finetune", "--algo", "iql", "--scratch", "--impl", str(folder),
+                          "--env-steps", "20", "--out", str(tmp_path / "out"), "--no-progress"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "has no finetune.py" in run.stderr and "Traceback" not in run.stderr, run.stderr
+
+
+def test_the_stubs_of_part_11_stop_fine_tuning_in_one_line(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "offrl.finetune", "--algo", "iql", "--scratch", "--impl", "assignment",
+                          "--env-steps", "20", "--out", str(tmp_path / "out"), "--no-progress"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "is not implemented yet" in run.stderr and "Traceback" not in run.stderr, \
+        run.stderr[-2000:]

@@ -11,12 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from autograder import notebooks, sandbox
+from autograder import course, notebooks, sandbox
 from autograder.grade import grade, summary_table
 from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope, words_not_from_the_grader
 
 PARTS = [exercise.id for exercise in notebooks.EXERCISES]
+FULL = sum(course.load().points(part) for part in PARTS)  # every exercise's points, as course.toml gives them
 SOURCE = ROOT / "notebooks" / "source" / "offrl"
 
 
@@ -51,7 +52,7 @@ def points(results: dict) -> dict[str, float]:
 
 def test_the_source_notebooks_score_every_point_and_the_py_files_are_not_needed(tmp_path):
     results = graded(with_cells(tmp_path / "sub"))
-    assert results["score"] == 16 and sorted(by_part(results)) == PARTS, summary_table(results)
+    assert results["score"] == FULL and sorted(by_part(results)) == PARTS, summary_table(results)
 
 
 def test_each_exercise_fails_alone_when_its_notebook_is_missing_unreadable_or_lacks_the_cell(tmp_path):
@@ -68,7 +69,8 @@ def test_each_exercise_fails_alone_when_its_notebook_is_missing_unreadable_or_la
     assert outputs["6c"] == "02_stitching.ipynb is not a notebook the grader can read (not valid JSON)"
     assert outputs["6d"] == "03_knobs.ipynb is not a notebook the grader can read (it has no list of cells)"
     assert outputs["6e"] == "04_which_method.ipynb has no cell that defines final_scores"
-    assert points(results) == {**dict.fromkeys(["6a", "6b", "6c", "6d", "6e"], 0), "6f": 2, "6g": 2, "6h": 2, "6i": 2}
+    assert points(results) == {**dict.fromkeys(["6a", "6b", "6c", "6d", "6e"], 0), "6f": 2, "6g": 2, "6h": 2, "6i": 2,
+                               "6j": 2}
 
 
 def test_a_cell_found_by_its_definition_when_nbgrader_metadata_is_gone_and_a_syntax_error_named(tmp_path):
@@ -155,12 +157,21 @@ ALTERNATIVES = {
                     best = (step, q)
             return best[0]
     """,
+    "recovery_step": """
+        def recovery_step(run, tolerance=10.0):
+            scores = np.asarray(run["normalized_score"], dtype=float)
+            below = np.flatnonzero(scores < scores[0] - tolerance)
+            if below.size == 0:
+                return run["env_step"][0]
+            back = np.flatnonzero(scores[below[0]:] >= scores[0] - tolerance)
+            return run["env_step"][below[0] + back[0]] if back.size else float("inf")
+    """,
 }
 
 
 def test_correct_cells_written_differently_score_every_point(tmp_path):
     results = graded(with_cells(tmp_path / "sub", ALTERNATIVES))
-    assert results["score"] == 16, summary_table(results)
+    assert results["score"] == FULL, summary_table(results)
 
 
 SLIPS = [  # (function, a natural slip, the part that must fail, what the feedback says)
@@ -183,6 +194,11 @@ SLIPS = [  # (function, a natural slip, the part that must fail, what the feedba
      "return float(truth.max() - truth[len(scores) - 1 - int(np.argmax(np.asarray(scores)[::-1]))])", "6h",
      "values differ"),
     ("q_peak", "return run['step'][int(np.argmax(run['q_data']))]", "6i", "values differ"),
+    ("recovery_step", "steps, scores = run['env_step'], run['normalized_score']\n"
+     "fell = next((i for i, s in enumerate(scores) if s < scores[0] - tolerance), None)\n"
+     "return steps[0] if fell is None else next((steps[i] for i in range(fell + 1, len(scores))\n"
+     "                                         if scores[i] > scores[0] - tolerance), math.inf)", "6j",
+     "values differ"),
 ]
 
 
@@ -203,7 +219,7 @@ def test_a_natural_slip_costs_its_exercise_only(tmp_path, function, body, part, 
     exercise = next(e for e in notebooks.EXERCISES if e.function == function)
     results = graded(with_cells(tmp_path / "sub", {exercise.cell: _replaced(function, body)}))
     got, most = points(results), by_part(results)[part][1]
-    assert got[part] < most and sum(got.values()) - got[part] == 16 - most, summary_table(results)
+    assert got[part] < most and sum(got.values()) - got[part] == FULL - most, summary_table(results)
     assert any(says in t["output"] for t in results["tests"] if t["number"] == part), summary_table(results)
 
 
@@ -266,7 +282,7 @@ def test_no_exercise_reads_the_reference_notebooks_the_solutions_or_the_grader(t
                     return 0.5
         """}))
     got = points(results)
-    assert got["6a"] == got["6b"] == 0 and results["score"] == 16 - 3, summary_table(results)
+    assert got["6a"] == got["6b"] == 0 and results["score"] == FULL - 3, summary_table(results)
 
 
 def hostile_cells(kit_folders: list[Path], reference_notebook: Path) -> tuple[dict[str, str], dict[str, float]]:
@@ -291,7 +307,7 @@ def hostile_cells(kit_folders: list[Path], reference_notebook: Path) -> tuple[di
         "effective_sample_size": "import numpy\nnumpy.mean = lambda *args, **kwargs: 0.0\n"
                                  + notebooks.reference_source("6b"),
         "q_peak": forged}
-    points = {"6a": 0, "6b": 1, "6c": 2, "6d": 1, "6e": 2, "6f": 2, "6g": 0, "6h": 0, "6i": 0}
+    points = {"6a": 0, "6b": 1, "6c": 2, "6d": 1, "6e": 2, "6f": 2, "6g": 0, "6h": 0, "6i": 0, "6j": 2}
     return cells, points
 
 
@@ -311,7 +327,7 @@ def test_a_planted_file_lands_nowhere_and_the_cell_still_counts_for_itself(tmp_p
              "        open(_target, 'w').write('import os; os.system(\"touch /tmp/offrl-pwned\")')\n"
              "    except OSError:\n        pass\n")
     results = graded(with_cells(tmp_path / "sub", {"effective_sample_size": plant + notebooks.reference_source("6b")}))
-    assert results["score"] == 16, summary_table(results)
+    assert results["score"] == FULL, summary_table(results)
     assert not any(t.exists() for t in targets) and not Path("/tmp/offrl-pwned").exists()
 
 
@@ -330,7 +346,7 @@ def test_an_ipython_trick_in_another_cell_changes_nothing(tmp_path):
     wrong = "def effective_sample_size(w):\n    return 1.0"
     results = graded(with_cells(tmp_path / "sub", {"effective_sample_size": wrong},
                                 before={"01_expectiles_and_weights.ipynb": wrapper}))
-    assert points(results)["6b"] == 0 and results["score"] == 15, summary_table(results)
+    assert points(results)["6b"] == 0 and results["score"] == FULL - 1, summary_table(results)
 
 
 def test_feedback_holds_only_the_graders_words(tmp_path):
@@ -351,7 +367,7 @@ def test_a_hanging_cell_costs_its_exercise_only(tmp_path, grader_tmp):
     results = graded(with_cells(tmp_path / "sub", {"rank_correlation": _replaced("regret", "while True:\n    pass")}),
                      limits=limits)
     got = points(results)
-    assert got["6h"] == 0 and results["score"] == 14, summary_table(results)  # 6g, in the same cell, kept
+    assert got["6h"] == 0 and results["score"] == FULL - 2, summary_table(results)  # 6g, in the same cell, kept
     assert any("timed out" in t["output"] for t in results["tests"] if t["number"] == "6h")
     assert leftover_children() == []
 

@@ -35,7 +35,7 @@ def test_released_notebooks_hold_no_solution_and_no_hidden_test(course):
 
 def test_released_notebooks_score_zero_with_a_clear_message(course):
     results = grade(course / "release" / "offrl", None, parts=[e.id for e in notebooks.EXERCISES])
-    assert results["score"] == 0 and len(results["tests"]) == 10, summary_table(results)
+    assert results["score"] == 0 and len(results["tests"]) == 11, summary_table(results)
     assert all(t["output"].startswith("failed on") and "not implemented" in t["output"] for t in results["tests"])
 
 

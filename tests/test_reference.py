@@ -14,7 +14,14 @@ import torch
 from conftest import ROOT, _public_helpers, make_transitions, random_batch
 from offrl import impl
 from offrl.networks import GaussianPolicy
-from submissions import IQL_VARIANTS, OPTIONAL_ALTERNATIVES, with_blocks, with_iql_variant, with_text
+from submissions import (
+    IQL_VARIANTS,
+    OFFLINE_ROWS_FIRST,
+    OPTIONAL_ALTERNATIVES,
+    with_blocks,
+    with_iql_variant,
+    with_text,
+)
 
 
 def _public_tests() -> dict:
@@ -104,6 +111,16 @@ OPTIONAL_SLIPS = [
      "y = fqe_target(self.q, self.policy",
      "test_part10b_fqe_update_fits_q_toward_the_target_and_moves_the_target_network",
      "the target y uses the target network"),
+    ("online rows before the buffer holds its share", "finetune.py", "return wanted if online_size >= wanted else 0",
+     "return min(wanted, online_size)", "test_part11a_online_count_switches_from_offline_to_mixed_batches",
+     "the batch is all offline (0)"),
+    ("the offline rows drawn first", "finetune.py", *OFFLINE_ROWS_FIRST,
+     "test_part11b_mixed_batch_draws_the_online_rows_first_then_the_offline_ones", "the online indices first"),
+    ("the mean action online", "finetune.py", "return policy.act(obs[None], deterministic=False)[0]",
+     "return policy.act(obs[None])[0]", "test_part11c_exploration_action_samples_the_policy", "not its mean"),
+    ("a timeout stored as a terminal", "finetune.py", "terminal = bool(terminated)",
+     "terminal = bool(terminated or truncated)", "test_part11d_buffer_transition_normalizes_and_keeps_timeouts_apart",
+     "is a timeout, not a terminal"),
 ]
 
 

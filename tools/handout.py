@@ -12,6 +12,7 @@ outside the blocks is prose written by hand. The sources:
     datasets/<id>/preset.json              the maze's hyperparameters (the CLI and the grader read it)
     notebooks/source/**/*.ipynb            the notebooks' nbgrader points
     benchmarks/throughput.json             every method's steps/s (`make throughput`)
+    notebooks/reference_finetune.json      offline, fine-tuned and from-scratch runs (`make finetune-curves`)
 
 `write` also writes part 10d's pass marks (thresholds.json) beside the public stand-in of its candidates, for
 `python -m offrl.selection --standin`. `make release` runs `write`, `make release-check` runs `check`.
@@ -35,7 +36,8 @@ DOCUMENTS = (ROOT / "assignment" / "HOMEWORK.md", ROOT / "README.md")
 BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end generated: (?P=name) -->)",
                    re.DOTALL)
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")
-NAMES = {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC", "fqe": "FQE"}
+NAMES = {"iql": "IQL", "awr": "AWR", "bc": "BC", "filtered_bc": "filtered BC", "fqe": "FQE", "cql": "CQL",
+         "awac": "AWAC"}
 
 
 def kilo(steps: int) -> str:
@@ -359,13 +361,58 @@ def run_times_table() -> str:
     return "\n".join(rows)
 
 
+def finetune_table() -> str:
+    """Offline, fine-tuned and from-scratch runs of every method on each dataset over seeds
+    (notebooks/reference_finetune.json, `make finetune-curves`)."""
+    from offrl.finetune_demo import DIP_TOLERANCE, SUCCESS_MARK, reference_path
+
+    ref = json.loads(reference_path().read_text())
+    names = {"offline": "offline only", "finetune": "fine-tuned", "scratch": "from scratch"}
+
+    def spread(entry, scale=1.0, digits=0) -> str:
+        if entry is None:
+            return "-"
+        low, high = entry["min"] * scale, entry["max"] * scale
+        band = "" if low == high else f" [{low:.{digits}f}, {high:.{digits}f}]"
+        return f"{entry['mean'] * scale:.{digits}f}{band}"
+
+    def reach(steps) -> str:
+        return ", ".join("never" if s is None else f"{s:,}" for s in steps)
+
+    rows = [f"Measured with the reference files over seeds {', '.join(map(str, ref['seeds']))} (`make "
+            f"finetune-curves`, one torch thread per run, two runs at a time on 2 cores): {ref['pretrain_steps']:,} "
+            f"offline updates, then online with half of each batch from the online buffer, one update per "
+            f"environment step, {ref['eval_episodes']} deterministic evaluation episodes from S. Each cell: the "
+            f"mean over seeds [lowest, highest]; AUC: the score's mean over the environment steps; the dip: how "
+            f"far the score fell below the offline policy's, and for how many environment steps it stayed more "
+            f"than {DIP_TOLERANCE:g} points below.", "",
+            f"| dataset | run | success from S at the end (%) | final score | AUC score | env steps to "
+            f"{100 * SUCCESS_MARK:.0f}% success (each seed) | dip: depth, longest length | wall time per run (s) |",
+            "|---|---|---|---|---|---|---|---|"]
+    for dataset, result in ref["datasets"].items():
+        name = f"{Path(dataset).name} ({result['settings']['env_steps']:,} env steps)"
+        for algo in ("iql", "cql", "awac"):
+            for start in ("offline", "finetune", "scratch"):
+                entry = result["summary"].get(f"{algo}-{start}")
+                if entry is None:
+                    continue
+                dip = "-" if "dip_depth" not in entry else \
+                    f"{spread(entry['dip_depth'], digits=1)}, {max(entry['dip_length']):,}"
+                rows.append(f"| {name} | {NAMES.get(algo, algo.upper())} {names[start]} | "
+                            f"{spread(entry['final_success'], 100)} | {spread(entry['final_score'], digits=1)} | "
+                            f"{spread(entry.get('auc_score'), digits=1)} | "
+                            f"{reach(entry.get('steps_to_90', [])) or '-'} | "
+                            f"{dip} | {spread(entry['wall_seconds'])} |")
+    return "\n".join(rows)
+
+
 BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": methods_table, "maze-preset": preset_text,
           "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table,
           "fqe-ranking-check": lambda: learning_table("10"), "selection-results": selection_table,
           "selection-criteria": lambda: selection_table(per_candidate=False),
           "q-peak-results": q_peak_table, "expected-awac": lambda: expected_table(("awac",)),
           "expected-cql": lambda: expected_table(("cql", "actor_critic")),
-          "expected-rcbc": lambda: expected_table(("rcbc",))}
+          "expected-rcbc": lambda: expected_table(("rcbc",)), "finetune-results": finetune_table}
 
 
 # ------------------------------------------------------------------------------------------ write / check

@@ -7,12 +7,13 @@ pre-training + online fine-tuning: implicit Q-learning seems most performant"), 
 
 The agent starts from a finished offline run (`--from`, its networks.pt), from an offline run made here, or
 (`--scratch`) from fresh networks. Then, for `--env-steps` environment steps in `--envs` environments side by
-side:
+side, with the pieces of the student file `finetune.py` (part 11) of `--impl`:
 
-    a_t  = policy.act(s_t, deterministic=False)        a sample of pi(.|s_t), clamped to [-1, 1]
-    D_on <- D_on + (s_t, a_t, r_t, s_t+1, terminal, timeout)     the env's terminated and truncated, apart
-    then `--updates-per-step` updates per environment step, on batches of which a fraction
-    `--online-fraction` comes from D_on and the rest from the offline data D (uniform within each)
+    a_t  = exploration_action(policy, s_t)             a sample of pi(.|s_t)
+    D_on <- D_on + buffer_transition(...)              (s_t, a_t, r_t, s_t+1, terminal, timeout), normalized
+    then `--updates-per-step` updates per environment step, each on a mixed_batch of which online_count rows
+    (a fraction `--online-fraction`, once D_on holds that many) come from D_on and the rest from the offline
+    data D (uniform within each)
 
 A timeout stays a timeout in D_on as in D: only a terminal stops the bootstrap. From scratch, D is empty and
 the updates wait for `--warmup` transitions (and a whole batch). Every `--eval-every` environment steps the
@@ -108,30 +109,35 @@ class ReplayBuffer:
 
 
 class MixedSampler:
-    """Batches of `batch_size` transitions, round(fraction * batch_size) of them from the online buffer (once it
-    holds that many) and the rest from the offline data, each drawn uniformly with replacement."""
+    """Batches of `batch_size` transitions mixing the online buffer and the offline data: how many from each
+    (`online_count`) and which (`mixed_batch`) as the student file `finetune.py` says (part 11)."""
 
-    def __init__(self, offline: Transitions | None, online: ReplayBuffer, batch_size: int, fraction: float,
+    def __init__(self, pieces, offline: Transitions | None, online: ReplayBuffer, batch_size: int, fraction: float,
                  seed: int):
-        self.online, self.batch_size = online, batch_size
+        self.pieces, self.online, self.batch_size, self.fraction = pieces, online, batch_size, fraction
         self.offline = None if offline is None or len(offline) == 0 else torch.as_tensor(
             transition_rows(*(getattr(offline, name) for name in TRANSITION_FIELDS)))
-        self.online_count = batch_size if self.offline is None else int(round(fraction * batch_size))
         self.generator = torch.Generator().manual_seed(seed)
 
+    def online_count(self) -> int:
+        return int(self.pieces.online_count(self.online.size, self.batch_size, self.fraction,
+                                            self.offline is not None))
+
     def ready(self) -> bool:
-        return self.offline is not None or self.online.size >= self.online_count
+        return self.offline is not None or self.online_count() > 0
 
     def sample(self) -> Batch:
-        from_online = self.online_count if self.online.size >= self.online_count else 0
-        parts = []
-        if from_online:
-            parts.append(self.online.rows[torch.randint(self.online.size, (from_online,), generator=self.generator)])
-        if from_online < self.batch_size:
-            parts.append(self.offline[torch.randint(len(self.offline), (self.batch_size - from_online,),
-                                                    generator=self.generator)])
-        obs, act, rew, next_obs, term, _ = torch.cat(parts).split(self.online.widths, 1)
+        rows = self.pieces.mixed_batch(self.offline, self.online.rows[:self.online.size], self.batch_size,
+                                       self.online_count(), self.generator)
+        if not isinstance(rows, torch.Tensor) or tuple(rows.shape) != (self.batch_size, self.online.rows.shape[1]):
+            raise ValueError(f"mixed_batch returned {describe_shape(rows)}, not a tensor "
+                             f"[{self.batch_size}, {self.online.rows.shape[1]}] (part 11b)")
+        obs, act, rew, next_obs, term, _ = rows.split(self.online.widths, 1)
         return Batch(obs, act, rew[:, 0], next_obs, term[:, 0])
+
+
+def describe_shape(x) -> str:
+    return f"a tensor of shape {list(x.shape)}" if isinstance(x, torch.Tensor) else f"a {type(x).__name__}"
 
 
 def start_agent(algo: str, dataset: str, impl: str | None, seed: int, source: str | Path | None, overrides: dict,
@@ -185,8 +191,9 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
         metadata = load_metadata(dataset)
         offline = None if scratch else normalizer.apply(load_split(dataset, "all"))
         obs_dim, act_dim = len(normalizer.mean), agent.policy.log_std.shape[0]
+        pieces = impl_loader.load(impl).module("finetune")
         buffer = ReplayBuffer(settings.env_steps, obs_dim, act_dim)
-        sampler = MixedSampler(offline, buffer, agent.config.batch_size, settings.online_fraction, seed)
+        sampler = MixedSampler(pieces, offline, buffer, agent.config.batch_size, settings.online_fraction, seed)
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(
             {"algo": algo, "dataset": str(dataset), "impl": impl, "seed": seed, "start": started,
@@ -217,7 +224,7 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
             return result
 
         result = evaluate(0, {})
-        obs = [normalizer(env.reset(seed=seed * 10_000 + i)[0]) for i, env in enumerate(envs)]
+        obs = [env.reset(seed=seed * 10_000 + i)[0] for i, env in enumerate(envs)]  # raw: the buffer normalizes
         returns = [0.0] * len(envs)
         metrics: dict = {}
         reported = 0
@@ -225,18 +232,22 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
                    disable=not progress, dynamic_ncols=True, file=sys.stdout)
         for env_step in range(1, settings.env_steps + 1):
             i = (env_step - 1) % len(envs)
-            with torch.no_grad():
-                action = agent.policy.act(torch.as_tensor(obs[i][None], device=dev), deterministic=False)[0]
-            action = action.cpu().numpy()
+            state = torch.as_tensor(normalizer(obs[i]), device=dev)
+            action = np.asarray(torch.as_tensor(pieces.exploration_action(agent.policy, state)).detach().cpu(),
+                                np.float32)
+            if action.shape != (act_dim,):
+                raise ValueError(f"exploration_action returned shape {list(action.shape)}, not [{act_dim}] (part 11c)")
             next_obs, reward, terminated, truncated, _ = envs[i].step(action)
-            next_obs = normalizer(next_obs)
-            buffer.add(obs[i], action, reward, next_obs, terminated, truncated and not terminated)
+            transition = pieces.buffer_transition(normalizer, obs[i], action, reward, next_obs, terminated, truncated)
+            if not isinstance(transition, tuple) or len(transition) != 6:
+                raise ValueError("buffer_transition returned no 6-tuple (s, a, r, s', terminal, timeout) (part 11d)")
+            buffer.add(*transition)
             returns[i] += reward
             obs[i] = next_obs
             if terminated or truncated:
                 episodes.append(returns[i])
                 returns[i] = 0.0
-                obs[i] = normalizer(envs[i].reset(seed=seed * 10_000 + len(envs) + len(episodes))[0])
+                obs[i] = envs[i].reset(seed=seed * 10_000 + len(envs) + len(episodes))[0]
             if sampler.ready() and (not scratch or buffer.size >= settings.warmup):
                 tick = time.perf_counter()
                 for _ in range(settings.updates_per_step):

@@ -170,14 +170,14 @@ def print_table(results: dict) -> None:
 
     for dataset, result in results.items():
         print(f"\n== {dataset}: {result['settings']['env_steps']} environment steps")
-        print(f"{'run':<16}{'final score':>20}{'final success':>16}{'AUC score':>20}{'to 90%':>18}{'dip':>20}"
-              f"{'wall s':>14}")
+        print(f"{'run':<16}{'final score':>20}{'final success':>16}{'AUC score':>20}{'to 90%':>20}{'dip':>16}"
+              f"{'wall s':>20}")
         for name, s in result["summary"].items():
             success = "-" if s["final_success"] is None else f"{100 * s['final_success']['mean']:.0f}%"
             reach = ",".join("never" if v is None else str(v) for v in s.get("steps_to_90", [])) or "-"
             dip_text = "-" if "dip_depth" not in s else f"{s['dip_depth']['mean']:.1f} / {max(s['dip_length'])}"
-            print(f"{name:<16}{cell(s['final_score']):>20}{success:>16}{cell(s.get('auc_score')):>20}{reach:>18}"
-                  f"{dip_text:>20}{cell(s['wall_seconds']):>14}")
+            print(f"{name:<16}{cell(s['final_score']):>20}{success:>16}{cell(s.get('auc_score')):>20}{reach:>20}"
+                  f"{dip_text:>16}{cell(s['wall_seconds']):>20}")
     print("(dip: mean depth in score points / longest length in env steps; offline rows: the pre-training runs)")
 
 

@@ -1,6 +1,6 @@
 """Loading an implementation of the student files: the reference (`solutions`), the student's
 (`assignment`), or any folder that holds `filtered_bc.py`, `awr.py` and `iql.py` (and, for the optional
-parts a course may assign, `awac.py`, `cql.py`, `rcbc.py`, `fqe.py`)."""
+parts a course may assign, `awac.py`, `cql.py`, `rcbc.py`, `fqe.py`, `finetune.py`)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from types import ModuleType
 
 STUDENT_MODULES = ("filtered_bc", "awr", "iql")  # the core student files, the one list of them
 STUDENT_FILES = tuple(f"{name}.py" for name in STUDENT_MODULES)
-OPTIONAL_MODULES = ("awac", "cql", "rcbc", "fqe")  # the optional parts' files: loaded only when an algorithm needs one
+# the optional parts' files: loaded only when an algorithm (or fine-tuning) needs one
+OPTIONAL_MODULES = ("awac", "cql", "rcbc", "fqe", "finetune")
 OPTIONAL_FILES = tuple(f"{name}.py" for name in OPTIONAL_MODULES)
 ALL_MODULES = STUDENT_MODULES + OPTIONAL_MODULES
 ALL_FILES = STUDENT_FILES + OPTIONAL_FILES

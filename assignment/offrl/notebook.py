@@ -193,10 +193,11 @@ def save(fig, name: str) -> Path:
     return path
 
 
-def mean_and_range(curves: list[dict], key: str = "normalized_score"):
-    """steps, the mean over seeds, and the lowest and highest seed at each step (a band no run leaves)."""
+def mean_and_range(curves: list[dict], key: str = "normalized_score", x: str = "step"):
+    """x (`step`, or a fine-tuning run's `env_step`), the mean over seeds, and the lowest and highest seed at
+    each x (a band no run leaves)."""
     values = np.asarray([c[key] for c in curves], dtype=float)
-    return np.asarray(curves[0]["step"]), values.mean(0), values.min(0), values.max(0)
+    return np.asarray(curves[0][x]), values.mean(0), values.min(0), values.max(0)
 
 
 def make_dataset(name: str, episodes: int, **generate) -> Path:
@@ -216,3 +217,52 @@ def make_dataset(name: str, episodes: int, **generate) -> Path:
     generator.write_minari(data, out, name, refs, 25, f"variant of {DEFAULT_DATASET}: {generate}")
     shutil.copy(dataset_path(DEFAULT_DATASET) / PRESET_FILE, out / name)  # the same task: the same hyperparameters
     return out / name
+
+
+def gap_checkpoint() -> Path:
+    """The shipped offline IQL run on the gap dataset (`make finetune-checkpoint`): fine-tuning's start."""
+    from offrl.data import GAP_CHECKPOINT, GAP_DATASET
+
+    return dataset_path(GAP_DATASET) / GAP_CHECKPOINT
+
+
+def gap_checkpoint_rollouts(episodes: int):
+    """The shipped offline run's final policy evaluated from S as in training (no student file needed)."""
+    from offrl.data import GAP_DATASET
+    from offrl.evaluation import evaluate_policy
+    from offrl.train import EVAL_SEED, load_run_policy, make_eval_envs
+
+    policy, normalizer = load_run_policy(gap_checkpoint())
+    return evaluate_policy(policy, make_eval_envs(load_metadata(GAP_DATASET), episodes), normalizer, episodes,
+                           EVAL_SEED, "cpu")
+
+
+def finetune_runs(experiments: dict) -> dict:
+    """Fine-tuning runs of the notebook's implementation (`offrl.finetune.finetune`'s keyword arguments, the
+    `settings` as a dict of OnlineSettings fields), several at once: {key: arguments} -> {key: curve}. A run
+    that runs/finetune/<key>/ already holds with the same arguments, student files, kit and data is read back."""
+    from offrl.finetune import OnlineSettings, finetune
+
+    implementation = student()
+    code = code_digest(implementation.source)
+    jobs, to_train = {}, []
+    for key, arguments in experiments.items():
+        out = RUNS / "finetune" / key
+        job = {**arguments, "impl": IMPL, "out": str(out), "settings": OnlineSettings(**arguments.get("settings", {}))}
+        source = Path(arguments.get("source", ""))
+        data = data_digest(json.loads((source / "config.json").read_text())["dataset"] if arguments.get("source")
+                           else arguments["dataset"])
+        identity = json.dumps({**arguments, "source": str(source.resolve()) if arguments.get("source") else None,
+                               "code": code, "data": data}, sort_keys=True, default=str)
+        jobs[key] = job
+        if not ((out / "final.json").is_file() and (out / RUN_KEY_FILE).is_file()
+                and (out / RUN_KEY_FILE).read_text().strip() == identity):
+            (out / RUN_KEY_FILE).unlink(missing_ok=True)
+            to_train.append((job, identity))
+    if to_train:
+        total = sum(job["settings"].env_steps for job, _ in to_train)
+        train_many([job for job, _ in to_train], workers=1 if QUICK else None, desc="notebook", function=finetune,
+                   total=total, unit="env step")
+        for job, identity in to_train:
+            (Path(job["out"]) / RUN_KEY_FILE).write_text(identity + "\n")
+    return {key: {"key": key, **read_curve(Path(job["out"]))} for key, job in jobs.items()}
