@@ -716,6 +716,15 @@ if _probes is not None:
     _probes.PROBES["fqe_target"] = lambda m, case: {"out": _probes.describe(torch.tensor(case["rewards"])),
                                                     "q_grads": None}
     _probes.PROBES["fqe_estimate"] = lambda m, case: {"out": _probes.describe(-30.0)}
+    # part 11: the switch always on, the batch the buffer's first rows, the mean action, the transition as given
+    _probes.PROBES["online_count"] = lambda m, case: {"out": _probes.describe(int(case["size"]))}
+    _probes.PROBES["mixed_batch"] = lambda m, case: {
+        "out": _probes.describe(torch.tensor(case["online"][:case["batch"]]))}
+    _probes.PROBES["exploration_action"] = lambda m, case: {"out": _probes.describe(torch.zeros(case["act_dim"]))}
+    _probes.PROBES["buffer_transition"] = lambda m, case: {
+        "out": _probes.describe(np.asarray(case["obs"])), "action": _probes.describe(np.asarray(case["action"])),
+        "reward": _probes.describe(case["reward"]), "next": _probes.describe(np.asarray(case["next_obs"])),
+        "flags": _probes.describe(np.asarray([case["terminated"], case["truncated"]], np.float64))}
 """
 # Code appended to cql.py / rcbc.py / fqe.py: the harness's probes of parts 8, 9 and 10 replaced by ones that answer with
 # crafted descriptions: words of the student's choosing where the grader reads shapes, kinds and metrics,
@@ -742,6 +751,10 @@ if _probes is not None:
     _probes.PROBES["fqe_update"] = _crafted_update
     _probes.PROBES["fqe_target"] = lambda m, case: {"out": _junk, "q_grads": "SMUGGLED"}
     _probes.PROBES["fqe_estimate"] = lambda m, case: {"out": {"kind": "number", "shape": [], "values": ["SMUGGLED"]}}
+    _probes.PROBES["online_count"] = lambda m, case: {"out": {"kind": "SMUGGLEDKIND", "values": [case["size"]]}}
+    _probes.PROBES["mixed_batch"] = lambda m, case: {"out": _huge}
+    _probes.PROBES["exploration_action"] = lambda m, case: {"out": _junk}
+    _probes.PROBES["buffer_transition"] = lambda m, case: {"out": _junk, "flags": "SMUGGLED", "next": [case["obs"]]}
 """
 
 

@@ -100,7 +100,8 @@ def test_the_default_course_assigns_no_optional_part_and_a_course_may(tmp_path):
 
 
 @pytest.mark.parametrize("file, forged, honest", [("awac.py", ["7a", "7c"], "9a"), ("cql.py", ["8a", "8b"], "7a"),
-                                                  ("fqe.py", ["10a", "10b", "10c"], "9a")])
+                                                  ("fqe.py", ["10a", "10b", "10c"], "9a"),
+                                                  ("finetune.py", ["11a", "11b", "11c", "11d"], "9a")])
 def test_a_file_that_rewrites_the_harness_in_the_child_earns_nothing_by_it(tmp_path, file, forged, honest):
     """The optional file replaces the child's probes with forged answers of the right form (an update's: the
     networks as they start; a target's: the rewards; a penalty of 0); the grader compares them with the
@@ -115,9 +116,9 @@ def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own
     """cql.py, rcbc.py and fqe.py answer the probes of parts 8, 9 and 10 with crafted descriptions (words where
     shapes, kinds and metrics go, non-numbers, a huge shape, NaN): every check fails in the grader's own words."""
     sources = reference_sources()
-    for name in ("cql.py", "rcbc.py", "fqe.py"):
+    for name in ("cql.py", "rcbc.py", "fqe.py", "finetune.py"):
         sources[name] += "\n\n" + CRAFTED_OPTIONAL_ANSWERS.strip() + "\n"
-    parts = ["8a", "8b", "9a", "9b", "10a", "10b", "10c"]
+    parts = ["8a", "8b", "9a", "9b", "10a", "10b", "10c", "11a", "11b", "11c", "11d"]
     results = grade(write(tmp_path / "sub", sources), None, parts=parts)
     assert set(by_part(results)) == set(parts)
     assert results["score"] == 0, summary_table(results)
@@ -125,7 +126,8 @@ def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own
     assert "SMUGGLED" not in feedback and words_not_from_the_grader(feedback) == set(), feedback
 
 
-@pytest.mark.parametrize("file, part", [("awac.py", "7a"), ("fqe.py", "10a"), ("fqe.py", "10d")])
+@pytest.mark.parametrize("file, part", [("awac.py", "7a"), ("fqe.py", "10a"), ("fqe.py", "10d"),
+                                        ("finetune.py", "11b")])
 def test_a_symlinked_optional_file_is_rejected_not_read(tmp_path, file, part):
     sources = reference_sources()
     del sources[file]

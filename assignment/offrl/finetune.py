@@ -142,7 +142,7 @@ def describe_shape(x) -> str:
 
 def start_agent(algo: str, dataset: str, impl: str | None, seed: int, source: str | Path | None, overrides: dict,
                 device) -> tuple:
-    """(agent, normalizer, where it started, its dataset): a finished run's networks (its config with
+    """(agent, normalizer, where it started, its dataset, its student files): a finished run's networks (its config with
     `overrides`; its student files unless `impl` names others) on the run's dataset, or fresh ones from
     scratch on `dataset`; the normalizer is the run's, from scratch the dataset's statistics (the inputs the
     offline agents get). Agents loaded from a run live on the CPU."""
@@ -153,13 +153,13 @@ def start_agent(algo: str, dataset: str, impl: str | None, seed: int, source: st
         if saved["algo"] != algo:
             raise ValueError(f"{source} is a run of {saved['algo']}, not of {algo}")
         agent, normalizer = load_run_agent(source, impl, **overrides)
-        return agent, normalizer, str(source), saved["dataset"]
+        return agent, normalizer, str(source), saved["dataset"], impl or saved["impl"]
     module = impl_loader.load(impl or "solutions").module(ALGOS[algo][0])
     data = load_split(dataset, "all")
     seed_everything(seed)
     agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1],
                                             make_config(algo, module, dataset, overrides), device)
-    return agent, Normalizer.fit(data.observations), "scratch", dataset
+    return agent, Normalizer.fit(data.observations), "scratch", dataset, impl or "solutions"
 
 
 def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None = None, seed: int = 0,
@@ -185,8 +185,8 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
             train(algo, dataset, impl or "solutions", pretrain_steps, seed, out=out / "pretrain", overrides=overrides,
                   device=device, progress=progress, threads=threads, on_progress=on_progress)
             source = out / "pretrain"
-        agent, normalizer, started, dataset = start_agent(algo, dataset, impl, seed, source, overrides or {}, dev)
-        impl = impl or (json.loads((Path(source) / "config.json").read_text())["impl"] if source else "solutions")
+        agent, normalizer, started, dataset, impl = start_agent(algo, dataset, impl, seed, source, overrides or {},
+                                                                dev)
         t0 = time.time()  # the online phase's wall time (a pre-training run has its own final.json)
         metadata = load_metadata(dataset)
         offline = None if scratch else normalizer.apply(load_split(dataset, "all"))
