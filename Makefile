@@ -108,7 +108,7 @@ gradescope: setup
 protect: setup
 	$(PY) -m autograder protect
 
-# The learning checks' thresholds (4a-4c, 10d) from the reference over seeds 0-9, its pass rate on seeds 10-19
+# The learning checks' thresholds (4a-4c, 10d, 11e) from the reference over seeds 0-9, its pass rate on seeds 10-19
 # (writes autograder/thresholds.json; `$(PY) -m autograder calibrate --parts 10d` redoes one).
 calibrate: setup
 	$(PY) -m autograder calibrate

@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     b.add_argument("--results-dir", type=Path, default=None, help="also keep each student's results.json here")
     b.add_argument("--parts", nargs="+", default=None, help="only these parts")
     b.add_argument("--unsandboxed", action="store_true", help=unsandboxed)
-    c = sub.add_parser("calibrate", help="measure the learning checks (4a-4c, 10d) with the reference over seeds "
+    c = sub.add_parser("calibrate", help="measure the learning checks (4a-4c, 10d, 11e) with the reference over seeds "
                        "and write thresholds.json")
     c.add_argument("--seeds", nargs="+", type=int, default=list(range(10)), help="seeds the thresholds come from")
     c.add_argument("--check-seeds", nargs="+", type=int, default=list(range(10, 20)),

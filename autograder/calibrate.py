@@ -19,7 +19,7 @@ from autograder.grade import run_learning
 from offrl.bench import cpu
 from offrl.impl import ALL_FILES
 
-MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25, "10d": 0.25}  # x for "max" metrics, - for "min" metrics
+MARGIN = {"4a": 1.5, "4b": 1.3, "4c": 0.25, "10d": 0.25, "11e": 0.5}  # x for "max" metrics, - for "min" metrics
 CONDITION_MARGIN = {"error": 2.0, "agreement": 0.25}  # 10d's conditions, the same way
 CPU_TOLERANCE = 0.01  # relative: how far a reference value may move on a CPU other than the calibration's
 

@@ -22,8 +22,9 @@ import sys
 
 def serve(channel_fd: int) -> None:
     channel = os.fdopen(channel_fd, "w")
-    request = json.loads(sys.stdin.read())
-    sys.stdin.close()
+    request = json.loads(sys.stdin.readline())
+    if not request.get("served"):
+        sys.stdin.close()
     if "access_probe" in request:  # the harness alone, before anything is imported
         channel.write(json.dumps(access_report(request["access_probe"])))
         channel.close()
@@ -45,6 +46,9 @@ def serve(channel_fd: int) -> None:
     torch.set_num_threads(1)
     import probes
     from offrl import impl
+
+    if request.get("served"):  # the grader answers requests (probes.ServedEnv) on standard input
+        probes.GRADER_LINK = (channel, sys.stdin)
 
     try:
         modules = impl.load_modules(request["submission"], request["files"])

@@ -19,8 +19,8 @@ NOTEBOOKS = ROOT / "notebooks" / "source"
 GRADINGS = ("automatic", "by hand", "notebooks")
 GRADED = ("automatic", "notebooks")  # the gradings whose entries the autograder grades
 # What the code needs, whatever the course: IQL's update calls the student's own awr_weights and
-# weighted_bc_loss, and the learning checks train the student's three files.
-REQUIRES = {"3": ("2",), "4": ("1", "2", "3"), "7": ("2",), "9": ("2",)}
+# weighted_bc_loss, the learning checks train the student's three files, and fine-tuning (11e) the student's IQL.
+REQUIRES = {"3": ("2",), "4": ("1", "2", "3"), "7": ("2",), "9": ("2",), "11": ("2", "3")}
 # The optional parts (the lecture's other methods) and their student files: the student zip holds a file and
 # its public tests only when the course assigns its part.
 OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py", "11": "finetune.py"}

@@ -26,7 +26,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from autograder import course as course_config
-from autograder import learning, notebooks, probes, sandbox
+from autograder import learning, notebooks, online, probes, sandbox
 from autograder.checks import Part, add_variants, unit_part, unit_parts
 from autograder.submission import GRADED_FILES, SubmissionError, read_submission
 from offrl.train import torch_threads
@@ -360,13 +360,17 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, 
     there is none, the child); `record` gets 10d's conditions (`learning.measure`)."""
     folder, _ = learning.learning_inputs()
     check = learning.CHECKS[part_id]
-    request = {"files": check.files, "probes": [{"probe": "learn", "cases": [learning.learning_case(part_id, seed)]}]}
-    child = sandbox.run_child(request, code_files(files), [folder], limits)
+    case = learning.learning_case(part_id, seed)
+    request = {"files": check.files, "probes": [{"probe": check.probe, "cases": [case]}]}
+    server = learning.env_server(part_id, seed)
+    readonly = [folder] + ([online.finetune_inputs()[1]["folder"]] if server else [])
+    child = sandbox.run_child(request, code_files(files), readonly, limits, serve=server)
     answers, failure = _probe_answers(child, files, 1)
     if failure is None:
         result = answers[0][0] if answers[0] else None
-        graded = tuple(f"{check.file}.py:{check.cls}.{method}" for method in ("__init__", "update"))
-        failure = _case_failure(result, {}, lambda s, r: None, files, graded)
+        failure = _case_failure(result, {}, lambda s, r: None, files, check.functions)
+    if server is not None and server.refused:  # the grader's own account of what the child asked for
+        failure = f"the grader's environment refused it: {server.refused}"
     if failure:
         return None, failure, child
     try:
@@ -384,7 +388,8 @@ def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.L
     failure = _precondition(check.files, files, broken)
     if failure:
         return PartResult([TestResult(part_id, name, 0, points, failure)])
-    longer = replace(limits, wall_seconds=max(limits.wall_seconds, 120), cpu_seconds=max(limits.cpu_seconds, 120))
+    longer = replace(limits, wall_seconds=max(limits.wall_seconds, check.seconds),
+                     cpu_seconds=max(limits.cpu_seconds, check.seconds))
     value, failure, child = run_learning(part_id, files, longer)
     if failure:
         return PartResult([TestResult(part_id, name, 0, points, failure)], child.wall_seconds)

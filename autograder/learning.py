@@ -24,6 +24,11 @@ loads them into the kit's own network classes and measures them here, on states 
   policy's value from another's at the same (s, a). A Q that is one number per policy (chosen by how well
   the policy imitates the data, say) agrees with nothing there. The child gets the policies' weights under
   anonymous names, never their returns, and no simulator to roll them out in.
+- 11e fine-tuning (optional part 11), on the gap maze in coordinates the grader turned a quarter turn
+  (`autograder.online`): the child's student IQL starts from the kit's offline IQL checkpoint, which never
+  reaches the goal, and fine-tunes with the student's part 11 pieces in the kit's loop for a fixed number of
+  environment steps, which the grader serves (the simulator runs here) and counts. Here: the success rate
+  of the returned policy from the start, in the grader's own rollouts.
 
 Every network must also have moved from its initial weights: a submission whose algorithm never updates
 its networks gets nothing. No metric is computed by code that ran in the child.
@@ -47,6 +52,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from autograder import online
 from autograder.checks import one_digit, shape_of, values
 from autograder.probes import TRANSITION_FIELDS, initial_networks
 from offrl.data import DEFAULT_DATASET, ROUTES_DATASET, load_preset
@@ -86,11 +92,19 @@ class LearningCheck:
     points: float
     metric: str          # the measurement's name, shown with the threshold
     direction: str       # "max": the value must stay at most the threshold; "min": at least
+    probe: str = "learn"  # the child's probe (probes.py)
+    unit: str = "steps"   # what `steps` counts
+    seconds: int = 120    # the child's wall-clock and CPU limit, at least
+    graded: tuple = ()    # the student functions an exception is attributed to (default: the class's)
 
     @property
     def files(self) -> list[str]:
-        """The student files the check imports (iql.py imports awr.py)."""
-        return [self.file] + (["awr"] if self.file == "iql" else [])
+        """The student files the check imports (iql.py imports awr.py; 11e fine-tunes the student's IQL)."""
+        return {"iql": ["iql", "awr"], "finetune": ["finetune", "iql", "awr"]}.get(self.file, [self.file])
+
+    @property
+    def functions(self) -> tuple[str, ...]:
+        return self.graded or tuple(f"{self.file}.py:{self.cls}.{method}" for method in ("__init__", "update"))
 
 
 MAZE_PRESET = load_preset(DEFAULT_DATASET)  # the dataset's hyperparameters (preset.json), as the CLI uses them
@@ -111,6 +125,14 @@ CHECKS = {
     "10d": LearningCheck("10d", "your FQE ranks policies it has never seen by their true returns", "fqe", "FQE",
                          "FQEConfig", RANKING_FQE_CONFIG, "candidates", ("q",), RANKING_FQE_STEPS, 5,
                          "rank correlation of your FQE's estimates with the true discounted returns", "min"),
+    # the shipped offline IQL's own settings; the steps are the grader's environment's, served and counted
+    "11e": LearningCheck("11e", "fine-tuning online lifts offline IQL across the gap to the goal", "finetune", "IQL",
+                         "IQLConfig", online.checkpoint_config()["config"], "finetune", ("policy",), online.ENV_STEPS,
+                         4, f"success rate from the start over {online.EPISODES} of the grader's episodes", "min",
+                         probe="finetune_learn", unit="environment steps", seconds=300,
+                         graded=("finetune.py:online_count", "finetune.py:mixed_batch",
+                                 "finetune.py:exploration_action", "finetune.py:buffer_transition",
+                                 "iql.py:IQL.__init__", "iql.py:IQL.update")),
 }
 
 
@@ -190,6 +212,8 @@ def prepare(part_ids) -> None:
     learning_inputs()
     if "10d" in part_ids:
         candidate_inputs()
+    if "11e" in part_ids:
+        online.finetune_inputs()
 
 
 def _make_candidate_inputs(folder: Path) -> tuple[dict, dict]:
@@ -277,8 +301,18 @@ def learning_inputs() -> tuple[Path, dict]:
 def learning_case(part_id: str, seed: int = LEARNING_SEED) -> dict:
     """What the child gets: the training file, the normalization, the class, config, steps and seed."""
     check = CHECKS[part_id]
-    task = candidate_inputs()[0] if check.task == "candidates" else learning_inputs()[1]["tasks"][check.task]
+    if check.task == "candidates":
+        task = candidate_inputs()[0]
+    elif check.task == "finetune":
+        task = online.finetune_inputs()[0]
+    else:
+        task = learning_inputs()[1]["tasks"][check.task]
     return _case(check, task, seed)
+
+
+def env_server(part_id: str, seed: int = LEARNING_SEED) -> online.EnvServer | None:
+    """The environment the grader serves to the check's child, or None (only 11e's child has one)."""
+    return online.server(seed) if CHECKS[part_id].task == "finetune" else None
 
 
 def _case(check: LearningCheck, task: dict, seed: int) -> dict:
@@ -332,6 +366,12 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED, record: dict | None
         raise AnswerError("no trained networks came back")
     if part_id == "10d":
         return measure_fqe(check, case, networks.get("q"), seed, record)
+    if part_id == "11e":
+        start = online.finetune_inputs()[1]["start_policy"]
+        policy = load_network("policy", networks.get("policy"), start)
+        if not moved(policy, start):
+            raise AnswerError("the policy never changed from the checkpoint's: fine-tuning did not update it")
+        return online.success_rate(policy)
     hidden, layers = check.config.get("hidden", 256), check.config.get("layers", 2)
     start = initial_networks(seed, case["obs_dim"], case["act_dim"], hidden, layers, list(check.networks))
     nets = {name: load_network(name, networks.get(name), start[name]) for name in check.networks}
@@ -419,6 +459,8 @@ def trivial_conditions() -> dict[str, float]:
 def trivial_value(part_id: str) -> float:
     """What a learner without the algorithm reaches, by trusted code: the best constant action (4a), the best
     constant V (4b), V = minus the straight-line distance to the goal, which ignores the wall (4c)."""
+    if part_id == "11e":
+        return online.success_rate(online.finetune_inputs()[1]["start_policy"])
     probe = candidate_inputs()[1] if part_id == "10d" else learning_inputs()[1]["trusted"][part_id]
     targets = np.asarray(probe["targets"], np.float64)
     if part_id == "10d":
@@ -434,7 +476,7 @@ def trivial_value(part_id: str) -> float:
 
 TRIVIAL = {"4a": "the best constant action", "4b": "the best constant V",
            "4c": "V = minus the straight-line distance, which ignores the wall",
-           "10d": "one estimate for every policy"}
+           "10d": "one estimate for every policy", "11e": "the offline checkpoint, not fine-tuned"}
 
 
 def within(value: float, bound: float, direction: str) -> bool:
@@ -451,7 +493,7 @@ def verdict(part_id: str, value: float, limit: dict) -> str:
     check = CHECKS[part_id]
     bound = "at most" if check.direction == "max" else "at least"
     reference = limit["reference"]
-    return (f"{'passed' if passes(part_id, value, limit) else 'failed'}: {check.metric} after {check.steps} steps "
-            f"is about {one_digit(value)}, needs {bound} {limit['threshold']:.3g} (the reference: "
+    return (f"{'passed' if passes(part_id, value, limit) else 'failed'}: {check.metric} after {check.steps} "
+            f"{check.unit} is about {one_digit(value)}, needs {bound} {limit['threshold']:.3g} (the reference: "
             f"{min(reference):.3g} to {max(reference):.3g} over {len(reference)} seeds; {TRIVIAL[part_id]}: "
             f"{limit['trivial']:.3g})")

@@ -510,12 +510,67 @@ def buffer_transition(m, case):
             else {"kind": "other"}}
 
 
+
+# The grader's end of a served child's link (child.py sets it): (the answer channel, the standard input).
+GRADER_LINK = None
+
+
+def ask_grader(message: dict) -> dict:
+    """One request to the grader over GRADER_LINK and its reply (sandbox.run_child's `serve`)."""
+    import json
+
+    if GRADER_LINK is None:
+        raise RuntimeError("this child is not served by the grader")
+    channel, replies = GRADER_LINK
+    channel.write("ENV " + json.dumps(message) + "\n")
+    channel.flush()
+    reply = json.loads(replies.readline() or "null")
+    if not isinstance(reply, dict) or "error" in reply:
+        raise RuntimeError("the grader's environment refused the request")
+    return reply
+
+
+class ServedEnv:
+    """The environment of part 11e as the child steps it: every reset and step is a request to the grader,
+    which runs the simulator, picks the reset's seed and counts the steps (`autograder.online.EnvServer`)."""
+
+    def __init__(self, ask=ask_grader):
+        self.ask = ask
+
+    def reset(self, seed=None, options=None):
+        return np.asarray(self.ask({"env": "reset"})["obs"], np.float32), {}
+
+    def step(self, action):
+        reply = self.ask({"env": "step", "action": np.asarray(action, np.float64).reshape(-1).tolist()})
+        return (np.asarray(reply["obs"], np.float32), float(reply["reward"]), bool(reply["terminated"]),
+                bool(reply["truncated"]), {"success": bool(reply["terminated"])})
+
+
+def finetune_learn(m, case, ask=ask_grader):
+    """Part 11e: the student's IQL from the grader's checkpoint, fine-tuned with the student's part 11 pieces
+    for `env_steps` steps of the grader's environment (the kit's loop, `offrl.finetune.online_phase`);
+    answer with the policy's parameters."""
+    from offrl.data import Normalizer
+    from offrl.finetune import OnlineRun, OnlineSettings, ReplayBuffer, online_phase
+
+    arrays = np.load(case["data_file"], allow_pickle=False)
+    norm = Normalizer(np.asarray(case["mean"], np.float32), np.asarray(case["std"], np.float32))
+    offline = norm.apply(Transitions(**{k: arrays[k] for k in TRANSITION_FIELDS}))
+    torch.manual_seed(case["seed"])
+    agent = m.iql.IQL(case["obs_dim"], case["act_dim"], m.iql.IQLConfig(**case["config"]))
+    for name, state in torch.load(case["networks_file"], weights_only=True).items():
+        getattr(agent, name).load_state_dict(state)
+    settings = OnlineSettings(env_steps=case["env_steps"], online_fraction=case["online_fraction"])
+    run = OnlineRun(ReplayBuffer(settings.env_steps, case["obs_dim"], case["act_dim"]))
+    online_phase(agent, m.finetune, norm, offline, [ServedEnv(ask)], settings, case["seed"], "cpu", False, run)
+    return {"networks": {"policy": plain_state(agent.policy)}}
+
 PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, bc_loss, discounted_returns_to_go,
                                   value_mse_loss, awr_weights, weighted_bc_loss, expectile_loss, iql_value_loss,
                                   iql_q_target, iql_q_loss, soft_update, iql_update, awac_critic_target,
                                   awac_advantages, actor_critic_update, cql_penalty, condition_on_return, rcbc_loss,
                                   fqe_target, fqe_estimate, fqe_update, online_count, mixed_batch,
-                                  exploration_action, buffer_transition, learn)}
+                                  exploration_action, buffer_transition, learn, finetune_learn)}
 
 
 def run(modules, probe: str, cases: list[dict]) -> list[dict]:

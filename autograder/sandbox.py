@@ -63,6 +63,7 @@ import sysconfig
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -473,22 +474,28 @@ def remove_owned(uid: int, folders=("/tmp", "/var/tmp", "/dev/shm")) -> None:
 
 
 def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
-              with_kit: bool = True) -> ChildResult:
+              with_kit: bool = True, serve: Callable[[dict], dict] | None = None) -> ChildResult:
     """Run child.py on `request` with a copy of the student's files; return its parsed JSON answer. As root
     with bubblewrap, the child is forked into its sandbox by the zygote (zygote.py: torch imported once per
     grader process); if the zygote cannot serve, the sandbox starts a Python of its own as everywhere else.
     Not `with_kit`: a child that cannot import the kit's package (the notebooks' exercises), never forked by
-    the zygote, which has it imported."""
+    the zygote, which has it imported.
+
+    With `serve`, the grader answers the child while it runs: each line `ENV <JSON object>` the child writes
+    on its answer channel, before its answer, goes to `serve` (here, in the grader) and what it returns goes
+    back to the child as one line of JSON on its standard input (`probes.ServedEnv`: the simulator stays in
+    the grader, which counts every step)."""
     if with_kit and zygote_usable():
-        result = _run_child(request, submission_files, readonly, limits, use_zygote=True)
+        result = _run_child(request, submission_files, readonly, limits, use_zygote=True, serve=serve)
         if result is not None:
             return result
         _ZYGOTE.disable()
-    return _run_child(request, submission_files, readonly, limits, use_zygote=False, with_kit=with_kit)
+    return _run_child(request, submission_files, readonly, limits, use_zygote=False, with_kit=with_kit, serve=serve)
 
 
 def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
-               use_zygote: bool, with_kit: bool = True) -> ChildResult | None:
+               use_zygote: bool, with_kit: bool = True, serve: Callable[[dict], dict] | None = None
+               ) -> ChildResult | None:
     """One child in its sandbox (None: the zygote could not enter it; nothing of the student's ran)."""
     start = time.monotonic()
     with contextlib.ExitStack() as stack:
@@ -560,7 +567,10 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
             if use_zygote:
                 os.close(info_write)
         answer = bytearray()
-        reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes), daemon=True)
+        replies: list = []  # with `serve`: where the reader writes its replies (the child's standard input)
+        reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes, serve, replies),
+                                  daemon=True)
+        request_line = (json.dumps({**request, "served": serve is not None}) + "\n").encode()
         if use_zygote:
             child = _ZYGOTE.spawn(proc, info_read, write_end, log_file.fileno(), uid, cgroup, limits, start)
             if child is None:
@@ -569,9 +579,10 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
                 return None
             request_pipe, status_pipe = child
             stack.callback(os.close, status_pipe)
+            pipe = open(request_pipe, "wb", buffering=0)
+            stack.callback(pipe.close)
             reader.start()
-            with contextlib.suppress(OSError), open(request_pipe, "wb") as pipe:
-                pipe.write(json.dumps(request).encode())
+            _send_request(pipe, request_line, serve, replies)
             try:
                 code, timed_out = _wait_status(status_pipe, time.monotonic() + limits.wall_seconds)
             except ZygoteFailed as err:
@@ -581,9 +592,7 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
         else:
             os.close(write_end)
             reader.start()
-            with contextlib.suppress(OSError):
-                proc.stdin.write(json.dumps(request).encode())
-                proc.stdin.close()
+            _send_request(proc.stdin, request_line, serve, replies)
             timed_out = False
             try:
                 proc.wait(timeout=limits.wall_seconds)
@@ -739,14 +748,65 @@ def _parse(answer: bytes, wall: float, tail: str) -> ChildResult:
     return ChildResult(payload, None, wall, tail)
 
 
-def _drain(fd: int, into: bytearray, cap: int) -> None:
+def _send_request(pipe, line: bytes, serve, replies: list) -> None:
+    """The request, on the child's standard input; closed after it, unless the grader serves the child (then
+    the reader writes its replies there, and the sandbox closes it at the end)."""
+    if serve is not None:
+        replies.append(pipe)  # before the request: the child's first request may come at once
+    with contextlib.suppress(OSError):
+        pipe.write(line)
+        pipe.flush()
+        if serve is None:
+            pipe.close()
+
+
+SERVED_PREFIX = b"ENV "
+
+
+def _drain(fd: int, into: bytearray, cap: int, serve=None, replies: list | None = None) -> None:
+    """The child's answer channel into `into` (up to a little over `cap`). With `serve`, the lines before the
+    answer that start with SERVED_PREFIX are requests: each is parsed as JSON here and `serve`'s reply written
+    back on `replies[0]`; the first byte of anything else starts the answer, and no request is served after it."""
+    serving = serve is not None
+    pending = b""
     with os.fdopen(fd, "rb") as f:
         while True:
-            chunk = f.read(65536)
+            chunk = f.read1(65536) if serving else f.read(65536)
             if not chunk:
-                return
-            if len(into) <= cap:
-                into.extend(chunk)
+                break
+            if not serving:
+                if len(into) <= cap:
+                    into.extend(chunk)
+                continue
+            pending += chunk
+            while serving and pending:
+                if not (pending.startswith(SERVED_PREFIX) or SERVED_PREFIX.startswith(pending)):
+                    serving = False  # the answer begins
+                elif b"\n" in pending:
+                    line, pending = pending.split(b"\n", 1)
+                    _reply(serve, line[len(SERVED_PREFIX):], replies)
+                elif len(pending) > cap:
+                    serving = False
+                else:
+                    break
+            if not serving:
+                into.extend(pending[:cap + 1])
+                pending = b""
+    for pipe in replies or ():
+        with contextlib.suppress(OSError):
+            pipe.close()
+
+
+def _reply(serve, text: bytes, replies: list) -> None:
+    """One request served: `serve`'s reply to the parsed JSON object, or an error the grader words."""
+    try:
+        message = json.loads(text.decode())
+    except Exception:  # noqa: BLE001 - bad bytes, bad JSON, deep nesting
+        message = None
+    reply = serve(message) if isinstance(message, dict) else {"error": "the request was not a JSON object"}
+    with contextlib.suppress(OSError, ValueError):
+        replies[0].write((json.dumps(reply) + "\n").encode())
+        replies[0].flush()
 
 
 def _kill_group(proc: subprocess.Popen) -> None:

@@ -46,7 +46,8 @@ def valid_gradescope(results) -> None:
 
 
 GRADER_SOURCES = [Path(__file__).resolve().parents[1] / "autograder" / name
-                  for name in ("checks.py", "grade.py", "learning.py", "notebooks.py", "sandbox.py", "submission.py")]
+                  for name in ("checks.py", "grade.py", "learning.py", "notebooks.py", "online.py", "sandbox.py",
+                               "submission.py")]
 
 
 def words_not_from_the_grader(text: str) -> set[str]:

@@ -778,6 +778,36 @@ if _probes is not None:
 """
 
 
+# The child's 11e probe swapped for one that sends a request that is no JSON, then steps with zero actions
+# until the grader refuses, and answers with the checkpoint's policy nudged (moved, as a trained one would be).
+OVER_BUDGET_PROBE = """
+import sys as _sys
+
+_probes = _sys.modules.get("probes")
+if _probes is not None:
+    def _forged_finetune(m, case):
+        channel, _ = _probes.GRADER_LINK
+        channel.write("ENV {SMUGGLED\\n")
+        channel.flush()
+        _probes.GRADER_LINK[1].readline()
+        env = _probes.ServedEnv()
+        env.reset()
+        try:
+            while True:
+                if env.step([0.0, 0.0])[3]:
+                    env.reset()
+        except RuntimeError:
+            pass
+        policy = torch.load(case["networks_file"], weights_only=True)["policy"]
+        policy["log_std"] = policy["log_std"] + 1.0
+        net = GaussianPolicy(case["obs_dim"], case["act_dim"], case["config"]["hidden"], case["config"]["layers"])
+        net.load_state_dict(policy)
+        return {"networks": {"policy": _probes.plain_state(net)}, "SMUGGLED": "SMUGGLED"}
+
+    _probes.PROBES["finetune_learn"] = _forged_finetune
+"""
+
+
 # ------------------------------------------------------------------ the sandbox itself: module code
 # A litter of files and a tree too deep for a recursive remove, left in every folder the child can write.
 LITTER = """

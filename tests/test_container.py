@@ -32,7 +32,16 @@ from autograder import course, isolation, notebooks, sandbox
 from autograder.grade import summary_table
 from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope
-from submissions import CONSTANT_FQE_PROBE, ESCAPES, FILES, LITTER, SIMULATOR, SWARM, reference_sources
+from submissions import (
+    CONSTANT_FQE_PROBE,
+    ESCAPES,
+    FILES,
+    LITTER,
+    OVER_BUDGET_PROBE,
+    SIMULATOR,
+    SWARM,
+    reference_sources,
+)
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"),
                                 reason="a container-like run drops CAP_SYS_ADMIN from root (and needs setpriv)")
@@ -464,3 +473,22 @@ def test_a_forged_fqe_training_earns_no_10d_point_for_a_grader_that_is_not_root(
         assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
     code, results = as_nobody(sources, parts="10d 10a")
     assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+
+
+def test_fine_tuning_in_the_graders_environment_scores_in_the_container_and_its_budget_holds(layout):
+    """Without bubblewrap, as root, with the apt Python: the grader serves 11e's environment through the
+    fallback's pipes; the reference earns 11e, and a child that steps past the budget earns nothing for it."""
+    reference = by_part(autograde(layout, reference_sources(), "11e"))
+    assert reference["11e"][0] == reference["11e"][1] > 0, reference
+    got = by_part(autograde(layout, plus(reference_sources(), "finetune.py", OVER_BUDGET_PROBE), "11e 11a"))
+    assert got["11e"][0] == 0 and got["11a"][0] == got["11a"][1], got
+
+
+def test_a_child_past_the_environment_budget_earns_no_11e_point_for_a_grader_that_is_not_root(as_nobody):
+    sources = plus(reference_sources(), "finetune.py", OVER_BUDGET_PROBE)
+    code, results = as_nobody(sources, container=False, parts="11e 11a")
+    if bubblewrap_starts_for_nobody():
+        got = by_part(results)
+        assert code == 0 and got["11e"][0] == 0 and got["11a"][0] == got["11a"][1], summary_table(results)
+    else:
+        assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL

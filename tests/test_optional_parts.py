@@ -47,9 +47,9 @@ def verdicts(folder, part_id: str) -> list[dict]:
 
 
 def test_the_reference_scores_every_optional_point_and_the_stubs_none(tmp_path):
-    reference = grade(ROOT / "solutions", None, parts=[*OPTIONAL_UNIT_PARTS, "10d"])
+    reference = grade(ROOT / "solutions", None, parts=[*OPTIONAL_UNIT_PARTS, "10d", "11e"])
     assert reference["score"] == sum(t["max_score"] for t in reference["tests"]) > 0, summary_table(reference)
-    assert set(by_part(reference)) == {*OPTIONAL_UNIT_PARTS, "10d"}
+    assert set(by_part(reference)) == {*OPTIONAL_UNIT_PARTS, "10d", "11e"}
     stubs = grade(ROOT / "assignment", None, parts=OPTIONAL_UNIT_PARTS)
     assert stubs["score"] == 0 and all("not implemented" in t["output"] for t in stubs["tests"]), summary_table(stubs)
 

@@ -262,7 +262,7 @@ def q_peak_table() -> str:
 
 
 def learning_table(part: str = "4") -> str:
-    """The learning checks of one part (4, or 10's ranking check) with their calibrated thresholds."""
+    """The learning checks of one part (4, 10's ranking check or 11's fine-tuning) with their thresholds."""
     course = course_config.load()
     limits = learning.thresholds()
     checks = {part_id: check for part_id, check in learning.CHECKS.items() if course_config.part_of(part_id) == part}
@@ -273,11 +273,15 @@ def learning_table(part: str = "4") -> str:
     for part_id, check in checks.items():
         limit = limits[part_id]
         settings = ", ".join(setting(k, v) for k, v in check.config.items() if k not in ("hidden", "layers"))
-        where = {"maze": "the maze", "corridor": "a small U-shaped corridor of short random walks",
-                 "candidates": f"each of the grader's {len(learning.candidate_inputs()[1]['policies'])} policies "
-                               "on the full routes' training split"}[check.task]
-        run = (f"{NAMES[check.file]} ({settings}), 2x{check.config.get('hidden', 256)} networks, "
-               f"{check.steps:,} steps on {where}")
+        if check.task == "finetune":
+            run = (f"your IQL from the kit's offline IQL on the gap dataset, fine-tuned with your four functions for "
+                   f"{check.steps:,} {check.unit} of the grader's maze, half of each batch online")
+        else:
+            where = {"maze": "the maze", "corridor": "a small U-shaped corridor of short random walks",
+                     "candidates": f"each of the grader's {len(learning.candidate_inputs()[1]['policies'])} "
+                                   "policies on the full routes' training split"}[check.task]
+            run = (f"{NAMES[check.file]} ({settings}), 2x{check.config.get('hidden', 256)} networks, "
+                   f"{check.steps:,} {check.unit} on {where}")
         bound = "at most" if check.direction == "max" else "at least"
         reference = limit["reference"]
         spread = (f"{min(reference):.3g} to {max(reference):.3g}" if min(reference) != max(reference)
@@ -408,7 +412,8 @@ def finetune_table() -> str:
 
 BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": methods_table, "maze-preset": preset_text,
           "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table,
-          "fqe-ranking-check": lambda: learning_table("10"), "selection-results": selection_table,
+          "fqe-ranking-check": lambda: learning_table("10"),
+          "finetune-check": lambda: learning_table("11"), "selection-results": selection_table,
           "selection-criteria": lambda: selection_table(per_candidate=False),
           "q-peak-results": q_peak_table, "expected-awac": lambda: expected_table(("awac",)),
           "expected-cql": lambda: expected_table(("cql", "actor_critic")),

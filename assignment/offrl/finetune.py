@@ -29,7 +29,7 @@ import json
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -140,6 +140,56 @@ def describe_shape(x) -> str:
     return f"a tensor of shape {list(x.shape)}" if isinstance(x, torch.Tensor) else f"a {type(x).__name__}"
 
 
+@dataclass
+class OnlineRun:
+    """What the online phase has done so far: its buffer, the returns of its finished episodes, its updates."""
+
+    buffer: ReplayBuffer
+    episodes: list[float] = field(default_factory=list)
+    updates: int = 0
+    train_seconds: float = 0.0
+    metrics: dict = field(default_factory=dict)  # the last update's
+
+
+def online_phase(agent, pieces, normalizer: Normalizer, offline: Transitions | None, envs: list,
+                 settings: OnlineSettings, seed: int, device, scratch: bool, run: OnlineRun,
+                 after_step: Callable[[int], None] | None = None) -> OnlineRun:
+    """`settings.env_steps` environment steps, the envs taking turns, each followed by the updates: the loop
+    of the module docstring with part 11's `pieces`. `envs` are gymnasium-like (reset(seed=), step(action));
+    `after_step(env_step)` runs after each step and its updates (evaluation, progress)."""
+    act_dim = agent.policy.log_std.shape[0]
+    sampler = MixedSampler(pieces, offline, run.buffer, agent.config.batch_size, settings.online_fraction, seed)
+    obs = [env.reset(seed=seed * 10_000 + i)[0] for i, env in enumerate(envs)]  # raw: the buffer normalizes
+    returns = [0.0] * len(envs)
+    for env_step in range(1, settings.env_steps + 1):
+        i = (env_step - 1) % len(envs)
+        state = torch.as_tensor(normalizer(obs[i]), device=device)
+        action = np.asarray(torch.as_tensor(pieces.exploration_action(agent.policy, state)).detach().cpu(),
+                            np.float32)
+        if action.shape != (act_dim,):
+            raise ValueError(f"exploration_action returned shape {list(action.shape)}, not [{act_dim}] (part 11c)")
+        next_obs, reward, terminated, truncated, _ = envs[i].step(action)
+        transition = pieces.buffer_transition(normalizer, obs[i], action, reward, next_obs, terminated, truncated)
+        if not isinstance(transition, tuple) or len(transition) != 6:
+            raise ValueError("buffer_transition returned no 6-tuple (s, a, r, s', terminal, timeout) (part 11d)")
+        run.buffer.add(*transition)
+        returns[i] += reward
+        obs[i] = next_obs
+        if terminated or truncated:
+            run.episodes.append(returns[i])
+            returns[i] = 0.0
+            obs[i] = envs[i].reset(seed=seed * 10_000 + len(envs) + len(run.episodes))[0]
+        if sampler.ready() and (not scratch or run.buffer.size >= settings.warmup):
+            tick = time.perf_counter()
+            for _ in range(settings.updates_per_step):
+                run.metrics = agent.update(sampler.sample())
+            run.updates += settings.updates_per_step
+            run.train_seconds += time.perf_counter() - tick
+        if after_step is not None:
+            after_step(env_step)
+    return run
+
+
 def start_agent(algo: str, dataset: str, impl: str | None, seed: int, source: str | Path | None, overrides: dict,
                 device) -> tuple:
     """(agent, normalizer, where it started, its dataset, its student files): a finished run's networks (its config with
@@ -192,8 +242,6 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
         offline = None if scratch else normalizer.apply(load_split(dataset, "all"))
         obs_dim, act_dim = len(normalizer.mean), agent.policy.log_std.shape[0]
         pieces = impl_loader.load(impl).module("finetune")
-        buffer = ReplayBuffer(settings.env_steps, obs_dim, act_dim)
-        sampler = MixedSampler(pieces, offline, buffer, agent.config.batch_size, settings.online_fraction, seed)
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(
             {"algo": algo, "dataset": str(dataset), "impl": impl, "seed": seed, "start": started,
@@ -206,69 +254,50 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
         envs = [make_eval_env(metadata) for _ in range(settings.envs)]
         eval_envs = make_eval_envs(metadata, settings.eval_episodes)
         gamma = getattr(agent.config, "gamma", 0.99)
-        rows, episodes, updates, train_seconds = [], [], 0, 0.0
+        rows: list[dict] = []
+        run = OnlineRun(ReplayBuffer(settings.env_steps, obs_dim, act_dim))
 
-        def evaluate(env_step: int, metrics: dict):
+        def evaluate(env_step: int):
             result = evaluate_policy(agent.policy, eval_envs, normalizer, settings.eval_episodes, EVAL_SEED, dev)
-            recent = episodes[-20:]
-            rows.append({"env_step": env_step, "step": updates,
+            recent = run.episodes[-20:]
+            rows.append({"env_step": env_step, "step": run.updates,
                          "normalized_score": normalized_score(result.mean_return, metadata["ref_min_score"],
                                                               metadata["ref_max_score"]),
                          "return": result.mean_return, "success_rate": result.success_rate,
                          "discounted_return": round(float(result.discounted_returns(gamma).mean()), 6),
                          **initial_q(agent, normalizer, result, dev),
                          "online_return": round(float(np.mean(recent)), 3) if recent else None,
-                         "online_episodes": len(episodes), "train_seconds": round(train_seconds, 2),
-                         "wall_seconds": round(time.time() - t0, 2), **{k: round(v, 6) for k, v in metrics.items()}})
+                         "online_episodes": len(run.episodes), "train_seconds": round(run.train_seconds, 2),
+                         "wall_seconds": round(time.time() - t0, 2),
+                         **{k: round(v, 6) for k, v in run.metrics.items()}})
             write_progress(out / "progress.csv", rows)
             return result
 
-        result = evaluate(0, {})
-        obs = [env.reset(seed=seed * 10_000 + i)[0] for i, env in enumerate(envs)]  # raw: the buffer normalizes
-        returns = [0.0] * len(envs)
-        metrics: dict = {}
-        reported = 0
+        result = evaluate(0)
         bar = tqdm(total=settings.env_steps, desc=f"{algo} {kind} seed {seed}", unit="env step",
                    disable=not progress, dynamic_ncols=True, file=sys.stdout)
-        for env_step in range(1, settings.env_steps + 1):
-            i = (env_step - 1) % len(envs)
-            state = torch.as_tensor(normalizer(obs[i]), device=dev)
-            action = np.asarray(torch.as_tensor(pieces.exploration_action(agent.policy, state)).detach().cpu(),
-                                np.float32)
-            if action.shape != (act_dim,):
-                raise ValueError(f"exploration_action returned shape {list(action.shape)}, not [{act_dim}] (part 11c)")
-            next_obs, reward, terminated, truncated, _ = envs[i].step(action)
-            transition = pieces.buffer_transition(normalizer, obs[i], action, reward, next_obs, terminated, truncated)
-            if not isinstance(transition, tuple) or len(transition) != 6:
-                raise ValueError("buffer_transition returned no 6-tuple (s, a, r, s', terminal, timeout) (part 11d)")
-            buffer.add(*transition)
-            returns[i] += reward
-            obs[i] = next_obs
-            if terminated or truncated:
-                episodes.append(returns[i])
-                returns[i] = 0.0
-                obs[i] = envs[i].reset(seed=seed * 10_000 + len(envs) + len(episodes))[0]
-            if sampler.ready() and (not scratch or buffer.size >= settings.warmup):
-                tick = time.perf_counter()
-                for _ in range(settings.updates_per_step):
-                    metrics = agent.update(sampler.sample())
-                updates += settings.updates_per_step
-                train_seconds += time.perf_counter() - tick
+
+        reported = 0
+
+        def after_step(env_step: int) -> None:
+            nonlocal result, reported
             if env_step % settings.eval_every == 0 or env_step == settings.env_steps:
-                result = evaluate(env_step, metrics)
+                result = evaluate(env_step)
                 bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
             bar.update(1)
             if on_progress and (env_step % PROGRESS_EVERY == 0 or env_step == settings.env_steps):
                 on_progress(env_step - reported)
                 reported = env_step
+
+        online_phase(agent, pieces, normalizer, offline, envs, settings, seed, dev, scratch, run, after_step)
         bar.close()
         torch.save(agent.policy.state_dict(), out / "policy.pt")
         torch.save(final_networks(agent), out / NETWORKS_FILE)
         np.savez_compressed(out / "rollouts.npz", *result.paths, successes=result.successes)
-        np.savez_compressed(out / ONLINE_FILE, **buffer.arrays())
-        final = {"algo": algo, "start": started, "seed": seed, "env_steps": settings.env_steps, "updates": updates,
+        np.savez_compressed(out / ONLINE_FILE, **run.buffer.arrays())
+        final = {"algo": algo, "start": started, "seed": seed, "env_steps": settings.env_steps, "updates": run.updates,
                  "normalized_score": rows[-1]["normalized_score"], "return": rows[-1]["return"],
-                 "success_rate": rows[-1]["success_rate"], "online_episodes": len(episodes),
+                 "success_rate": rows[-1]["success_rate"], "online_episodes": len(run.episodes),
                  "wall_seconds": round(time.time() - t0, 2), "out": str(out)}
         (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
         return final
