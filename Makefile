@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves finetune-checkpoint bench throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
+.PHONY: notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves finetune-checkpoint dynamics-study bench throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 setup: $(STAMP)
 
@@ -107,6 +107,11 @@ gradescope: setup
 # uids, which the grader proves before it grades. It changes this checkout's permissions (root's alone).
 protect: setup
 	$(PY) -m autograder protect
+
+# The dynamics ensemble on each maze dataset over seeds 0-2 and its uncertainty against the simulator's
+# one-step error per cell (notebooks/reference_dynamics.json, read by the README's generated table).
+dynamics-study: setup
+	$(PY) -m offrl.dynamics --study --seeds 0 1 2 --save-reference
 
 # The learning checks' thresholds (4a-4c, 10d, 11e) from the reference over seeds 0-9, its pass rate on seeds 10-19
 # (writes autograder/thresholds.json; `$(PY) -m autograder calibrate --parts 10d` redoes one).

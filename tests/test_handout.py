@@ -110,6 +110,7 @@ def test_a_points_change_in_the_course_file_reaches_the_handout_table(tmp_path, 
 
 
 SHORT_FINETUNE = " --env-steps 60 --eval-every 60 --eval-episodes 2"
+SHORT_DYNAMICS = " --steps 30 --members 3 --elites 2 --hidden 16 --per-cell 2"
 
 
 def test_the_readmes_training_commands_work_as_typed(tmp_path):
@@ -119,7 +120,7 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
     commands = [c for c in handout_commands((ROOT / "README.md").read_text()) if c.startswith(".venv/bin/python -m")]
     modules = [c.split()[2] for c in commands]
     assert modules.count("offrl.train") == 5 and modules.count("offrl.finetune") == 2, modules
-    assert set(modules) == {"offrl.train", "offrl.finetune", "offrl.selection"}
+    assert set(modules) == {"offrl.train", "offrl.finetune", "offrl.selection", "offrl.dynamics"}
     python = ROOT / ".venv" / "bin" / "python"
     folder = tmp_path / "mine"
     folder.mkdir()
@@ -135,6 +136,8 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
             argv += SHORT_RUN.split() + ["--no-progress"] + ([] if "--out" in argv else ["--out", str(out)])
         if module == "offrl.finetune":
             argv += SHORT_FINETUNE.split() + ["--no-progress", "--out", str(out)]
+        if module == "offrl.dynamics":
+            argv += SHORT_DYNAMICS.split() + ["--no-progress", "--out", str(out)]
         done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
         if "assignment" in argv:  # the checkout's student files are the stubs: one clear line, no traceback
             assert done.returncode == 2 and "is not implemented yet" in done.stderr, done.stderr[-3000:]
@@ -147,6 +150,8 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
             assert json.loads((out / "final.json").read_text())["steps"] == 200
         elif module == "offrl.finetune":
             assert json.loads((out / "final.json").read_text())["env_steps"] == 60
+        elif module == "offrl.dynamics":
+            assert len(json.loads((out / "dynamics.json").read_text())["metrics"]["error_map"]["cells"]) == 26
         else:
             assert done.stdout.strip().splitlines()[-1].endswith("PASS"), done.stdout[-2000:]
 

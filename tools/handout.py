@@ -13,6 +13,7 @@ outside the blocks is prose written by hand. The sources:
     notebooks/source/**/*.ipynb            the notebooks' nbgrader points
     benchmarks/throughput.json             every method's steps/s (`make throughput`)
     notebooks/reference_finetune.json      offline, fine-tuned and from-scratch runs (`make finetune-curves`)
+    notebooks/reference_dynamics.json      the dynamics ensemble's errors against the simulator (`make dynamics-study`)
 
 `write` also writes part 10d's pass marks (thresholds.json) beside the public stand-in of its candidates, for
 `python -m offrl.selection --standin`. `make release` runs `write`, `make release-check` runs `check`.
@@ -365,6 +366,49 @@ def run_times_table() -> str:
     return "\n".join(rows)
 
 
+def dynamics_table() -> str:
+    """The dynamics ensemble on each dataset over seeds, and how its uncertainty ranks its true one-step error
+    (notebooks/reference_dynamics.json, `make dynamics-study`)."""
+    from offrl.dynamics import REFERENCE_FILE
+
+    ref = json.loads((ROOT / "notebooks" / REFERENCE_FILE).read_text())
+    config = ref["config"]
+
+    def spread(values, digits=2) -> str:
+        low, high = min(values), max(values)
+        band = "" if round(low, digits) == round(high, digits) else f" [{low:.{digits}f}, {high:.{digits}f}]"
+        return f"{sum(values) / len(values):.{digits}f}{band}"
+
+    rows = [f"Measured over seeds {', '.join(map(str, ref['seeds']))} (`make dynamics-study`, one torch thread per "
+            f"run, {ref['workers']} runs at a time): {config['members']} members of {config['layers']}x"
+            f"{config['hidden']}, {config['elites']} elites, {config['steps']:,} steps on all of each dataset; "
+            f"the error map samples {ref['per_cell']} states in each free cell (a uniform position, a velocity of "
+            "the data) with uniform actions and steps the simulator from each. Each cell: the mean over seeds "
+            "[lowest, highest]; the errors in the standardized units of y = [s' - s, r].", "",
+            "| dataset | elites' validation MSE (predicting the mean: 1) | u vs true error, rank correlation over "
+            "cells | over samples | disagreement vs true error, over cells | over samples | the cell without "
+            "data: its true error's rank, its u's rank (of 26, 1 the largest) | ensemble training (s) |",
+            "|---|---|---|---|---|---|---|---|"]
+    for dataset in dict.fromkeys(run["dataset"] for run in ref["runs"]):
+        runs = [run for run in ref["runs"] if run["dataset"] == dataset]
+        mse = [sum(run["validation_mse"][i] for i in run["elites"]) / len(run["elites"])
+               / run["validation_mse_of_the_mean"] for run in runs]
+        corr = {(name, over): [run["error_map"]["rank_correlation"][name][over] for run in runs]
+                for name in ("uncertainty", "disagreement") for over in ("over_cells", "over_samples")}
+        ranks = []
+        for run in runs:
+            cells = run["error_map"]["cells"]
+            unvisited = [c for c in cells if c["visits"] == 0]
+            for cell in unvisited:
+                by = {k: sorted(cells, key=lambda c: -c[k]).index(cell) + 1 for k in ("error", "uncertainty")}
+                ranks.append(f"{by['error']}, {by['uncertainty']}")
+        rows.append(f"| {Path(dataset).name} | {spread(mse, 3)} | {spread(corr['uncertainty', 'over_cells'])} | "
+                    f"{spread(corr['uncertainty', 'over_samples'])} | {spread(corr['disagreement', 'over_cells'])} | "
+                    f"{spread(corr['disagreement', 'over_samples'])} | {'; '.join(ranks) or 'none'} | "
+                    f"{spread([run['seconds'] for run in runs], 0)} |")
+    return "\n".join(rows)
+
+
 def finetune_table() -> str:
     """Offline, fine-tuned and from-scratch runs of every method on each dataset over seeds
     (notebooks/reference_finetune.json, `make finetune-curves`)."""
@@ -417,7 +461,8 @@ BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": metho
           "selection-criteria": lambda: selection_table(per_candidate=False),
           "q-peak-results": q_peak_table, "expected-awac": lambda: expected_table(("awac",)),
           "expected-cql": lambda: expected_table(("cql", "actor_critic")),
-          "expected-rcbc": lambda: expected_table(("rcbc",)), "finetune-results": finetune_table}
+          "expected-rcbc": lambda: expected_table(("rcbc",)), "finetune-results": finetune_table,
+          "dynamics-results": dynamics_table}
 
 
 # ------------------------------------------------------------------------------------------ write / check
