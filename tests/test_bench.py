@@ -52,5 +52,6 @@ def test_the_comparison_with_corl_writes_both_rates_and_their_ratio(tmp_path, ca
     assert tool("iql_versus_corl").main(["--hidden", "32", "--steps", "5", "--rounds", "2", "--out", str(out)]) == 0
     versus = json.loads(out.read_text())["32"]
     assert versus["kit"] > 0 and versus["corl_shaped"] > 0
-    assert versus["ratio"] == round(versus["kit"] / versus["corl_shaped"], 2)
+    kit, corl = versus["kit"], versus["corl_shaped"]  # each rounded to 0.1; the ratio, of the exact rates, to 0.01
+    assert (kit - 0.05) / (corl + 0.05) - 0.005 <= versus["ratio"] <= (kit + 0.05) / (corl - 0.05) + 0.005, versus
     assert f"{versus['ratio']:.2f}x" in capsys.readouterr().out
