@@ -26,7 +26,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from autograder import course as course_config
-from autograder import learning, notebooks, online, probes, sandbox
+from autograder import learning, notebooks, probes, sandbox
 from autograder.checks import Part, add_variants, unit_part, unit_parts
 from autograder.submission import GRADED_FILES, SubmissionError, read_submission
 from offrl.train import torch_threads
@@ -358,13 +358,11 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, 
                  record: dict | None = None) -> tuple[float | None, str | None, sandbox.ChildResult]:
     """Train the part's algorithm in a sandboxed child and measure its networks here: (the metric, why
     there is none, the child); `record` gets 10d's conditions (`learning.measure`)."""
-    folder, _ = learning.learning_inputs()
     check = learning.CHECKS[part_id]
     case = learning.learning_case(part_id, seed)
     request = {"files": check.files, "probes": [{"probe": check.probe, "cases": [case]}]}
     server = learning.env_server(part_id, seed)
-    readonly = [folder] + ([online.finetune_inputs()[1]["folder"]] if server else [])
-    child = sandbox.run_child(request, code_files(files), readonly, limits, serve=server)
+    child = sandbox.run_child(request, code_files(files), learning.input_folders(part_id), limits, serve=server)
     answers, failure = _probe_answers(child, files, 1)
     if failure is None:
         result = answers[0][0] if answers[0] else None

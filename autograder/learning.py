@@ -310,6 +310,12 @@ def learning_case(part_id: str, seed: int = LEARNING_SEED) -> dict:
     return _case(check, task, seed)
 
 
+def input_folders(part_id: str) -> list[Path]:
+    """The folders of the files the check's child reads (bound read-only into its sandbox)."""
+    folders = [learning_inputs()[0]]
+    return folders + [online.finetune_inputs()[1]["folder"]] if CHECKS[part_id].task == "finetune" else folders
+
+
 def env_server(part_id: str, seed: int = LEARNING_SEED) -> online.EnvServer | None:
     """The environment the grader serves to the check's child, or None (only 11e's child has one)."""
     return online.server(seed) if CHECKS[part_id].task == "finetune" else None

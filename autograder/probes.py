@@ -510,7 +510,6 @@ def buffer_transition(m, case):
             else {"kind": "other"}}
 
 
-
 # The grader's end of a served child's link (child.py sets it): (the answer channel, the standard input).
 GRADER_LINK = None
 

@@ -366,6 +366,12 @@ def run_times_table() -> str:
     return "\n".join(rows)
 
 
+def mean_and_band(mean: float, low: float, high: float, digits: int) -> str:
+    """"mean [low, high]" to `digits` decimals, the band left out where low and high print alike."""
+    band = "" if f"{low:.{digits}f}" == f"{high:.{digits}f}" else f" [{low:.{digits}f}, {high:.{digits}f}]"
+    return f"{mean:.{digits}f}{band}"
+
+
 def dynamics_table() -> str:
     """The dynamics ensemble on each dataset over seeds, and how its uncertainty ranks its true one-step error
     (notebooks/reference_dynamics.json, `make dynamics-study`)."""
@@ -375,9 +381,7 @@ def dynamics_table() -> str:
     config = ref["config"]
 
     def spread(values, digits=2) -> str:
-        low, high = min(values), max(values)
-        band = "" if round(low, digits) == round(high, digits) else f" [{low:.{digits}f}, {high:.{digits}f}]"
-        return f"{sum(values) / len(values):.{digits}f}{band}"
+        return mean_and_band(sum(values) / len(values), min(values), max(values), digits)
 
     rows = [f"Measured over seeds {', '.join(map(str, ref['seeds']))} (`make dynamics-study`, one torch thread per "
             f"run, {ref['workers']} runs at a time): {config['members']} members of {config['layers']}x"
@@ -420,9 +424,7 @@ def finetune_table() -> str:
     def spread(entry, scale=1.0, digits=0) -> str:
         if entry is None:
             return "-"
-        low, high = entry["min"] * scale, entry["max"] * scale
-        band = "" if low == high else f" [{low:.{digits}f}, {high:.{digits}f}]"
-        return f"{entry['mean'] * scale:.{digits}f}{band}"
+        return mean_and_band(entry["mean"] * scale, entry["min"] * scale, entry["max"] * scale, digits)
 
     def reach(steps) -> str:
         return ", ".join("never" if s is None else f"{s:,}" for s in steps)

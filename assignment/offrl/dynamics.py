@@ -20,7 +20,7 @@ wrong its members disagree; what it penalizes is
 
     u(s, a) = max_i || sigma_i(s, a) ||_2          over the elites, in the standardized units of y
 
-(each member's own predicted noise), beside which `disagreement` is how far the elites' means lie apart.
+(each member's own predicted noise), beside which `elite_disagreement` is how far the elites' means lie apart.
 `error_map` checks the premise with the simulator: per maze cell, both against the model's true one-step
 error. Not a student file; the model itself needs no simulator (the error map does).
 """
@@ -100,24 +100,30 @@ class GaussianEnsemble(nn.Module):
 
     def targets(self, data: Transitions) -> torch.Tensor:
         """y of the (normalized) transitions, standardized: [N, S + 1]."""
-        y = torch.as_tensor(np.concatenate([data.next_observations - data.observations, data.rewards[:, None]], 1))
-        return (y - self.y_mean) / self.y_std
+        return (raw_targets(data) - self.y_mean) / self.y_std
+
+    # Each from every member's outputs ([M, B, S + 1], `forward`'s), [B] or [B, S + 1]:
+    def spread(self, log_var: torch.Tensor) -> torch.Tensor:
+        """u = max over the elites of || sigma_i ||_2."""
+        return log_var[self.elites].mul(0.5).exp().norm(dim=-1).amax(0)
+
+    def elite_disagreement(self, mean: torch.Tensor) -> torch.Tensor:
+        """|| std over the elites of their means ||_2: how far the members' predictions lie apart."""
+        return mean[self.elites].std(0).norm(dim=-1)
+
+    def elite_mean(self, mean: torch.Tensor) -> torch.Tensor:
+        """The elites' mean prediction of standardized y."""
+        return mean[self.elites].mean(0)
 
     @torch.no_grad()
     def uncertainty(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """u(s, a) = max over the elites of || sigma_i(s, a) ||_2: [B]."""
-        _, log_var = self(obs, act)
-        return log_var[self.elites].mul(0.5).exp().norm(dim=-1).amax(0)
-
-    @torch.no_grad()
-    def disagreement(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """|| std over the elites of their means ||_2: how far the members' predictions lie apart, [B]."""
-        return self(obs, act)[0][self.elites].std(0).norm(dim=-1)
+        """u(s, a): [B]."""
+        return self.spread(self(obs, act)[1])
 
     @torch.no_grad()
     def mean_prediction(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """The elites' mean prediction of standardized y: [B, S + 1]."""
-        return self(obs, act)[0][self.elites].mean(0)
+        """The elites' mean prediction of standardized y at (s, a): [B, S + 1]."""
+        return self.elite_mean(self(obs, act)[0])
 
     @torch.no_grad()
     def step(self, obs: torch.Tensor, act: torch.Tensor, generator: torch.Generator, terminal_fn=None
@@ -138,7 +144,12 @@ class GaussianEnsemble(nn.Module):
         else:
             terminal = terminal_fn(next_obs)
             reward = torch.where(terminal, self.rewards[1], self.rewards[0])
-        return next_obs, reward, terminal, log_var[self.elites].mul(0.5).exp().norm(dim=-1).amax(0)
+        return next_obs, reward, terminal, self.spread(log_var)
+
+
+def raw_targets(data: Transitions) -> torch.Tensor:
+    """[s' - s, r] of each transition: [N, S + 1]."""
+    return torch.as_tensor(np.concatenate([data.next_observations - data.observations, data.rewards[:, None]], 1))
 
 
 def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -154,8 +165,7 @@ def fit(data: Transitions, config: EnsembleConfig | None = None, seed: int = 0, 
     torch.manual_seed(seed)
     training, validation = split_validation(data)
     model = GaussianEnsemble(data.observations.shape[1], data.actions.shape[1], config)
-    y_all = torch.as_tensor(np.concatenate([training.next_observations - training.observations,
-                                            training.rewards[:, None]], 1))
+    y_all = raw_targets(training)
     model.y_mean.copy_(y_all.mean(0))
     model.y_std.copy_(y_all.std(0).clamp_min(1e-6))
     rewards = np.unique(training.rewards[training.terminals]), np.unique(training.rewards[~training.terminals])
@@ -178,7 +188,7 @@ def fit(data: Transitions, config: EnsembleConfig | None = None, seed: int = 0, 
         mean, log_var = model(torch.as_tensor(validation.observations), torch.as_tensor(validation.actions))
         target = model.targets(validation)
         errors = (mean - target).pow(2).mean((1, 2))
-        nll = ((mean - target).pow(2) * torch.exp(-log_var) + log_var).mean((1, 2))
+        nll = [gaussian_nll(m, v, target) for m, v in zip(mean, log_var)]
     model.elites.copy_(torch.argsort(errors)[:config.elites])
     metrics = {"validation_mse": [round(float(e), 6) for e in errors],
                "validation_nll": [round(float(e), 6) for e in nll], "elites": model.elites.tolist(),
@@ -245,8 +255,10 @@ def error_map(model: GaussianEnsemble, normalizer: Normalizer, data: Transitions
         truth = Transitions(normalizer(states), actions, rewards, normalizer(next_states),  # one step each
                             np.zeros(per_cell, bool), np.ones(per_cell, bool))
         obs, act = torch.as_tensor(truth.observations), torch.as_tensor(actions)
-        measured = {"uncertainty": model.uncertainty(obs, act), "disagreement": model.disagreement(obs, act),
-                    "error": (model.mean_prediction(obs, act) - model.targets(truth)).norm(dim=1)}
+        with torch.no_grad():
+            mean, log_var = model(obs, act)
+        measured = {"uncertainty": model.spread(log_var), "disagreement": model.elite_disagreement(mean),
+                    "error": (model.elite_mean(mean) - model.targets(truth)).norm(dim=1)}
         rows.append({"cell": list(cell), "visits": visits[cell],
                      **{name: round(float(values.mean()), 6) for name, values in measured.items()}})
         for name, values in measured.items():
