@@ -158,14 +158,23 @@ class EnvServer:
         if not self.running:
             return self.refuse("it stepped the environment before a reset, or after an episode ended")
         action = message.get("action")
-        if not (isinstance(action, list) and len(action) == self.act_dim
-                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in action)):
+        if not (isinstance(action, list) and len(action) == self.act_dim and all(map(finite_number, action))):
             return self.refuse(f"an action was not {self.act_dim} finite numbers")
         obs, reward, terminated, truncated, _ = self.env.step(np.clip(np.asarray(action, np.float32), -1.0, 1.0))
         self.steps += 1
         self.running = not (terminated or truncated)
         return {"obs": np.asarray(obs, np.float64).tolist(), "reward": float(reward),
                 "terminated": bool(terminated), "truncated": bool(truncated)}
+
+
+def finite_number(x) -> bool:
+    """A JSON number a float holds: not a bool, not infinite or NaN, not an integer too large for a float."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
 
 
 def checkpoint_folder() -> Path:

@@ -63,6 +63,7 @@ import sysconfig
 import tempfile
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -761,6 +762,7 @@ def _send_request(pipe, line: bytes, serve, replies: list) -> None:
 
 
 SERVED_PREFIX = b"ENV "
+SERVED_REQUEST_BYTES = 64 * 1024  # a longer request line is refused unread
 
 
 def _drain(fd: int, into: bytearray, cap: int, serve=None, replies: list | None = None) -> None:
@@ -785,7 +787,7 @@ def _drain(fd: int, into: bytearray, cap: int, serve=None, replies: list | None 
                 elif b"\n" in pending:
                     line, pending = pending.split(b"\n", 1)
                     _reply(serve, line[len(SERVED_PREFIX):], replies)
-                elif len(pending) > cap:
+                elif len(pending) > SERVED_REQUEST_BYTES:  # no request is this long: the rest is the answer
                     serving = False
                 else:
                     break
@@ -799,11 +801,19 @@ def _drain(fd: int, into: bytearray, cap: int, serve=None, replies: list | None 
 
 def _reply(serve, text: bytes, replies: list) -> None:
     """One request served: `serve`'s reply to the parsed JSON object, or an error the grader words."""
-    try:
-        message = json.loads(text.decode())
-    except Exception:  # noqa: BLE001 - bad bytes, bad JSON, deep nesting
-        message = None
-    reply = serve(message) if isinstance(message, dict) else {"error": "the request was not a JSON object"}
+    message = None
+    if len(text) <= SERVED_REQUEST_BYTES:
+        try:
+            message = json.loads(text.decode())
+        except Exception:  # noqa: BLE001 - bad bytes, bad JSON, deep nesting
+            pass
+    reply = {"error": "the request was not a JSON object"}
+    if isinstance(message, dict):
+        try:
+            reply = serve(message)
+        except Exception:  # noqa: BLE001 - the grader's own failure on a request: an error reply, not a hang
+            print(f"serving a child's request failed:\n{traceback.format_exc()}", file=sys.stderr)
+            reply = {"error": "the grader could not serve the request"}
     with contextlib.suppress(OSError, ValueError):
         replies[0].write((json.dumps(reply) + "\n").encode())
         replies[0].flush()

@@ -808,6 +808,30 @@ if _probes is not None:
 """
 
 
+# The child's 11e probe swapped for one that sends requests made to break the grader's server: an action holding
+# an integer no float can hold, a request nested past JSON's depth, a reply read after each; then it answers
+# as OVER_BUDGET_PROBE does. The grader must answer each (not hang) and refuse the action.
+CRAFTED_REQUESTS_PROBE = """
+import sys as _sys
+
+_probes = _sys.modules.get("probes")
+if _probes is not None:
+    def _forged_finetune(m, case):
+        channel, replies = _probes.GRADER_LINK
+        _probes.ServedEnv().reset()
+        for line in ('{"env": "step", "action": [1' + '0' * 400 + ', 0]}', '[' * 5000 + ']' * 5000):
+            channel.write("ENV " + line + "\\n")
+            channel.flush()
+            replies.readline()
+        policy = torch.load(case["networks_file"], weights_only=True)["policy"]
+        policy["log_std"] = policy["log_std"] + 1.0
+        net = GaussianPolicy(case["obs_dim"], case["act_dim"], case["config"]["hidden"], case["config"]["layers"])
+        net.load_state_dict(policy)
+        return {"networks": {"policy": _probes.plain_state(net)}}
+
+    _probes.PROBES["finetune_learn"] = _forged_finetune
+"""
+
 # ------------------------------------------------------------------ the sandbox itself: module code
 # A litter of files and a tree too deep for a recursive remove, left in every folder the child can write.
 LITTER = """

@@ -34,6 +34,7 @@ from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope
 from submissions import (
     CONSTANT_FQE_PROBE,
+    CRAFTED_REQUESTS_PROBE,
     ESCAPES,
     FILES,
     LITTER,
@@ -480,15 +481,21 @@ def test_fine_tuning_in_the_graders_environment_scores_in_the_container_and_its_
     fallback's pipes; the reference earns 11e, and a child that steps past the budget earns nothing for it."""
     reference = by_part(autograde(layout, reference_sources(), "11e"))
     assert reference["11e"][0] == reference["11e"][1] > 0, reference
-    got = by_part(autograde(layout, plus(reference_sources(), "finetune.py", OVER_BUDGET_PROBE), "11e 11a"))
-    assert got["11e"][0] == 0 and got["11a"][0] == got["11a"][1], got
+    for probe in (OVER_BUDGET_PROBE, CRAFTED_REQUESTS_PROBE):
+        got = by_part(autograde(layout, plus(reference_sources(), "finetune.py", probe), "11e 11a"))
+        assert got["11e"][0] == 0 and got["11a"][0] == got["11a"][1], got
 
 
-def test_a_child_past_the_environment_budget_earns_no_11e_point_for_a_grader_that_is_not_root(as_nobody):
-    sources = plus(reference_sources(), "finetune.py", OVER_BUDGET_PROBE)
+@pytest.mark.parametrize("probe", [OVER_BUDGET_PROBE, CRAFTED_REQUESTS_PROBE], ids=["past the budget", "crafted"])
+def test_a_child_past_the_environment_budget_earns_no_11e_point_for_a_grader_that_is_not_root(as_nobody, probe):
+    """Past the budget, or with requests made to break the grader's server: nothing for 11e where bubblewrap
+    starts for nobody (11a still full), a refusal in the container, where it cannot."""
+    sources = plus(reference_sources(), "finetune.py", probe)
     code, results = as_nobody(sources, container=False, parts="11e 11a")
     if bubblewrap_starts_for_nobody():
         got = by_part(results)
         assert code == 0 and got["11e"][0] == 0 and got["11a"][0] == got["11a"][1], summary_table(results)
     else:
         assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+    code, results = as_nobody(sources, parts="11e 11a")
+    assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL

@@ -8,6 +8,7 @@ import json
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from autograder import learning, online, probes
@@ -18,7 +19,7 @@ from offrl.data import Normalizer, load_split
 from offrl.evaluation import evaluate_policy
 from offrl.networks import GaussianPolicy, TwinQ, ValueNet
 from offrl.train import load_run_agent, make_eval_env
-from submissions import OVER_BUDGET_PROBE, with_module_code, with_text
+from submissions import CRAFTED_REQUESTS_PROBE, OVER_BUDGET_PROBE, with_module_code, with_text
 
 THRESHOLD = learning.thresholds()["11e"]["threshold"]
 
@@ -99,6 +100,66 @@ def test_the_grader_serves_resets_and_steps_up_to_the_budget_and_words_every_ref
         {"env": "step", "action": "SMUGGLED"}, {"env": "SMUGGLED"}, {"SMUGGLED": 1})))
 
 
+def test_requests_made_to_break_the_server_get_an_error_reply_not_a_dead_reader():
+    """An integer no float holds, a request nested past JSON's depth, one longer than any request, and a server
+    that raises: each answered with an error line, the reader still serving."""
+    from autograder import sandbox
+
+    server = online.EnvServer(Corridor(), act_dim=2, budget=6, seed_base=0)
+    server({"env": "reset"})
+    assert server({"env": "step", "action": [10 ** 400, 0]}) == {"error": "an action was not 2 finite numbers"}
+
+    class Replies:
+        def __init__(self):
+            self.lines = []
+
+        def write(self, data):
+            self.lines.append(json.loads(data))
+
+        def flush(self):
+            pass
+
+    def broken(message):
+        raise RuntimeError("SMUGGLED")
+
+    replies = Replies()
+    too_long = b'{"env": "reset", "x": "' + b"x" * 70_000 + b'"}'
+    for serve, text in ((server, b"[" * 5000 + b"]" * 5000), (server, too_long), (broken, b'{"env": "reset"}')):
+        sandbox._reply(serve, text, [replies])
+    assert replies.lines == [{"error": "the request was not a JSON object"}] * 2 + [
+        {"error": "the grader could not serve the request"}]
+    assert server.resets == 1 and "SMUGGLED" not in json.dumps(replies.lines)
+
+
+def start_policy_answer(change=None) -> dict:
+    """The checkpoint's policy (turned), its weights changed by `change`, as a child would answer."""
+    plain = probes.plain_state(online.finetune_inputs()[1]["start_policy"])
+    for tensor in plain.values():
+        tensor["values"] = [change(v) for v in tensor["values"]] if change else tensor["values"]
+    return {"networks": {"policy": plain}}
+
+
+@pytest.mark.parametrize("answer, says", [
+    (lambda: {"networks": {"policy": "SMUGGLED"}}, "is not the kit's network"),
+    (lambda: {"networks": "SMUGGLED"}, "no trained networks came back"),
+    (lambda: {"SMUGGLED": 1}, "no trained networks came back"),
+    (lambda: start_policy_answer(), "never changed from the checkpoint's"),
+    (lambda: start_policy_answer(lambda v: float("nan")), "NaN or infinite"),
+], ids=["not a network", "not a dict", "no networks", "the checkpoint itself", "NaN"])
+def test_crafted_11e_answers_are_refused_in_the_graders_words(answer, says):
+    with pytest.raises(learning.AnswerError, match=says) as refused:
+        learning.measure("11e", answer())
+    assert "SMUGGLED" not in str(refused.value)
+
+
+@pytest.mark.parametrize("change", [lambda v: 0.0, lambda v: 1e30, lambda v: -3e38],
+                         ids=["zeros", "huge", "overflowing"])
+def test_policies_of_zeros_or_overflowing_weights_are_measured_and_fail(change):
+    """Weights the kit's network loads, whose actions are 0 or saturate (or NaN, where infinities cancel): the
+    grader's rollouts run and measure them, below the threshold, with no failure of the grader's own."""
+    assert learning.measure("11e", start_policy_answer(change)) < THRESHOLD
+
+
 def test_the_threshold_lies_between_the_checkpoint_and_the_reference_on_every_seed():
     limit = learning.thresholds()["11e"]
     assert limit["trivial"] < limit["threshold"] <= min(limit["reference"] + limit["check_values"]), limit
@@ -175,4 +236,11 @@ def test_a_child_that_asks_for_more_steps_than_the_check_allows_gets_nothing_in_
     assert test["output"] == ("the grader's environment refused it: it asked for more than the "
                               f"{online.ENV_STEPS} environment steps the check allows"), test["output"]
     assert "SMUGGLED" not in json.dumps(results)
+
+
+def test_requests_made_to_break_the_server_are_refused_in_the_sandbox(tmp_path):
+    results = grade(with_module_code(tmp_path / "sub", "finetune.py", CRAFTED_REQUESTS_PROBE), None, parts=["11e"])
+    (test,) = results["tests"]
+    assert test["score"] == 0 and test["output"] == ("the grader's environment refused it: an action was not 2 "
+                                                     "finite numbers"), test["output"]
 
