@@ -248,8 +248,10 @@ def test_generated_stubs_pass_ruff(generated):
 def test_the_committed_stubs_are_the_full_level():
     assert release.check(hints="full") == []
     drift = release.check(hints="minimal")
+    hinted = [name for name in release.STUB_FILES if release.HINT in (ROOT / "solutions" / name).read_text()]
+    assert set(release.STUDENT_FILES) <= set(hinted)  # bcq.py and mopo.py, no parts yet, are copied as they are
     assert drift == [f"assignment/{name} differs from what `make release HINTS=minimal` writes from solutions/{name}"
-                     for name in release.STUB_FILES]
+                     for name in hinted]
 
 
 def test_the_1b_hint_says_what_to_sort():

@@ -74,3 +74,28 @@ def test_the_demo_runs_methods_on_several_datasets(tmp_path):
         sweep = curves["target_sweep"]  # each seed's final RCBC policy at every target return
         assert sweep["target_returns"] == list(TARGET_RETURNS) and [r["seed"] for r in sweep["runs"]] == [0]
         assert all(len(r["normalized_score"]) == len(TARGET_RETURNS) for r in sweep["runs"])
+
+
+def test_saving_some_methods_as_reference_keeps_the_others_and_refuses_other_settings(tmp_path, monkeypatch):
+    from offrl import demo
+
+    reference = tmp_path / "reference.json"
+    monkeypatch.setattr(demo, "reference_curves_path", lambda dataset: reference)
+    settings = {"dataset": "offrl/pointmaze-medium-stitch-v0", "impl": "solutions", "steps": 40, "eval_every": 40,
+                "eval_episodes": 2, "seeds": [0]}
+    kept = {"commit": "abc", **settings, "configs": {"iql": {"hidden": 1}, "bc": {"hidden": 2}},
+            "curves": {"iql": [{"seed": 0, "step": [0, 40]}], "bc": [{"seed": 0, "step": [7]}]},
+            "target_sweep": {"runs": []}}
+    reference.write_text(json.dumps(kept))
+    argv = ["--algos", "bc", "--steps", "40", "--eval-every", "40", "--eval-episodes", "2", "--jobs", "1",
+            "--out", str(tmp_path / "out"), "--no-plots", "--save-reference"]
+    assert demo.main(argv) == 0
+    merged = json.loads(reference.read_text())
+    assert list(merged["curves"]) == ["iql", "bc"] and merged["curves"]["iql"] == kept["curves"]["iql"]
+    assert merged["curves"]["bc"][0]["step"] == [0, 40] and merged["configs"]["bc"]["hidden"] == 128
+    assert merged["commits"]["iql"] == "abc" and merged["commits"]["bc"] != "abc"
+    assert merged["target_sweep"] == kept["target_sweep"] and "commit" not in merged
+    monkeypatch.setattr(demo, "run_all", None)  # refused before any run starts
+    with pytest.raises(SystemExit, match="other steps, eval_every: rerun every method"):
+        demo.main([a if a != "40" else "60" for a in argv])
+    assert json.loads(reference.read_text()) == merged  # nothing lost

@@ -54,7 +54,8 @@ def setting(name: str, value) -> str:
     return f"top {number(value)}%" if name == "top_percent" else f"{name.replace('_', ' ')} {number(value)}"
 
 
-LABELLED = ("temperature", "alpha", "target_return", "expectile", "top_percent")  # the settings a method's label shows
+# the settings a method's label shows
+LABELLED = ("temperature", "alpha", "target_return", "expectile", "top_percent", "phi", "penalty", "horizon")
 
 
 def method_label(algo: str, config: dict) -> str:
@@ -62,6 +63,12 @@ def method_label(algo: str, config: dict) -> str:
         return f"AWAC (temperature {number(config['temperature'])})"
     if algo == "cql":
         return f"CQL (alpha {number(config['alpha'])})"
+    if algo == "bcq":
+        return f"BCQ (Phi {number(config['phi'])})"
+    if algo == "mopo":
+        return f"MOPO (lambda {number(config['penalty'])}, horizon {config['horizon']})"
+    if algo == "combo":
+        return f"COMBO (alpha {number(config['alpha'])}, horizon {config['horizon']})"
     if algo == "actor_critic":
         return "actor-critic, no constraint (CQL with alpha 0)"
     if algo == "rcbc":

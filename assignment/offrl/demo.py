@@ -29,7 +29,8 @@ from offrl.evaluation import normalized_score
 from offrl.train import default_workers, evaluate_run, train_many
 
 ALGO_ORDER = ("iql", "awr", "bc", "filtered_bc")  # the demo's claim; longest first, so the pool finishes together
-ALL_ALGOS = ("cql", "actor_critic", "awac", "iql", "awr", "rcbc", "bc", "filtered_bc")  # every method, longest first
+ALL_ALGOS = ("combo", "cql", "mopo", "actor_critic", "bcq", "awac", "iql", "awr", "rcbc", "bc",
+             "filtered_bc")  # every method, longest first
 # the test-time target returns at which each return-conditioned BC run is evaluated again (the lecture's "pass in
 # a high return at test time"): from a return no episode beats to the goal reached at once
 TARGET_RETURNS = (-120.0, -90.0, -60.0, -45.0, -30.0, -20.0, -10.0, 0.0)
@@ -158,15 +159,19 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument("--save-reference", action="store_true",
-                        help="also write the curves as the kit's reference curves (what `make reference-curves` does)")
+                        help="also write the curves as the kit's reference curves (what `make reference-curves` does; "
+                             "with some methods only, theirs replace those of the reference file)")
     args = parser.parse_args(argv)
     if "all" in args.algos:
         args.algos = list(ALL_ALGOS)
 
     t0 = time.time()
     args.commit = git_commit()  # before this run writes anything: a reference file written first is no change
+    merging = args.save_reference and not set(args.algos) >= set(ALL_ALGOS)
     for dataset in args.datasets:
         dataset_path(dataset)  # a clear error before any worker starts
+        if merging:
+            refuse_to_merge(shared_settings(args, dataset), reference_curves_path(dataset))
     args.out.mkdir(parents=True, exist_ok=True)
     finals = run_all(args.algos, args.seeds, args.datasets, args.impl, args.steps, args.eval_every,
                      args.eval_episodes, args.out, args.jobs)
@@ -178,7 +183,13 @@ def main(argv=None) -> int:
         dataset_holds = summary["claim"] is None or summary["claim"]["holds_on_every_seed"]
         holds &= dataset_holds
         save_reference = args.save_reference and dataset_holds
-        write_curves(args, dataset, out, [out / "curves.json"] + [reference_curves_path(dataset)] * save_reference)
+        curves = curves_file(args, dataset, out)
+        (out / "curves.json").write_text(json.dumps(curves, indent=1) + "\n")
+        if save_reference:
+            reference = reference_curves_path(dataset)
+            if merging:
+                curves = merged_with(curves, reference)
+            reference.write_text(json.dumps(curves, indent=1) + "\n")
         if save_reference:
             print(f"wrote the reference curves {reference_curves_path(dataset)}")
         if not args.no_plots:
@@ -210,18 +221,49 @@ def git_commit() -> str | None:
         return None
 
 
-def write_curves(args, dataset: str, out: Path, paths: list[Path]) -> None:
-    """Every run's evaluation curve as data, with what produced it (the reference curves' format)."""
+def curves_file(args, dataset: str, out: Path) -> dict:
+    """Every run's evaluation curve as data, with what produced it (the reference curves' format): each method's
+    curves, config and commit, and the settings the runs share."""
     curves = {a: [{"seed": s, **read_curve(out / "runs" / a / f"seed{s}")} for s in args.seeds] for a in args.algos}
     configs = {a: json.loads((out / "runs" / a / f"seed{args.seeds[0]}" / "config.json").read_text())["config"]
                for a in args.algos}
     extra = {"target_sweep": target_sweep(out, dataset, args.seeds, args.eval_episodes)} if "rcbc" in args.algos \
         else {}
-    text = json.dumps({"commit": args.commit, "dataset": dataset, "impl": args.impl, "steps": args.steps,
-                       "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "seeds": list(args.seeds),
-                       "configs": configs, "curves": curves, **extra}, indent=1) + "\n"
-    for path in paths:
-        path.write_text(text)
+    return {"commits": {a: args.commit for a in args.algos}, **shared_settings(args, dataset), "configs": configs,
+            "curves": curves, **extra}
+
+
+SHARED_SETTINGS = ("dataset", "impl", "steps", "eval_every", "eval_episodes", "seeds")  # one reference file's
+
+
+def shared_settings(args, dataset: str) -> dict:
+    return {"dataset": dataset, "impl": args.impl, "steps": args.steps, "eval_every": args.eval_every,
+            "eval_episodes": args.eval_episodes, "seeds": list(args.seeds)}
+
+
+def refuse_to_merge(curves: dict, path: Path) -> None:
+    """Exit with a clear error when the reference file `path` holds runs of other settings than `curves`."""
+    kept = json.loads(path.read_text()) if path.is_file() else curves
+    differ = [k for k in SHARED_SETTINGS if kept.get(k) != curves[k]]
+    if differ:
+        raise SystemExit(f"error: {path} was measured with other {', '.join(differ)}: rerun every method "
+                         "(`make reference-curves`) rather than merge")
+
+
+def merged_with(curves: dict, path: Path) -> dict:
+    """`curves` with the methods of the reference file `path` that it lacks, theirs kept as they are (so that a
+    method added to the kit joins the reference curves without rerunning the others)."""
+    if not path.is_file():
+        return curves
+    refuse_to_merge(curves, path)
+    kept = json.loads(path.read_text())
+    old = [a for a in kept["configs"] if a not in curves["configs"]]
+    commits = kept.get("commits") or {a: kept["commit"] for a in kept["configs"]}
+    merged = {**curves, **{k: {**{a: kept[k][a] for a in old}, **curves[k]} for k in ("configs", "curves")},
+              "commits": {**{a: commits[a] for a in old}, **curves["commits"]}}
+    if "target_sweep" in kept and "target_sweep" not in curves:
+        merged["target_sweep"] = kept["target_sweep"]
+    return merged
 
 
 def target_sweep(out: Path, dataset: str, seeds, episodes: int) -> dict:

@@ -147,6 +147,29 @@ class GaussianEnsemble(nn.Module):
         return next_obs, reward, terminal, self.spread(log_var)
 
 
+class NearestEnd:
+    """The task's own rule for where an episode ends, read off the data instead of regressed (a regression
+    smooths a rare end away): a next state s' ends an episode where the data's next state nearest to it, in
+    the leading `dims` coordinates (normalized), ended one, and lies within `reach` of it. Only the data's next
+    states within `reach` of an end take part, so that a query is one small distance matrix."""
+
+    def __init__(self, data: Transitions, dims: int, reach: float):
+        points = torch.as_tensor(data.next_observations[:, :dims])
+        ends = torch.as_tensor(data.terminals)
+        near = torch.zeros(len(points), dtype=torch.bool)
+        if ends.any():
+            for chunk in torch.arange(len(points)).split(8192):
+                near[chunk] = torch.cdist(points[chunk], points[ends]).amin(1) <= reach
+        self.points, self.ends, self.dims, self.reach = points[near], ends[near], dims, reach
+
+    def __call__(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """[B] bool: which normalized next states [B, S] end their episode."""
+        if len(self.points) == 0:
+            return torch.zeros(len(next_obs), dtype=torch.bool)
+        distance, nearest = torch.cdist(next_obs[:, :self.dims], self.points).min(1)
+        return (distance <= self.reach) & self.ends[nearest]
+
+
 def raw_targets(data: Transitions) -> torch.Tensor:
     """[s' - s, r] of each transition: [N, S + 1]."""
     return torch.as_tensor(np.concatenate([data.next_observations - data.observations, data.rewards[:, None]], 1))

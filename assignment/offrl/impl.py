@@ -13,7 +13,7 @@ from types import ModuleType
 STUDENT_MODULES = ("filtered_bc", "awr", "iql")  # the core student files, the one list of them
 STUDENT_FILES = tuple(f"{name}.py" for name in STUDENT_MODULES)
 # the optional parts' files: loaded only when an algorithm (or fine-tuning) needs one
-OPTIONAL_MODULES = ("awac", "cql", "rcbc", "fqe", "finetune")
+OPTIONAL_MODULES = ("awac", "cql", "rcbc", "fqe", "finetune", "mopo", "bcq")
 OPTIONAL_FILES = tuple(f"{name}.py" for name in OPTIONAL_MODULES)
 ALL_MODULES = STUDENT_MODULES + OPTIONAL_MODULES
 ALL_FILES = STUDENT_FILES + OPTIONAL_FILES

@@ -13,12 +13,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 COLORS = {"bc": "tab:gray", "filtered_bc": "tab:orange", "awr": "tab:blue", "iql": "tab:green", "awac": "tab:purple",
-          "cql": "tab:red", "actor_critic": "tab:brown", "rcbc": "tab:pink"}
+          "cql": "tab:red", "actor_critic": "tab:brown", "rcbc": "tab:pink", "bcq": "tab:olive",
+          "mopo": "tab:cyan", "combo": "darkred"}
 MARKERS = {"bc": "^", "filtered_bc": "D", "awr": "s", "iql": "o", "awac": "v", "cql": "P", "actor_critic": "X",
-           "rcbc": "*"}  # overlapping curves stay visible
+           "rcbc": "*", "bcq": "h", "mopo": "<", "combo": ">"}  # overlapping curves stay visible
 LABELS = {"bc": "BC", "filtered_bc": "filtered BC (top 10%)", "awr": "AWR (Monte Carlo)", "iql": "IQL",
           "awac": "AWAC", "cql": "CQL", "actor_critic": "actor-critic (no constraint)",
-          "rcbc": "return-conditioned BC"}
+          "rcbc": "return-conditioned BC", "bcq": "BCQ", "mopo": "MOPO (model, reward penalty)",
+          "combo": "COMBO (model, CQL penalty)"}
 
 
 def cell_xy(maze_map, row: int, col: int) -> tuple[float, float]:

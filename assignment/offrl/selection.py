@@ -122,6 +122,10 @@ def load_candidates(folder: str | os.PathLike) -> tuple[dict, list[Candidate]]:
     candidates = []
     for info in listing["candidates"]:
         saved = torch.load(folder / f"{info['name']}.pt", weights_only=True)
+        if "log_std" not in saved.get("policy", {}):
+            raise ValueError(f"{folder}: candidate {info['name']}'s policy is not the kit's Gaussian policy (BCQ's "
+                             "has no log pi(a|s) for log_likelihood): the candidates are policies of the Gaussian "
+                             "methods")
         size = (info["hidden"], info["layers"])
         candidate = Candidate(info, GaussianPolicy(obs_dim, act_dim, *size))
         candidate.policy.load_state_dict(saved["policy"])

@@ -53,6 +53,9 @@ ALGOS = {
     "cql": ("cql", "CQL", "CQLConfig", {}),
     "actor_critic": ("cql", "CQL", "CQLConfig", {"alpha": 0.0}),  # unconstrained: the cautionary baseline
     "rcbc": ("rcbc", "RCBC", "RCBCConfig", {}),
+    "mopo": ("mopo", "ModelBased", "MOPOConfig", {}),
+    "combo": ("mopo", "ModelBased", "COMBOConfig", {}),
+    "bcq": ("bcq", "BCQ", "BCQConfig", {}),
 }
 # One torch thread by default: idle, a second thread gains little at the kit's sizes, and when another job
 # keeps the cores busy (a laptop with a browser open) two threads wait on each other and run 10x or more
@@ -194,16 +197,33 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
 
 
 def load_run_policy(run_dir: str | Path) -> tuple:
-    """The final policy a run saved (policy.pt), rebuilt with the run's network size, and the run's Normalizer."""
+    """The final policy a run saved (policy.pt), rebuilt with the run's network size, and the run's Normalizer.
+    A policy that is not the kit's GaussianPolicy (BCQ's) is rebuilt by the run's agent class (its student file)."""
     from offrl.networks import GaussianPolicy
 
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
     state = torch.load(run_dir / "policy.pt", weights_only=True)
+    if not _is_gaussian(state):
+        agent = _untrained_agent(saved, _act_dim(saved, state))
+        agent.policy.load_state_dict(state)
+        return agent.policy, Normalizer.from_json(saved["normalizer"])
     inputs = state["mean_net.0.weight"].shape[1]  # the observation, and a return-conditioned policy's target
     policy = GaussianPolicy(inputs, state["log_std"].shape[0], saved["config"]["hidden"], saved["config"]["layers"])
     policy.load_state_dict(state)
     return policy, Normalizer.from_json(saved["normalizer"])
+
+
+def _is_gaussian(policy_state: dict) -> bool:
+    """Whether a saved policy is the kit's GaussianPolicy (a mean network and a log-std)."""
+    return "log_std" in policy_state and "mean_net.0.weight" in policy_state
+
+
+def _act_dim(saved: dict, policy_state: dict) -> int:
+    """The action's size: a Gaussian policy's log-std, else the run's dataset's action space."""
+    if _is_gaussian(policy_state):
+        return policy_state["log_std"].shape[0]
+    return json.loads(load_metadata(saved["dataset"])["action_space"])["shape"][0]
 
 
 def _untrained_agent(saved: dict, act_dim: int, impl: str | Path | None = None, **test_time):
@@ -221,7 +241,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
     state = torch.load(run_dir / "policy.pt", weights_only=True)
-    agent = _untrained_agent(saved, state["log_std"].shape[0], **test_time)
+    agent = _untrained_agent(saved, _act_dim(saved, state), **test_time)
     agent.policy.load_state_dict(state)
     return evaluate_policy(agent.policy, make_eval_envs(load_metadata(saved["dataset"]), episodes),
                            Normalizer.from_json(saved["normalizer"]), episodes, EVAL_SEED, "cpu",
@@ -230,7 +250,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 20, **test_time):
 
 def load_run_agent(run_dir: str | Path, impl: str | Path | None = None, **overrides) -> tuple:
     """A run's agent with every network it trained as at its last step (networks.pt, or the last checkpoint of
-    a run that has no networks.pt); target critics saved with it, else copies of the critics; its config the
+    a run that has no networks.pt); target networks saved with it, else copies of those they follow; its config the
     run's with `overrides`; and the run's Normalizer. The agent's class comes from the run's student files or,
     with `impl`, from those (a shipped run continued with a student's own `iql.py`)."""
     run_dir = Path(run_dir)
@@ -241,11 +261,12 @@ def load_run_agent(run_dir: str | Path, impl: str | Path | None = None, **overri
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} holds no {NETWORKS_FILE} (a run of `offrl.train` writes it when it ends)")
     state = torch.load(path, weights_only=True)
-    agent = _untrained_agent(saved, state["policy"]["log_std"].shape[0], impl, **overrides)
+    agent = _untrained_agent(saved, _act_dim(saved, state["policy"]), impl, **overrides)
     for name, network in state.items():
         getattr(agent, name).load_state_dict(network)
-    if hasattr(agent, "q_target") and "q_target" not in state:
-        agent.q_target.load_state_dict(agent.q.state_dict())
+    for target, source in TARGET_NETWORKS.items():
+        if hasattr(agent, target) and target not in state:
+            getattr(agent, target).load_state_dict(getattr(agent, source).state_dict())
     return agent, Normalizer.from_json(saved["normalizer"])
 
 
@@ -254,9 +275,14 @@ def networks(agent) -> dict:
     return {name: getattr(agent, name).state_dict() for name in ("policy", "value", "q") if hasattr(agent, name)}
 
 
+# target network -> the network it follows, for the agents that have it (BCQ's perturbation has a target too)
+TARGET_NETWORKS = {"q_target": "q", "perturbation_target": "perturbation"}
+
+
 def final_networks(agent) -> dict:
-    """Every network of the agent as the run ends, its target critics too: what fine-tuning starts from."""
-    return {**networks(agent), **({"q_target": agent.q_target.state_dict()} if hasattr(agent, "q_target") else {})}
+    """Every network of the agent as the run ends, its target networks too: what fine-tuning starts from."""
+    return {**networks(agent), **{name: getattr(agent, name).state_dict() for name in TARGET_NETWORKS
+                                  if hasattr(agent, name)}}
 
 
 @torch.no_grad()
@@ -427,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         final = train(args.algo, args.dataset, args.impl, args.steps, args.seed, args.eval_every,
                       args.eval_episodes, args.out, overrides, args.device, progress=not args.no_progress,
                       threads=args.threads, split=args.split, checkpoints=args.checkpoints)
-    except (NotImplementedError, impl_loader.ImplementationError, DatasetError) as err:
+    except (NotImplementedError, impl_loader.ImplementationError, DatasetError, ValueError) as err:
         parser.exit(2, f"error: {err}\n")
     print(json.dumps(final, indent=2))
     return 0
