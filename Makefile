@@ -55,8 +55,10 @@ datasets: setup
 # Every method on both datasets over seeds 0 1 2 (exits 1 unless each dataset's claim holds on every seed);
 # the curves become the reference curves that notebooks and `python -m offrl.compare` plot against
 # (notebooks/reference_curves.json for the stitching maze, reference_curves_<dataset>.json for the others).
+# REFERENCE_ALGOS="bcq mopo combo": those methods only, their curves replacing theirs in the reference files.
+REFERENCE_ALGOS ?= all
 reference-curves: setup
-	$(PY) -m offrl.demo --algos all --datasets $(DATASETS) --out results/reference --seeds $(SEEDS) --save-reference
+	$(PY) -m offrl.demo --algos $(REFERENCE_ALGOS) --datasets $(DATASETS) --out results/reference --seeds $(SEEDS) --save-reference
 
 # IQL, CQL and AWAC pre-trained offline, then fine-tuned online, on the gap and routes datasets over SEEDS
 # (IQL also from scratch on the gap); exits 1 unless fine-tuning beats offline and scratch IQL on every seed.

@@ -90,6 +90,13 @@ def test_the_error_map_covers_every_cell_and_knows_the_gap_has_no_data(small_mod
         assert all(-1 <= v <= 1 for v in result["rank_correlation"][name].values())
 
 
+def test_at_the_walls_the_model_is_wrong_and_moves_the_point_through_them(small_model, gap):
+    model, _ = small_model
+    result = dynamics.wall_contacts(model, gap[1], per_face=2)
+    assert result["faces"] == 48 and 0 <= result["model_moves_into_the_wall"] <= 1
+    assert result["wall"]["error"] > 2 * result["open"]["error"], result
+
+
 def test_the_command_writes_the_model_and_its_error_map(tmp_path):
     run = subprocess.run([sys.executable, "-m", "offrl.dynamics", "--dataset", GAP_DATASET, "--steps", "30",
                           "--members", "3", "--elites", "2", "--hidden", "16", "--per-cell", "2", "--no-progress",
@@ -109,8 +116,9 @@ def test_a_missing_dataset_is_one_line_of_error(tmp_path):
 
 def test_the_reference_study_is_the_defaults_and_shows_the_model_confident_where_the_data_never_go():
     """notebooks/reference_dynamics.json (`make dynamics-study`), as the README reads it: the default ensemble,
-    per sample u ranks the true error, and on the gap dataset the cell without data ranks far lower by u than
-    by its true error, its u in the lower half of the cells, on every seed."""
+    per sample u ranks the true error; where a wall stops the point the model is wrong and passes through it,
+    with u no higher than on the open floor; and on the gap dataset the cell without data ranks far lower by u
+    than by its true error, its u in the lower half of the cells, on every seed."""
     from dataclasses import asdict
 
     ref = json.loads((dynamics.kit_root() / "notebooks" / dynamics.REFERENCE_FILE).read_text())
@@ -119,6 +127,9 @@ def test_the_reference_study_is_the_defaults_and_shows_the_model_confident_where
                                                                        for s in ref["seeds"]}
     for run in ref["runs"]:
         assert run["error_map"]["rank_correlation"]["uncertainty"]["over_samples"] > 0.5, run["dataset"]
+        walls = run["wall_contacts"]  # where a wall stops the point: the model wrong, its u no higher than elsewhere
+        assert walls["wall"]["error"] > 2 * walls["open"]["error"] and walls["model_moves_into_the_wall"] > 0.5
+        assert walls["wall"]["uncertainty"] < 1.5 * walls["open"]["uncertainty"], run["dataset"]
         if run["dataset"] == GAP_DATASET:
             cells = run["error_map"]["cells"]
             (hole,) = [c for c in cells if c["visits"] == 0]

@@ -417,6 +417,19 @@ def dynamics_table() -> str:
                     f"{spread(corr['uncertainty', 'over_samples'])} | {spread(corr['disagreement', 'over_cells'])} | "
                     f"{spread(corr['disagreement', 'over_samples'])} | {'; '.join(ranks) or 'none'} | "
                     f"{spread([run['seconds'] for run in runs], 0)} |")
+    first = ref["runs"][0]["wall_contacts"]
+    rows += ["", f"Where a wall stops the point ({first['faces']} faces between a free cell and a wall, "
+             f"{first['per_face']} states touching each under a full push into it, beside the same states on the "
+             "open floor of the cell; means over the states, then as above over seeds):", "",
+             "| dataset | true error at the walls | on the open floor | u at the walls | on the open floor | "
+             "disagreement at the walls | on the open floor | steps the model moves into the wall (%) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for dataset in dict.fromkeys(run["dataset"] for run in ref["runs"]):
+        walls = [run["wall_contacts"] for run in ref["runs"] if run["dataset"] == dataset]
+        cells = [spread([w[place][name] for w in walls]) for name in ("error", "uncertainty", "disagreement")
+                 for place in ("wall", "open")]
+        moved = spread([100 * w["model_moves_into_the_wall"] for w in walls], 0)
+        rows.append(f"| {Path(dataset).name} | " + " | ".join(cells) + f" | {moved} |")
     return "\n".join(rows)
 
 

@@ -293,6 +293,57 @@ def error_map(model: GaussianEnsemble, normalizer: Normalizer, data: Transitions
                                  for name in ("uncertainty", "disagreement")}}
 
 
+POINT_RADIUS = 0.1  # the point's own radius: how near its centre comes to a wall face
+
+
+def wall_contacts(model: GaussianEnsemble, normalizer: Normalizer, per_face: int = 16, seed: int = 0) -> dict:
+    """The model where a wall stops the point: for every face between a free cell and a wall, `per_face`
+    states touching it (the centre within 0.05 of the nearest it can come, moving toward the wall at up to 2,
+    raw) under a full push into the wall, beside the same states moved to the cell's centre line (the open
+    floor, nothing to hit within a step). For both: the mean true one-step error, u and disagreement (as in
+    `error_map`), and at the walls the fraction of steps the model moves the point into the wall."""
+    from offrl.maze import MAZES, PointMazeTask, free_cells
+
+    env = PointMazeTask()
+    rng = np.random.default_rng(seed)
+    maze = MAZES[env.task.maze]
+    free = set(free_cells(maze))
+    sides = ((1, 0), (-1, 0), (0, 1), (0, -1))
+    faces = [(cell, (cell[0] + dr, cell[1] + dc)) for cell in sorted(free) for dr, dc in sides
+             if (cell[0] + dr, cell[1] + dc) not in free]
+    measured = {place: {"uncertainty": [], "disagreement": [], "error": []} for place in ("wall", "open")}
+    into_wall = []
+    for cell, wall in faces:
+        centre = env.cell_center(cell)
+        inward = env.cell_center(wall) - centre  # a unit vector: cells are 1 apart
+        across = np.array([-inward[1], inward[0]])
+        along, reach = rng.uniform(-0.3, 0.3, per_face), 0.5 - POINT_RADIUS - rng.uniform(0, 0.05, per_face)
+        velocity = rng.uniform(0, 2, per_face)[:, None] * inward + rng.normal(0, 0.3, per_face)[:, None] * across
+        actions = np.tile(inward, (per_face, 1)).astype(np.float32)
+        places = {"wall": centre + reach[:, None] * inward + along[:, None] * across,
+                  "open": centre + along[:, None] * across}
+        for place, xy in places.items():
+            states = np.concatenate([xy, velocity], 1).astype(np.float32)
+            next_states, rewards = true_steps(states, actions)
+            truth = Transitions(normalizer(states), actions, rewards, normalizer(next_states),
+                                np.zeros(per_face, bool), np.ones(per_face, bool))
+            obs, act = torch.as_tensor(truth.observations), torch.as_tensor(actions)
+            with torch.no_grad():
+                mean, log_var = model(obs, act)
+            predicted = model.elite_mean(mean)
+            values = {"uncertainty": model.spread(log_var), "disagreement": model.elite_disagreement(mean),
+                      "error": (predicted - model.targets(truth)).norm(dim=1)}
+            for name, value in values.items():
+                measured[place][name] += value.tolist()
+            if place == "wall":
+                moved = normalizer.inverse((obs + (predicted * model.y_std + model.y_mean)[:, :-1]).numpy())
+                into_wall += ((moved[:, :2] - centre) @ inward > 0.5 - POINT_RADIUS + 0.02).tolist()
+    return {"faces": len(faces), "per_face": per_face,
+            **{place: {name: round(float(np.mean(v)), 4) for name, v in values.items()}
+               for place, values in measured.items()},
+            "model_moves_into_the_wall": round(float(np.mean(into_wall)), 4)}
+
+
 # ------------------------------------------------------------------------------------ the study
 STUDY_DATASETS = (DEFAULT_DATASET, ROUTES_DATASET, GAP_DATASET)
 REFERENCE_FILE = "reference_dynamics.json"  # in notebooks/, written by `make dynamics-study`
@@ -305,7 +356,8 @@ def study_run(dataset: str, seed: int, config: dict, per_cell: int) -> dict:
     normalizer = Normalizer.fit(raw.observations)
     model, metrics = fit(normalizer.apply(raw), EnsembleConfig(**config), seed, progress=False)
     return {"dataset": dataset, "seed": seed, **metrics,
-            "error_map": error_map(model, normalizer, normalizer.apply(raw), per_cell, seed)}
+            "error_map": error_map(model, normalizer, normalizer.apply(raw), per_cell, seed),
+            "wall_contacts": wall_contacts(model, normalizer, seed=seed)}
 
 
 def study(seeds: list[int], datasets=STUDY_DATASETS, config: EnsembleConfig | None = None, per_cell: int = 64,
