@@ -117,8 +117,9 @@ def test_a_missing_dataset_is_one_line_of_error(tmp_path):
 def test_the_reference_study_is_the_defaults_and_shows_the_model_confident_where_the_data_never_go():
     """notebooks/reference_dynamics.json (`make dynamics-study`), as the README reads it: the default ensemble,
     per sample u ranks the true error; where a wall stops the point the model is wrong and passes through it,
-    with u no higher than on the open floor; and on the gap dataset the cell without data ranks far lower by u
-    than by its true error, its u in the lower half of the cells, on every seed."""
+    its u a small fraction of that error and its members' disagreement no higher than on the open floor; and
+    on the gap dataset the cell without data ranks far lower by u than by its true error, its u in the lower
+    half of the cells, on every seed."""
     from dataclasses import asdict
 
     ref = json.loads((dynamics.kit_root() / "notebooks" / dynamics.REFERENCE_FILE).read_text())
@@ -127,9 +128,10 @@ def test_the_reference_study_is_the_defaults_and_shows_the_model_confident_where
                                                                        for s in ref["seeds"]}
     for run in ref["runs"]:
         assert run["error_map"]["rank_correlation"]["uncertainty"]["over_samples"] > 0.5, run["dataset"]
-        walls = run["wall_contacts"]  # where a wall stops the point: the model wrong, its u no higher than elsewhere
+        walls = run["wall_contacts"]  # where a wall stops the point: the model wrong and unaware of it
         assert walls["wall"]["error"] > 2 * walls["open"]["error"] and walls["model_moves_into_the_wall"] > 0.5
-        assert walls["wall"]["uncertainty"] < 1.5 * walls["open"]["uncertainty"], run["dataset"]
+        assert walls["wall"]["uncertainty"] < 0.2 * walls["wall"]["error"], run["dataset"]
+        assert walls["wall"]["disagreement"] < 1.2 * walls["open"]["disagreement"], run["dataset"]
         if run["dataset"] == GAP_DATASET:
             cells = run["error_map"]["cells"]
             (hole,) = [c for c in cells if c["visits"] == 0]
