@@ -55,7 +55,7 @@ def imagine(model: GaussianEnsemble, policy: GaussianPolicy, starts: torch.Tenso
     [s, a, r~, s', terminal], one per imagined step."""
     rows, obs = [], starts
     for _ in range(horizon):
-        act = policy.sample(obs)[0].clamp(-1.0, 1.0)
+        act = policy.act(obs, deterministic=False)
         next_obs, reward, terminal, uncertainty = model.step(obs, act, generator, ends)
         rows.append(torch.cat([obs, act, penalized_reward(reward, uncertainty, penalty)[:, None], next_obs,
                                terminal[:, None].float()], 1))
@@ -100,7 +100,7 @@ class ModelSampler:
 
     def __init__(self, agent: ModelBased, data: Transitions, seed: int):
         cfg, self.agent = agent.config, agent
-        self.model, self.model_metrics = fit(data, EnsembleConfig(steps=cfg.model_steps), seed, progress=False)
+        self.model = fit(data, EnsembleConfig(steps=cfg.model_steps), seed, progress=False)[0]
         self.ends = NearestEnd(data, cfg.end_dims, cfg.end_reach)
         self.real = BatchSampler(data, agent.real_rows, seed, agent.device) if agent.real_rows else None
         self.starts = torch.as_tensor(data.observations)

@@ -116,7 +116,7 @@ def test_combos_penalty_pushes_down_at_the_model_states_and_up_at_the_datas_acti
     torch.manual_seed(4)
     metrics = learner.update(batch)
     torch.manual_seed(4)
-    s, a, n, K = batch.observations, batch.actions, 32, TINY.get("num_samples", 4)
+    s, a, n, K = batch.observations, batch.actions, 32, learner.config.num_samples
     before.policy.sample(batch.next_observations)
     repeated = s[n:].repeat(K, 1)
     uniform = torch.rand(K * 32, 2) * 2 - 1

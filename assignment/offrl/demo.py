@@ -190,8 +190,7 @@ def main(argv=None) -> int:
             if merging:
                 curves = merged_with(curves, reference)
             reference.write_text(json.dumps(curves, indent=1) + "\n")
-        if save_reference:
-            print(f"wrote the reference curves {reference_curves_path(dataset)}")
+            print(f"wrote the reference curves {reference}")
         if not args.no_plots:
             make_figures(args, dataset, out, summary)
         summary["wall_seconds"] = round(time.time() - t0, 1)
@@ -241,9 +240,13 @@ def shared_settings(args, dataset: str) -> dict:
             "eval_episodes": args.eval_episodes, "seeds": list(args.seeds)}
 
 
-def refuse_to_merge(curves: dict, path: Path) -> None:
-    """Exit with a clear error when the reference file `path` holds runs of other settings than `curves`."""
-    kept = json.loads(path.read_text()) if path.is_file() else curves
+def refuse_to_merge(curves: dict, path: Path, kept: dict | None = None) -> None:
+    """Exit with a clear error when the reference file `path` (its contents `kept`, read here if not given) holds
+    runs of other settings than `curves`."""
+    if kept is None:
+        if not path.is_file():
+            return
+        kept = json.loads(path.read_text())
     differ = [k for k in SHARED_SETTINGS if kept.get(k) != curves[k]]
     if differ:
         raise SystemExit(f"error: {path} was measured with other {', '.join(differ)}: rerun every method "
@@ -255,8 +258,8 @@ def merged_with(curves: dict, path: Path) -> dict:
     method added to the kit joins the reference curves without rerunning the others)."""
     if not path.is_file():
         return curves
-    refuse_to_merge(curves, path)
     kept = json.loads(path.read_text())
+    refuse_to_merge(curves, path, kept)
     old = [a for a in kept["configs"] if a not in curves["configs"]]
     commits = kept.get("commits") or {a: kept["commit"] for a in kept["configs"]}
     merged = {**curves, **{k: {**{a: kept[k][a] for a in old}, **curves[k]} for k in ("configs", "curves")},

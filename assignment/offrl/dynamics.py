@@ -250,6 +250,21 @@ def true_steps(states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.
     return next_states, rewards
 
 
+def one_step_measures(model: GaussianEnsemble, normalizer: Normalizer, states: np.ndarray, actions: np.ndarray
+                      ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """From raw states [N, 4] under actions [N, 2], one step each: u, the elites' disagreement and the true error
+    (|| the elites' mean prediction of y - the simulator's y ||_2, standardized units), each [N]; and that mean
+    prediction [N, S + 1]."""
+    next_states, rewards = true_steps(states, actions)
+    truth = Transitions(normalizer(states), actions, rewards, normalizer(next_states),
+                        np.zeros(len(states), bool), np.ones(len(states), bool))
+    with torch.no_grad():
+        mean, log_var = model(torch.as_tensor(truth.observations), torch.as_tensor(actions))
+    predicted = model.elite_mean(mean)
+    return {"uncertainty": model.spread(log_var), "disagreement": model.elite_disagreement(mean),
+            "error": (predicted - model.targets(truth)).norm(dim=1)}, predicted
+
+
 def error_map(model: GaussianEnsemble, normalizer: Normalizer, data: Transitions, per_cell: int = 64,
               seed: int = 0) -> dict:
     """Per free cell of the maze: u(s, a) and the model's true one-step error, both averaged over `per_cell`
@@ -274,14 +289,7 @@ def error_map(model: GaussianEnsemble, normalizer: Normalizer, data: Transitions
         states = np.concatenate([centre + rng.uniform(-0.35, 0.35, (per_cell, 2)),
                                  raw[rng.integers(len(raw), size=per_cell), 2:]], 1).astype(np.float32)
         actions = rng.uniform(-1, 1, (per_cell, 2)).astype(np.float32)
-        next_states, rewards = true_steps(states, actions)
-        truth = Transitions(normalizer(states), actions, rewards, normalizer(next_states),  # one step each
-                            np.zeros(per_cell, bool), np.ones(per_cell, bool))
-        obs, act = torch.as_tensor(truth.observations), torch.as_tensor(actions)
-        with torch.no_grad():
-            mean, log_var = model(obs, act)
-        measured = {"uncertainty": model.spread(log_var), "disagreement": model.elite_disagreement(mean),
-                    "error": (model.elite_mean(mean) - model.targets(truth)).norm(dim=1)}
+        measured, _ = one_step_measures(model, normalizer, states, actions)
         rows.append({"cell": list(cell), "visits": visits[cell],
                      **{name: round(float(values.mean()), 6) for name, values in measured.items()}})
         for name, values in measured.items():
@@ -324,19 +332,12 @@ def wall_contacts(model: GaussianEnsemble, normalizer: Normalizer, per_face: int
                   "open": centre + along[:, None] * across}
         for place, xy in places.items():
             states = np.concatenate([xy, velocity], 1).astype(np.float32)
-            next_states, rewards = true_steps(states, actions)
-            truth = Transitions(normalizer(states), actions, rewards, normalizer(next_states),
-                                np.zeros(per_face, bool), np.ones(per_face, bool))
-            obs, act = torch.as_tensor(truth.observations), torch.as_tensor(actions)
-            with torch.no_grad():
-                mean, log_var = model(obs, act)
-            predicted = model.elite_mean(mean)
-            values = {"uncertainty": model.spread(log_var), "disagreement": model.elite_disagreement(mean),
-                      "error": (predicted - model.targets(truth)).norm(dim=1)}
+            values, predicted = one_step_measures(model, normalizer, states, actions)
             for name, value in values.items():
                 measured[place][name] += value.tolist()
             if place == "wall":
-                moved = normalizer.inverse((obs + (predicted * model.y_std + model.y_mean)[:, :-1]).numpy())
+                step = (predicted * model.y_std + model.y_mean)[:, :-1].numpy()
+                moved = normalizer.inverse(normalizer(states) + step)
                 into_wall += ((moved[:, :2] - centre) @ inward > 0.5 - POINT_RADIUS + 0.02).tolist()
     return {"faces": len(faces), "per_face": per_face,
             **{place: {name: round(float(np.mean(v)), 4) for name, v in values.items()}

@@ -59,7 +59,7 @@ from offrl.offline_eval import (
     fit_fqe,
     initial_observations,
 )
-from offrl.train import default_workers, torch_threads
+from offrl.train import default_workers, is_gaussian_policy, torch_threads
 
 CRITERIA = ("fqe", "q_data", "q_policy", "td_error", "log_likelihood")
 CANDIDATES_FILE = "candidates.json"
@@ -122,7 +122,7 @@ def load_candidates(folder: str | os.PathLike) -> tuple[dict, list[Candidate]]:
     candidates = []
     for info in listing["candidates"]:
         saved = torch.load(folder / f"{info['name']}.pt", weights_only=True)
-        if "log_std" not in saved.get("policy", {}):
+        if not is_gaussian_policy(saved.get("policy", {})):
             raise ValueError(f"{folder}: candidate {info['name']}'s policy is not the kit's Gaussian policy (BCQ's "
                              "has no log pi(a|s) for log_likelihood): the candidates are policies of the Gaussian "
                              "methods")

@@ -204,7 +204,7 @@ def load_run_policy(run_dir: str | Path) -> tuple:
     run_dir = Path(run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
     state = torch.load(run_dir / "policy.pt", weights_only=True)
-    if not _is_gaussian(state):
+    if not is_gaussian_policy(state):
         agent = _untrained_agent(saved, _act_dim(saved, state))
         agent.policy.load_state_dict(state)
         return agent.policy, Normalizer.from_json(saved["normalizer"])
@@ -214,14 +214,14 @@ def load_run_policy(run_dir: str | Path) -> tuple:
     return policy, Normalizer.from_json(saved["normalizer"])
 
 
-def _is_gaussian(policy_state: dict) -> bool:
+def is_gaussian_policy(policy_state: dict) -> bool:
     """Whether a saved policy is the kit's GaussianPolicy (a mean network and a log-std)."""
     return "log_std" in policy_state and "mean_net.0.weight" in policy_state
 
 
 def _act_dim(saved: dict, policy_state: dict) -> int:
     """The action's size: a Gaussian policy's log-std, else the run's dataset's action space."""
-    if _is_gaussian(policy_state):
+    if is_gaussian_policy(policy_state):
         return policy_state["log_std"].shape[0]
     return json.loads(load_metadata(saved["dataset"])["action_space"])["shape"][0]
 
