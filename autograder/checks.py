@@ -837,6 +837,86 @@ def part_10c(rng):
               cases, compare_keys("out", scalar_out=True, need=("number",)))])
 
 
+# ------------------------------------------------------------------------- optional parts 12 and 13
+def part_12a(rng):
+    def case(b, a, latent, spread=1.0):
+        return {"reconstruction": rng.uniform(-1, 1, size=(b, a)).tolist(),
+                "act": rng.uniform(-1, 1, size=(b, a)).tolist(),
+                "mu": rng.normal(scale=spread, size=(b, latent)).tolist(),
+                "sigma": rng.uniform(0.05, 2.0, size=(b, latent)).tolist()}
+    cases = [case(8, 2, 4), case(1, 3, 2), case(30, 2, 4, spread=3.0)]
+    return Part("12a", "vae_loss", "vae_loss", ["bcq"], [
+        Check("value of mean (D(s, z) - a)^2 + 0.5 KL(N(mu, sigma^2) || N(0, I)), both averaged over every element",
+              3, cases, compare_keys("out", scalar_out=True)),
+        Check("gradients with respect to the reconstruction, mu and sigma", 1, cases[:2], compare_keys("grads"))])
+
+
+def part_12b(rng):
+    def case(b, phi, a=2):
+        act = rng.uniform(-1, 1, size=(b, a))
+        act[: b // 2] = np.sign(act[: b // 2]) * rng.uniform(0.9, 1.0, size=(b // 2, a))  # near the box's edge
+        return {"act": act.tolist(), "raw": rng.normal(scale=2.0, size=(b, a)).tolist(), "phi": phi,
+                "weights": rng.normal(size=(b, a)).tolist()}
+    return Part("12b", "perturbed_action", "perturbed_action", ["bcq"], [
+        Check("values of clip(a + Phi tanh(raw), -1, 1), Phi 0.05 and 0.5, actions near the box's edge", 2,
+              [case(10, 0.05), case(10, 0.5), case(1, 0.3, 3)], compare_keys("out")),
+        Check("Phi 0 leaves the action as it is; Phi 2 reaches any action of the box", 1,
+              [case(6, 0.0), case(8, 2.0)], compare_keys("out")),
+        Check("gradients with respect to raw and the action (zero where the sum is clipped)", 1,
+              [case(10, 0.5), case(6, 0.05)], compare_keys("out", "grads"))])
+
+
+def part_12c(rng):
+    def case(lam, gamma, bool_terminals, b=9, n=10):
+        return {"rewards": rng.choice([-1.0, 0.0, 0.5], b).tolist(),
+                "terminals": (rng.random(b) < 0.4).astype(float).tolist(),
+                "next_q1": rng.normal(-5, 3, size=(b, n)).tolist(), "next_q2": rng.normal(-5, 3, size=(b, n)).tolist(),
+                "gamma": gamma, "lam": lam, "bool_terminals": bool_terminals}
+    return Part("12c", "bcq_target", "bcq_target", ["bcq"], [
+        Check("values of r + gamma (1 - terminal) max_j [lambda min + (1 - lambda) max](Q1', Q2'), lambda 0.75", 3,
+              [case(0.75, 0.99, False), case(0.75, 0.9, False, b=1, n=3), case(0.75, 0.99, False, n=1)],
+              compare_keys("out")),
+        Check("lambda 1 (the clipped double Q) and 0; terminals as bools; gamma 0", 1,
+              [case(1.0, 0.99, True), case(0.0, 0.99, False), case(0.75, 0.0, True)], compare_keys("out")),
+        Check("the target carries no gradient into the critics' values", 1, [case(0.75, 0.99, False)],
+              compare_keys("out", "q_grads"))])
+
+
+def part_13a(rng):
+    def case(members, b, d, per_member=False):
+        target = rng.normal(size=(members, b, d) if per_member else (b, d))
+        return {"mean": rng.normal(size=(members, b, d)).tolist(), "target": target.tolist(),
+                "log_var": rng.uniform(-4.0, 2.0, size=(members, b, d)).tolist()}
+    cases = [case(3, 8, 3), case(1, 1, 2), case(7, 20, 5, per_member=True)]
+    return Part("13a", "ensemble_nll", "ensemble_nll", ["mopo"], [
+        Check("value of mean over members, rows and outputs of (mu - y)^2 exp(-log sigma^2) + log sigma^2 (a target "
+              "for all members and one per member)", 3, cases, compare_keys("out", scalar_out=True)),
+        Check("gradients with respect to the means and the log-variances", 1, cases[:2], compare_keys("grads"))])
+
+
+def part_13b(rng):
+    def case(elites, b, d, low=-5.0, high=1.0):
+        return {"log_var": rng.uniform(low, high, size=(elites, b, d)).tolist()}
+    return Part("13b", "uncertainty", "uncertainty", ["mopo"], [
+        Check("values of max_i || exp(log_var_i / 2) ||_2 over the elites: [B]", 2,
+              [case(5, 9, 4), case(3, 1, 5), case(5, 20, 5, -12.0, 3.0)], compare_keys("out")),
+        Check("one elite; one output", 1, [case(1, 7, 3), case(4, 6, 1)], compare_keys("out"))])
+
+
+def part_13c(rng):
+    def case(penalty, b=10, obs_dim=3):
+        return {**scripted_case(rng, b, samples=1, obs_dim=obs_dim), "members": 4, "elites": [2, 0, 3],
+                "y_mean": rng.normal(scale=0.1, size=obs_dim + 1).tolist(),
+                "y_std": rng.uniform(0.2, 1.0, obs_dim + 1).tolist(), "end_above": 0.0, "penalty": penalty,
+                "generator_seed": int(rng.integers(1 << 30))}
+    return Part("13c", "imagine_step", "imagine_step", ["mopo"], [
+        Check("the rows [s, a, r~, s', terminal]: the policy's sampled action, one model step, lambda u off the "
+              "reward, the end rule's terminals", 4, [case(1.0), case(0.5, b=1), case(2.0, obs_dim=4)],
+              compare_keys("out")),
+        Check("the next states of the rows whose episode goes on, in order", 1, [case(1.0), case(0.0)],
+              compare_keys("next"))])
+
+
 # ------------------------------------------------------------------------------- optional part 11
 def part_11a(rng):
     def case(size, batch, fraction, has_offline=True):
@@ -897,7 +977,8 @@ PARTS = {"1a": part_1a, "1b": part_1b, "1c": part_1c, "2a": part_2a, "2b": part_
          "3a": part_3a, "3b": part_3b, "3c": part_3c, "3d": part_3d, "3e": part_3e, "3f": part_3f,
          "7a": part_7a, "7b": part_7b, "7c": part_7c, "8a": part_8a, "8b": part_8b, "9a": part_9a, "9b": part_9b,
          "10a": part_10a, "10b": part_10b, "10c": part_10c, "11a": part_11a, "11b": part_11b, "11c": part_11c,
-         "11d": part_11d}
+         "11d": part_11d, "12a": part_12a, "12b": part_12b, "12c": part_12c, "13a": part_13a, "13b": part_13b,
+         "13c": part_13c}
 
 
 def unit_part(part_id: str) -> Part:

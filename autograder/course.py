@@ -23,7 +23,8 @@ GRADED = ("automatic", "notebooks")  # the gradings whose entries the autograder
 REQUIRES = {"3": ("2",), "4": ("1", "2", "3"), "7": ("2",), "9": ("2",), "11": ("2", "3")}
 # The optional parts (the lecture's other methods) and their student files: the student zip holds a file and
 # its public tests only when the course assigns its part.
-OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py", "11": "finetune.py"}
+OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py", "11": "finetune.py", "12": "bcq.py",
+                  "13": "mopo.py"}
 
 
 class CourseError(ValueError):

@@ -404,6 +404,72 @@ def fqe_update(m, case):
     return out
 
 
+# ---------------------------------------------------------------------------------- parts 12 and 13
+def _leaf_grads(out, leaves: dict) -> dict | None:
+    """Each leaf's gradient of sum(out) when `out` carries a gradient, else None ("no gradient" judged from
+    values: the reference's answer is None where it should have none)."""
+    if not isinstance(out, torch.Tensor) or not out.requires_grad:
+        return None
+    out.sum().backward()
+    return {name: grad_of(leaf.grad) for name, leaf in leaves.items()}
+
+
+def vae_loss(m, case):
+    leaves = {name: tensor(case[name], requires_grad=True) for name in ("reconstruction", "act", "mu", "sigma")}
+    loss = m.bcq.vae_loss(*(leaves[name] * 1.0 for name in ("reconstruction", "act", "mu", "sigma")))
+    graded = {name: leaves[name] for name in ("reconstruction", "mu", "sigma")}
+    return {"out": describe(loss), "grads": _leaf_grads(loss, graded)}
+
+
+def perturbed_action(m, case):
+    act, raw = tensor(case["act"], requires_grad=True), tensor(case["raw"], requires_grad=True)
+    out = m.bcq.perturbed_action(act * 1.0, raw * 1.0, case["phi"])
+    weighted = out * tensor(case["weights"]) if isinstance(out, torch.Tensor) and out.shape == raw.shape else None
+    return {"out": describe(out), "grads": _leaf_grads(weighted, {"raw": raw, "act": act})}
+
+
+def bcq_target(m, case):
+    next_q1, next_q2 = tensor(case["next_q1"], requires_grad=True), tensor(case["next_q2"], requires_grad=True)
+    terminals = torch.tensor(case["terminals"], dtype=torch.bool) if case["bool_terminals"] \
+        else tensor(case["terminals"])
+    y = m.bcq.bcq_target(tensor(case["rewards"]), terminals, next_q1 * 1.0, next_q2 * 1.0, case["gamma"], case["lam"])
+    return {"out": describe(y), "q_grads": _leaf_grads(y, {"next_q1": next_q1, "next_q2": next_q2})}
+
+
+def ensemble_nll(m, case):
+    mean, log_var = tensor(case["mean"], requires_grad=True), tensor(case["log_var"], requires_grad=True)
+    loss = m.mopo.ensemble_nll(mean * 1.0, log_var * 1.0, tensor(case["target"]))
+    return {"out": describe(loss), "grads": _leaf_grads(loss, {"mean": mean, "log_var": log_var})}
+
+
+def uncertainty(m, case):
+    return {"out": describe(m.mopo.uncertainty(tensor(case["log_var"])))}
+
+
+def _ensemble(m, case):
+    """A small dynamics ensemble from the case's seed, its output statistics, elites and rewards the case's."""
+    from offrl.dynamics import EnsembleConfig, GaussianEnsemble, ModelTerms
+
+    config = EnsembleConfig(members=case["members"], elites=len(case["elites"]), hidden=16, layers=2)
+    terms = ModelTerms(m.mopo.ensemble_nll, m.mopo.uncertainty)  # unused by a step: it takes no loss and no u
+    model = seeded(case["seed"], lambda: GaussianEnsemble(case["obs_dim"], case["act_dim"], config, terms))
+    with torch.no_grad():
+        model.y_mean.copy_(tensor(case["y_mean"]))
+        model.y_std.copy_(tensor(case["y_std"]))
+        model.elites.copy_(torch.tensor(case["elites"]))
+    return model.eval()
+
+
+def imagine_step(m, case):
+    """One imagined step of the case's states through a seeded ensemble, with a scripted policy and an end rule
+    of the case's (the first coordinate of s' above a threshold)."""
+    threshold = case["end_above"]
+    rows, next_obs = m.mopo.imagine_step(_ensemble(m, case), _scripted(case), tensor(case["policy_obs"]),
+                                         case["penalty"], lambda s_next: s_next[:, 0] > threshold,
+                                         torch.Generator().manual_seed(case["generator_seed"]))
+    return {"out": describe(rows), "next": describe(next_obs)}
+
+
 # ----------------------------------------------------------------------------------------- part 4
 _GLOBAL_RNG = threading.Lock()
 TRANSITION_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -568,7 +634,8 @@ PROBES = {f.__name__: f for f in (trajectory_returns, filter_top_trajectories, b
                                   value_mse_loss, awr_weights, weighted_bc_loss, expectile_loss, iql_value_loss,
                                   iql_q_target, iql_q_loss, soft_update, iql_update, awac_critic_target,
                                   awac_advantages, actor_critic_update, cql_penalty, condition_on_return, rcbc_loss,
-                                  fqe_target, fqe_estimate, fqe_update, online_count, mixed_batch,
+                                  fqe_target, fqe_estimate, fqe_update, vae_loss, perturbed_action,
+                                  bcq_target, ensemble_nll, uncertainty, imagine_step, online_count, mixed_batch,
                                   exploration_action, buffer_transition, learn, finetune_learn)}
 
 

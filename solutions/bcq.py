@@ -45,48 +45,67 @@ LOG_SIGMA_MIN, LOG_SIGMA_MAX = -4.0, 15.0  # the encoder's log sigma, clamped as
 LATENT_SEED = 0  # the fixed latents of the deterministic policy
 
 
-def kl_to_standard_normal(mu: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-    """KL( N(mu, sigma^2) || N(0, I) ) per latent dimension, averaged over the batch and the dimensions:
-
-        KL = mean( -0.5 (1 + log sigma^2 - mu^2 - sigma^2) )
-
-    Args:
-        mu, sigma: [B, L] the encoder's mean and standard deviation.
-    Returns:
-        A scalar tensor.
-    """
-    return (-0.5 * (1 + sigma.pow(2).log() - mu.pow(2) - sigma.pow(2))).mean()
-
-
 def vae_loss(reconstruction: torch.Tensor, act: torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-    """L_VAE = mean |D(s, z) - a|^2 + 0.5 KL, the reconstruction error averaged over the action's dimensions.
+    """BCQ's VAE loss, as in the authors' code (HOMEWORK.md section 12):
+
+        L_VAE = mean_{b, j} (D(s, z)_bj - a_bj)^2 + 0.5 KL,
+        KL    = mean_{b, l} -0.5 (1 + log sigma_bl^2 - mu_bl^2 - sigma_bl^2)    (KL to N(0, I), averaged)
 
     Args:
         reconstruction: [B, A] D(s, z) with z = mu + sigma eps; act: [B, A] the data's actions;
-        mu, sigma: [B, L] the encoder's output at (s, a).
+        mu, sigma: [B, L] the encoder's mean and standard deviation at (s, a).
     Returns:
-        A scalar tensor.
+        A scalar tensor, with the gradient of every input.
     """
-    return (reconstruction - act).pow(2).mean() + 0.5 * kl_to_standard_normal(mu, sigma)
+    # BEGIN SOLUTION
+    # TASK (Part 12a, HOMEWORK.md section 12): the reconstruction's squared error averaged over the batch and the
+    # action's dimensions, plus half the KL divergence of N(mu, sigma^2) from N(0, I), itself averaged (not summed)
+    # over the batch and the latent dimensions. Return a scalar tensor.
+    # HINT: log sigma^2 is sigma.pow(2).log(); both means are plain .mean() over every element.
+    kl = (-0.5 * (1 + sigma.pow(2).log() - mu.pow(2) - sigma.pow(2))).mean()
+    return (reconstruction - act).pow(2).mean() + 0.5 * kl
+    # END SOLUTION
 
 
-def soft_clipped_double_q(q1: torch.Tensor, q2: torch.Tensor, lam: float) -> torch.Tensor:
-    """Q_lam = lambda min(q1, q2) + (1 - lambda) max(q1, q2), elementwise."""
-    return lam * torch.min(q1, q2) + (1.0 - lam) * torch.max(q1, q2)
+def perturbed_action(act: torch.Tensor, raw: torch.Tensor, phi: float) -> torch.Tensor:
+    """a~ = clip(a + xi, -1, 1) with xi = Phi tanh(raw) in [-Phi, Phi]^A (HOMEWORK.md section 12).
+
+    Args:
+        act: [B, A] the actions to perturb (the VAE's samples); raw: [B, A] the perturbation network's output
+        f_phi(s, a); phi: Phi >= 0, the largest change of each action dimension.
+    Returns:
+        [B, A] the perturbed actions, in the action box [-1, 1]^A, with the gradient of raw (and act).
+    """
+    # BEGIN SOLUTION
+    # TASK (Part 12b, HOMEWORK.md section 12): squash raw into [-Phi, Phi] with Phi tanh, add it to the action,
+    # then clip the sum to [-1, 1]. [B, A].
+    # HINT: torch.tanh, then .clamp(-1.0, 1.0) on the sum (not on xi).
+    return (act + phi * torch.tanh(raw)).clamp(-1.0, 1.0)
+    # END SOLUTION
 
 
 def bcq_target(rewards: torch.Tensor, terminals: torch.Tensor, next_q1: torch.Tensor, next_q2: torch.Tensor,
                gamma: float, lam: float) -> torch.Tensor:
-    """y = r + gamma (1 - terminal) max_j Q_lam(s', a_j), detached.
+    """BCQ's TD target with the soft clipped double Q (HOMEWORK.md section 12):
+
+        Q_lam = lambda min(Q1', Q2') + (1 - lambda) max(Q1', Q2')       (per sampled action)
+        y     = r + gamma (1 - terminal) max_j Q_lam(s', a_j)            (no gradient)
 
     Args:
         rewards, terminals: [B] (terminals as 0/1 floats or bools).
         next_q1, next_q2: [B, n] the target critics at the n perturbed sampled actions a_j of each s'.
+        gamma: the discount; lam: lambda in [0, 1].
     Returns:
         [B] TD targets with no gradient.
     """
-    best = soft_clipped_double_q(next_q1, next_q2, lam).max(dim=1).values
-    return (rewards + gamma * (1.0 - terminals.to(best.dtype)) * best).detach()
+    # BEGIN SOLUTION
+    # TASK (Part 12c, HOMEWORK.md section 12): for each of the n samples the lambda-weighted mix of the two
+    # critics' min and max, then the best of the n per state, then the TD target; detached, [B].
+    # HINT: torch.min / torch.max of two tensors are elementwise; .max(dim=1).values picks the best sample.
+    #   Cast terminals with .to(rewards.dtype) so that bools work too.
+    mixed = lam * torch.min(next_q1, next_q2) + (1.0 - lam) * torch.max(next_q1, next_q2)
+    return (rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * mixed.max(dim=1).values).detach()
+    # END SOLUTION
 
 
 def fixed_latents(n: int, latent_dim: int, seed: int = LATENT_SEED) -> torch.Tensor:
@@ -133,8 +152,7 @@ class Perturbation(nn.Module):
         self.net = mlp(obs_dim + act_dim, act_dim, hidden, layers)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        xi = self.phi * torch.tanh(self.net(torch.cat([obs, act], dim=-1)))
-        return (act + xi).clamp(-1.0, 1.0)
+        return perturbed_action(act, self.net(torch.cat([obs, act], dim=-1)), self.phi)
 
 
 class BCQPolicy(nn.Module):
@@ -240,7 +258,6 @@ class BCQ:
                 for target_param, param in zip(target.parameters(), source.parameters()):
                     target_param.lerp_(param, cfg.tau)
             q_data = torch.min(q1, q2)
-            kl = kl_to_standard_normal(mu, sigma)
-        return {"vae_loss": loss_vae.item(), "kl": kl.item(), "q_loss": q_loss.item(),
+        return {"vae_loss": loss_vae.item(), "q_loss": q_loss.item(),
                 "actor_loss": actor_loss.item(), "mean_q_data": q_data.mean().item(),
                 "mean_q_policy": q_policy.mean().item(), "mean_target_q": y.mean().item()}

@@ -1,8 +1,10 @@
-"""Model-based offline RL: MOPO (Yu et al., 2020) and COMBO (Yu et al., 2021), one agent with two configs.
+"""Model-based offline RL (HOMEWORK.md section 13, optional): MOPO (Yu et al., 2020) and COMBO (Yu et al.,
+2021), one agent with two configs.
 
 Both let the policy practise in a learned model of the data, and both must distrust the model where it is
 wrong. The model T_hat is the kit's ensemble of Gaussian MLPs (`offrl.dynamics`), fitted on the data's
-training split when the run starts, its elites picked on the validation split. Every `rollout_every`
+training split when the run starts by the negative log-likelihood of `ensemble_nll`, its elites picked on the
+validation split. Every `rollout_every`
 updates, `rollout_starts` states of the data each take up to `horizon` imagined steps with the policy:
 
     s_0 ~ D,   a_t ~ pi(.|s_t),   (s_t+1, r_t) ~ T_hat_i(.|s_t, a_t)       i: an elite drawn per row and step
@@ -19,7 +21,7 @@ entropy bonus beta, Polyak targets):
 The two methods differ in how they distrust the model:
 
 MOPO (alpha = 0): the reward of an imagined step is lowered by the ensemble's uncertainty there,
-    r~ = r_hat - lambda u(s, a),   u(s, a) = max_i || sigma_i(s, a) ||_2 over the elites
+    r~ = r_hat - lambda u(s, a),   u(s, a) = max_i || sigma_i(s, a) ||_2 over the elites i
 
 COMBO (lambda = 0): the model's reward as it is, and CQL's penalty (cql.py's `cql_penalty`) pushes Q down
 on actions at the model's states and up at the data's (s, a):
@@ -35,31 +37,93 @@ import math
 from dataclasses import dataclass
 
 import torch
-from cql import cql_penalty
 
 from offrl.data import Batch, BatchSampler, Transitions
-from offrl.dynamics import EnsembleConfig, GaussianEnsemble, NearestEnd, fit
+from offrl.dynamics import EnsembleConfig, GaussianEnsemble, ModelTerms, NearestEnd, fit
 from offrl.networks import GaussianPolicy, TwinQ, adam
 
+try:  # COMBO alone needs cql.py (part 8's file): MOPO runs without it
+    from cql import cql_penalty
+except ModuleNotFoundError:
+    cql_penalty = None
 
-def penalized_reward(reward: torch.Tensor, uncertainty: torch.Tensor, penalty: float) -> torch.Tensor:
-    """MOPO's reward for an imagined step: r~ = r_hat - lambda u(s, a). All [B]; penalty is lambda."""
-    return reward - penalty * uncertainty
+
+def ensemble_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The ensemble's Gaussian negative log-likelihood, without its constants (HOMEWORK.md section 13):
+
+        L = mean_{i, b, d} [ (mu_i,bd - y_bd)^2 exp(-log sigma^2_i,bd) + log sigma^2_i,bd ]
+
+    Args:
+        mean, log_var: [M, B, D] every member's predicted mean and log-variance of y = [s' - s, r] (standardized);
+        target: [B, D] the data's y (the same for every member) or [M, B, D] (a batch per member).
+    Returns:
+        A scalar tensor, with the gradient of mean and log_var.
+    """
+    # BEGIN SOLUTION
+    # TASK (Part 13a, HOMEWORK.md section 13): the squared error weighted by the inverse variance exp(-log_var),
+    # plus log_var, averaged over members, rows and outputs (no 1/2, no log 2 pi). A scalar tensor.
+    # HINT: broadcasting takes a [B, D] target against [M, B, D] predictions; use torch.exp(-log_var), not a
+    #   division by a variance, so that a very negative log_var stays finite.
+    return ((mean - target).pow(2) * torch.exp(-log_var) + log_var).mean()
+    # END SOLUTION
+
+
+def uncertainty(log_var: torch.Tensor) -> torch.Tensor:
+    """MOPO's uncertainty, what its penalty multiplies (HOMEWORK.md section 13):
+
+        u(s, a) = max_i || sigma_i(s, a) ||_2,   sigma_i = exp(log_var_i / 2),   i over the elites
+
+    Args:
+        log_var: [E, B, D] the elites' predicted log-variances of y at (s, a).
+    Returns:
+        [B] u of each row.
+    """
+    # BEGIN SOLUTION
+    # TASK (Part 13b, HOMEWORK.md section 13): each elite's standard deviations exp(log_var / 2), their L2 norm
+    # over the D outputs ([E, B]), then the largest over the E elites. [B].
+    # HINT: .norm(dim=-1) then .amax(dim=0).
+    return log_var.mul(0.5).exp().norm(dim=-1).amax(dim=0)
+    # END SOLUTION
+
+
+def imagine_step(model: GaussianEnsemble, policy: GaussianPolicy, obs: torch.Tensor, penalty: float,
+                 ends: NearestEnd, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """One imagined step of every row (HOMEWORK.md section 13): a ~ pi(.|s), (s', r_hat) from the model,
+    MOPO's penalized reward r~ = r_hat - lambda u(s, a), whether the episode ends at s'.
+
+    Args:
+        model: `model.step(obs, act, generator, ends) -> (s' [B, S], r_hat [B], terminal [B] bool,
+            log_var [E, B, S + 1])`, one elite per row, drawn with `generator`.
+        policy: `policy.act(obs, deterministic=False)` samples an action [B, A].
+        obs: [B, S] normalized states; penalty: lambda; ends: the task's end rule, passed on to the model;
+        generator: the rollout's random generator, passed on to the model.
+    Returns:
+        (rows [B, 2 S + A + 2]: each row [s, a, r~, s', terminal] with terminal as 0/1,
+         the next states [B', S] of the rows whose episode goes on, in order).
+    """
+    # BEGIN SOLUTION
+    # TASK (Part 13c, HOMEWORK.md section 13): sample the actions from the policy (not its mean), take one model
+    # step with the generator and the end rule, lower the model's reward by lambda u (u: Part 13b), and lay each
+    # transition out as one row [s, a, r~, s', terminal]; return those rows and s' of the rows not ended.
+    # HINT: call model.step once; u comes from Part 13b; torch.cat([...], dim=1) needs r~ and the terminal as
+    #   [B, 1] columns (float).
+    act = policy.act(obs, deterministic=False)
+    next_obs, reward, terminal, log_var = model.step(obs, act, generator, ends)
+    penalized = reward - penalty * uncertainty(log_var)
+    rows = torch.cat([obs, act, penalized[:, None], next_obs, terminal[:, None].to(obs.dtype)], dim=1)
+    return rows, next_obs[~terminal]
+    # END SOLUTION
 
 
 @torch.no_grad()
 def imagine(model: GaussianEnsemble, policy: GaussianPolicy, starts: torch.Tensor, horizon: int, penalty: float,
             ends: NearestEnd, generator: torch.Generator) -> torch.Tensor:
-    """Up to `horizon` imagined steps from each normalized start state [N, S] with the policy's sampled actions
-    (clipped to the action box), a row stopping once its episode ends. Returns the transitions as rows
-    [s, a, r~, s', terminal], one per imagined step."""
+    """Up to `horizon` imagined steps (`imagine_step`) from each normalized start state [N, S], a row stopping
+    once its episode ends. Returns the transitions as rows [s, a, r~, s', terminal], one per imagined step."""
     rows, obs = [], starts
     for _ in range(horizon):
-        act = policy.act(obs, deterministic=False)
-        next_obs, reward, terminal, uncertainty = model.step(obs, act, generator, ends)
-        rows.append(torch.cat([obs, act, penalized_reward(reward, uncertainty, penalty)[:, None], next_obs,
-                               terminal[:, None].float()], 1))
-        obs = next_obs[~terminal]
+        step, obs = imagine_step(model, policy, obs, penalty, ends, generator)
+        rows.append(step)
         if len(obs) == 0:
             break
     return torch.cat(rows)
@@ -100,7 +164,8 @@ class ModelSampler:
 
     def __init__(self, agent: ModelBased, data: Transitions, seed: int):
         cfg, self.agent = agent.config, agent
-        self.model = fit(data, EnsembleConfig(steps=cfg.model_steps), seed, progress=False)[0]
+        terms = ModelTerms(ensemble_nll, uncertainty)
+        self.model = fit(data, terms, EnsembleConfig(steps=cfg.model_steps), seed, progress=False)[0]
         self.ends = NearestEnd(data, cfg.end_dims, cfg.end_reach)
         self.real = BatchSampler(data, agent.real_rows, seed, agent.device) if agent.real_rows else None
         self.starts = torch.as_tensor(data.observations)
@@ -142,6 +207,8 @@ class ModelBased:
         self.real_rows = round(config.real_ratio * config.batch_size)
         if not 0 <= self.real_rows < config.batch_size:
             raise ValueError(f"real_ratio must leave model rows in a batch: got {config.real_ratio}")
+        if config.alpha > 0 and cql_penalty is None:
+            raise ValueError("COMBO (alpha > 0) uses cql.py's cql_penalty, and there is no cql.py beside mopo.py")
         if config.alpha > 0 and 2 * self.real_rows != config.batch_size:
             raise ValueError("COMBO's penalty pairs each real row with a model row: real_ratio must be 0.5 "
                              f"when alpha > 0, got {config.real_ratio}")

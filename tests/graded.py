@@ -14,7 +14,8 @@ from autograder import isolation, sandbox
 
 UNIT_PARTS = ["1a", "1b", "1c", "2a", "2b", "2c", "2d", "3a", "3b", "3c", "3d", "3e", "3f"]
 # the optional parts (not in the default course)
-OPTIONAL_UNIT_PARTS = ["7a", "7b", "7c", "8a", "8b", "9a", "9b", "10a", "10b", "10c", "11a", "11b", "11c", "11d"]
+OPTIONAL_UNIT_PARTS = ["7a", "7b", "7c", "8a", "8b", "9a", "9b", "10a", "10b", "10c", "11a", "11b", "11c", "11d",
+                       "12a", "12b", "12c", "13a", "13b", "13c"]
 
 
 def hang_limits(started_child_seconds: float) -> sandbox.Limits:

@@ -563,13 +563,52 @@ OPTIONAL_MUTANTS = [
     ("raw observations in the buffer", "finetune.py", "return (normalizer(obs), np.asarray(action, np.float32), "
      "float(reward), normalizer(next_obs)", "return (obs, np.asarray(action, np.float32), float(reward), next_obs",
      "11d", "normalized"),
+    ("the KL summed over the latent", "bcq.py", "kl = (-0.5 * (1 + sigma.pow(2).log() - mu.pow(2) - sigma.pow(2))).mean()",
+     "kl = (-0.5 * (1 + sigma.pow(2).log() - mu.pow(2) - sigma.pow(2))).sum(1).mean()", "12a", "value of"),
+    ("log sigma for log sigma^2 in the KL", "bcq.py", "kl = (-0.5 * (1 + sigma.pow(2).log()",
+     "kl = (-0.5 * (1 + sigma.log()", "12a", "value of"),
+    ("the whole KL, not half", "bcq.py", "return (reconstruction - act).pow(2).mean() + 0.5 * kl",
+     "return (reconstruction - act).pow(2).mean() + kl", "12a", "value of"),
+    ("the perturbation unbounded", "bcq.py", "return (act + phi * torch.tanh(raw)).clamp(-1.0, 1.0)",
+     "return (act + phi * raw).clamp(-1.0, 1.0)", "12b", "Phi 0.05 and 0.5"),
+    ("the perturbed action not clipped", "bcq.py", "return (act + phi * torch.tanh(raw)).clamp(-1.0, 1.0)",
+     "return act + phi * torch.tanh(raw)", "12b", "Phi 0.05 and 0.5"),
+    ("lambda on the max", "bcq.py",
+     "mixed = lam * torch.min(next_q1, next_q2) + (1.0 - lam) * torch.max(next_q1, next_q2)",
+     "mixed = lam * torch.max(next_q1, next_q2) + (1.0 - lam) * torch.min(next_q1, next_q2)", "12c", "values of r"),
+    ("the samples averaged, not the best", "bcq.py", "* mixed.max(dim=1).values).detach()",
+     "* mixed.mean(dim=1)).detach()", "12c", "values of r"),
+    ("BCQ's target not detached", "bcq.py", "* mixed.max(dim=1).values).detach()", "* mixed.max(dim=1).values)",
+     "12c", "no gradient"),
+    ("half the NLL", "mopo.py", "return ((mean - target).pow(2) * torch.exp(-log_var) + log_var).mean()",
+     "return 0.5 * ((mean - target).pow(2) * torch.exp(-log_var) + log_var).mean()", "13a", "value of"),
+    ("the NLL without its log-variance", "mopo.py",
+     "return ((mean - target).pow(2) * torch.exp(-log_var) + log_var).mean()",
+     "return ((mean - target).pow(2) * torch.exp(-log_var)).mean()", "13a", "value of"),
+    ("the variances' norm for the deviations'", "mopo.py", "return log_var.mul(0.5).exp().norm(dim=-1).amax(dim=0)",
+     "return log_var.exp().norm(dim=-1).amax(dim=0)", "13b", "values of max"),
+    ("the elites' mean uncertainty for the largest", "mopo.py",
+     "return log_var.mul(0.5).exp().norm(dim=-1).amax(dim=0)",
+     "return log_var.mul(0.5).exp().norm(dim=-1).mean(dim=0)", "13b", "values of max"),
+    ("the penalty added", "mopo.py", "penalized = reward - penalty * uncertainty(log_var)",
+     "penalized = reward + penalty * uncertainty(log_var)", "13c", "the rows"),
+    ("the mean action in the rollout", "mopo.py", "act = policy.act(obs, deterministic=False)\n    next_obs, reward",
+     "act = policy.act(obs)\n    next_obs, reward", "13c", "the rows"),
+    ("the reward not penalized", "mopo.py", "penalized = reward - penalty * uncertainty(log_var)",
+     "penalized = reward", "13c", "the rows"),
+    ("the model's own ends", "mopo.py", "next_obs, reward, terminal, log_var = model.step(obs, act, generator, ends)",
+     "next_obs, reward, terminal, log_var = model.step(obs, act, generator)", "13c", "the rows"),
+    ("every row goes on", "mopo.py", "return rows, next_obs[~terminal]", "return rows, next_obs", "13c",
+     "whose episode goes on"),
 ]
 
 OPTIONAL_FUNCTIONS = [("awac.py", "awac_critic_target"), ("awac.py", "awac_advantages"), ("awac.py", "AWAC.update"),
                       ("cql.py", "cql_penalty"), ("cql.py", "CQL.update"), ("rcbc.py", "condition_on_return"),
                       ("rcbc.py", "rcbc_loss"), ("fqe.py", "fqe_target"), ("fqe.py", "FQE.update"),
                       ("fqe.py", "fqe_estimate"), ("finetune.py", "online_count"), ("finetune.py", "mixed_batch"),
-                      ("finetune.py", "exploration_action"), ("finetune.py", "buffer_transition")]
+                      ("finetune.py", "exploration_action"), ("finetune.py", "buffer_transition"),
+                      ("bcq.py", "vae_loss"), ("bcq.py", "perturbed_action"), ("bcq.py", "bcq_target"),
+                      ("mopo.py", "ensemble_nll"), ("mopo.py", "uncertainty"), ("mopo.py", "imagine_step")]
 OPTIONAL_DEGENERATE = {
     "zeros": {
         ("awac.py", "awac_critic_target"): "return torch.zeros_like(rewards)",
@@ -586,6 +625,12 @@ OPTIONAL_DEGENERATE = {
         ("finetune.py", "mixed_batch"): "return torch.zeros(batch_size, online.shape[1])",
         ("finetune.py", "exploration_action"): "return torch.zeros(policy.log_std.shape[0])",
         ("finetune.py", "buffer_transition"): "return (0 * obs, 0 * action, 0.0, 0 * next_obs, False, False)",
+        ("bcq.py", "vae_loss"): "return 0 * mu.sum()",
+        ("bcq.py", "perturbed_action"): "return 0 * act",
+        ("bcq.py", "bcq_target"): "return torch.zeros_like(rewards)",
+        ("mopo.py", "ensemble_nll"): "return 0 * mean.sum()",
+        ("mopo.py", "uncertainty"): "return torch.zeros(log_var.shape[1])",
+        ("mopo.py", "imagine_step"): "return torch.zeros(obs.shape[0], 2 * obs.shape[1] + 4), 0 * obs",
     },
     "inputs": {
         ("awac.py", "awac_critic_target"): "return rewards",
@@ -602,6 +647,12 @@ OPTIONAL_DEGENERATE = {
         ("finetune.py", "mixed_batch"): "return online[:batch_size] if offline is None else offline[:batch_size]",
         ("finetune.py", "exploration_action"): "return obs[:policy.log_std.shape[0]]",
         ("finetune.py", "buffer_transition"): "return (obs, action, reward, next_obs, terminated, truncated)",
+        ("bcq.py", "vae_loss"): "return (reconstruction - act).pow(2).mean()",
+        ("bcq.py", "perturbed_action"): "return act",
+        ("bcq.py", "bcq_target"): "return rewards",
+        ("mopo.py", "ensemble_nll"): "return (mean - target).pow(2).mean()",
+        ("mopo.py", "uncertainty"): "return log_var[0, :, 0]",
+        ("mopo.py", "imagine_step"): "return torch.cat([obs, obs[:, :2], obs], dim=1), obs",
     },
     "nothing": {
         **{key: "return None" for key in OPTIONAL_FUNCTIONS if not key[1].endswith(".update")},
@@ -682,6 +733,27 @@ OPTIONAL_ALTERNATIVES = {
         s, s_next = (obs - normalizer.mean) / normalizer.std, (next_obs - normalizer.mean) / normalizer.std
         return s, action, reward, s_next, bool(terminated), bool(truncated and not terminated)
     """,
+    ("bcq.py", "vae_loss"): """
+        variance = sigma * sigma
+        kl = 0.5 * (mu * mu + variance - 1.0 - torch.log(variance)).sum() / mu.numel()
+        return torch.nn.functional.mse_loss(reconstruction, act) + kl / 2
+    """,
+    ("bcq.py", "perturbed_action"): "return torch.clip(act + torch.tanh(raw) * phi, min=-1.0, max=1.0)",
+    ("bcq.py", "bcq_target"): """
+        low, high = torch.minimum(next_q1, next_q2), torch.maximum(next_q1, next_q2)
+        best = torch.amax(high + lam * (low - high), dim=1)
+        with torch.no_grad():
+            return torch.where(terminals.bool(), rewards, rewards + gamma * best)
+    """,
+    ("mopo.py", "ensemble_nll"): "return torch.mean((mean - target) ** 2 / log_var.exp() + log_var)",
+    ("mopo.py", "uncertainty"): "return torch.sqrt(torch.exp(log_var).sum(dim=2)).max(dim=0).values",
+    ("mopo.py", "imagine_step"): """
+        act = policy.act(obs, False)
+        next_obs, reward, terminal, log_var = model.step(obs, act, generator, terminal_fn=ends)
+        r = reward - uncertainty(log_var) * penalty
+        rows = torch.hstack([obs, act, r.unsqueeze(1), next_obs, terminal.float().unsqueeze(1)])
+        return rows, next_obs[torch.logical_not(terminal)]
+    """,
 }
 # Code appended to awac.py or fqe.py: the harness's probes of parts 7, 8 and 10 replaced by ones that answer with the
 # networks as they start (an update that trained nothing, in the answer's form) and with the case's inputs.
@@ -725,6 +797,16 @@ if _probes is not None:
         "out": _probes.describe(np.asarray(case["obs"])), "action": _probes.describe(np.asarray(case["action"])),
         "reward": _probes.describe(case["reward"]), "next": _probes.describe(np.asarray(case["next_obs"])),
         "flags": _probes.describe(np.asarray([case["terminated"], case["truncated"]], np.float64))}
+    # parts 12 and 13: losses of 0, the actions and rewards as given, the states as they were
+    _probes.PROBES["vae_loss"] = lambda m, case: {"out": _probes.describe(torch.tensor(0.0)), "grads": None}
+    _probes.PROBES["perturbed_action"] = lambda m, case: {"out": _probes.describe(torch.tensor(case["act"])),
+                                                          "grads": None}
+    _probes.PROBES["bcq_target"] = lambda m, case: {"out": _probes.describe(torch.tensor(case["rewards"])),
+                                                    "q_grads": None}
+    _probes.PROBES["ensemble_nll"] = lambda m, case: {"out": _probes.describe(torch.tensor(0.0)), "grads": None}
+    _probes.PROBES["uncertainty"] = lambda m, case: {"out": _probes.describe(torch.zeros(len(case["log_var"][0])))}
+    _probes.PROBES["imagine_step"] = lambda m, case: {"out": _probes.describe(torch.tensor(case["policy_obs"])),
+                                                      "next": _probes.describe(torch.tensor(case["policy_obs"]))}
 """
 # Code appended to cql.py / rcbc.py / fqe.py: the harness's probes of parts 8, 9 and 10 replaced by ones that answer with
 # crafted descriptions: words of the student's choosing where the grader reads shapes, kinds and metrics,
@@ -755,6 +837,14 @@ if _probes is not None:
     _probes.PROBES["mixed_batch"] = lambda m, case: {"out": _huge}
     _probes.PROBES["exploration_action"] = lambda m, case: {"out": _junk}
     _probes.PROBES["buffer_transition"] = lambda m, case: {"out": _junk, "flags": "SMUGGLED", "next": [case["obs"]]}
+    _probes.PROBES["vae_loss"] = lambda m, case: {"out": _huge, "grads": {"SMUGGLED": _junk}}
+    _probes.PROBES["perturbed_action"] = lambda m, case: {"out": _junk, "grads": ["SMUGGLED"]}
+    _probes.PROBES["bcq_target"] = lambda m, case: {"out": {"kind": "tensor", "shape": [9], "values": ["SMUGGLED"] * 9},
+                                                    "q_grads": "SMUGGLED"}
+    _probes.PROBES["ensemble_nll"] = lambda m, case: {"out": {"kind": "number", "shape": [], "values": [float("nan")]},
+                                                      "grads": _huge}
+    _probes.PROBES["uncertainty"] = lambda m, case: {"out": {"kind": "SMUGGLEDKIND"}}
+    _probes.PROBES["imagine_step"] = lambda m, case: {"out": _huge, "next": _junk}
 """
 
 

@@ -33,8 +33,8 @@ def test_the_vae_learns_the_actions_of_a_fixed_batch():
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0], losses[::50]
     mu, sigma = torch.zeros(3, 4), torch.ones(3, 4)
-    assert BCQ.kl_to_standard_normal(mu, sigma).item() == 0.0  # the prior itself costs nothing
-    assert BCQ.kl_to_standard_normal(mu + 1, sigma).item() == pytest.approx(0.5)
+    assert BCQ.vae_loss(act[:3], act[:3], mu, sigma).item() == 0.0  # the prior itself costs nothing
+    assert BCQ.vae_loss(act[:3], act[:3], mu + 1, sigma).item() == pytest.approx(0.25)  # half a KL of 0.5
 
 
 def test_an_update_reports_its_losses_and_moves_both_targets():

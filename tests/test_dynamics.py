@@ -13,6 +13,7 @@ from offrl import dynamics
 from offrl.data import GAP_DATASET, Normalizer, load_split
 
 SMALL = dynamics.EnsembleConfig(members=4, elites=3, hidden=64, layers=2, steps=400)
+TERMS = dynamics.model_terms("solutions")
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +26,7 @@ def gap():
 @pytest.fixture(scope="module")
 def small_model(gap):
     torch.set_num_threads(1)
-    return dynamics.fit(gap[2], SMALL, seed=0, progress=False)
+    return dynamics.fit(gap[2], TERMS, SMALL, seed=0, progress=False)
 
 
 def test_the_ensemble_beats_the_mean_and_keeps_its_best_members_as_elites(small_model):
@@ -51,12 +52,14 @@ def test_a_model_step_samples_each_row_from_one_elite_and_ends_where_the_reward_
     data = gap[2]
     rows = np.r_[np.flatnonzero(data.terminals)[:32], np.arange(32)]
     obs, act = torch.as_tensor(data.observations[rows]), torch.as_tensor(data.actions[rows])
-    next_obs, reward, terminal, u = model.step(obs, act, torch.Generator().manual_seed(0))
-    assert next_obs.shape == obs.shape and reward.shape == terminal.shape == u.shape == (64,)
+    next_obs, reward, terminal, log_var = model.step(obs, act, torch.Generator().manual_seed(0))
+    assert next_obs.shape == obs.shape and reward.shape == terminal.shape == (64,)
+    assert log_var.shape == (model.config.elites, 64, obs.shape[1] + 1)
     assert torch.equal(terminal, (reward - 0.0).abs() < (reward + 1.0).abs())
+    u = log_var.mul(0.5).exp().norm(dim=-1).amax(0)  # u from the elites' log-variances
     assert torch.allclose(u, model.uncertainty(obs, act)) and (u > 0).all()
     again = model.step(obs, act, torch.Generator().manual_seed(0))
-    assert all(torch.equal(a, b) for a, b in zip((next_obs, reward, terminal, u), again))
+    assert all(torch.equal(a, b) for a, b in zip((next_obs, reward, terminal, log_var), again))
     ruled = model.step(obs, act, torch.Generator().manual_seed(0), goal_rule(gap[1]))
     assert torch.equal(ruled[0], next_obs) and torch.equal(ruled[1], torch.where(ruled[2], 0.0, -1.0))
     assert ruled[2][:32].float().mean() > 0.5 and not ruled[2][32:].any()  # at the goal, and nowhere else
@@ -65,7 +68,7 @@ def test_a_model_step_samples_each_row_from_one_elite_and_ends_where_the_reward_
 def test_a_saved_model_predicts_as_it_did(small_model, gap, tmp_path):
     model, metrics = small_model
     dynamics.save(model, gap[1], metrics, tmp_path)
-    loaded, normalizer = dynamics.load(tmp_path)
+    loaded, normalizer = dynamics.load(tmp_path, TERMS)
     obs, act = torch.as_tensor(gap[2].observations[:50]), torch.as_tensor(gap[2].actions[:50])
     assert torch.equal(loaded.mean_prediction(obs, act), model.mean_prediction(obs, act))
     assert torch.equal(loaded.elites, model.elites) and np.array_equal(normalizer.mean, gap[1].mean)

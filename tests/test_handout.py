@@ -157,35 +157,37 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
 
 
 def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_them(tmp_path, monkeypatch):
-    """A course assigning parts 7-11: its zip's handout has their sections; each command of those sections runs
+    """A course assigning parts 7-13: its zip's handout has their sections; each command of those sections runs
     as typed in the unzipped folder (the kit's environment standing in for the student's), the reference
     files standing in for the finished parts."""
     release = tool("release")
     monkeypatch.setattr(release, "released_notebooks", lambda: {})
-    monkeypatch.setattr(release, "assigned_parts", lambda: {str(i) for i in range(1, 12)})
+    monkeypatch.setattr(release, "assigned_parts", lambda: {str(i) for i in range(1, 14)})
     with zipfile.ZipFile(release.build_zip(tmp_path / "all.zip")) as z:
         z.extractall(tmp_path / "unzipped")
     folder = tmp_path / "unzipped" / release.ZIP_ROOT
     text = (folder / "HOMEWORK.md").read_text()
     sections = re.findall(r"<!-- optional part (\w+) -->\n(.*?)<!-- end optional part \1 -->", text, re.S)
-    assert [part for part, _ in sections] == ["7", "8", "9", "10", "11"]
-    for name in (*STUDENT_FILES, "awac.py", "cql.py", "rcbc.py", "fqe.py", "finetune.py"):
+    assert [part for part, _ in sections] == ["7", "8", "9", "10", "11", "12", "13"]
+    for name in (*STUDENT_FILES, "awac.py", "cql.py", "rcbc.py", "fqe.py", "finetune.py", "bcq.py", "mopo.py"):
         shutil.copy(ROOT / "solutions" / name, folder / name)
     env = {**os.environ, "PYTHONPATH": str(folder), "MPLBACKEND": "Agg",
            "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     ran = []
     for part, body in sections:
         for command in handout_commands(body):
-            typed = command + (SHORT_RUN if command.startswith("python -m offrl.train") else
+            model = " --model-steps 50 --rollout-starts 100" if "--algo mopo" in command else ""
+            typed = command + model + (SHORT_RUN if command.startswith("python -m offrl.train") else
                                " --steps 200" if command.startswith("python -m offrl.offline_eval") else
                                " --fqe-steps 100" if command.startswith("python -m offrl.selection") else
-                               SHORT_FINETUNE if command.startswith("python -m offrl.finetune") else "")
+                               SHORT_FINETUNE if command.startswith("python -m offrl.finetune") else
+                               SHORT_DYNAMICS if command.startswith("python -m offrl.dynamics") else "")
             run = subprocess.run(["bash", "-c", typed], cwd=folder, env=env, capture_output=True, text=True,
                                  timeout=600)
             assert run.returncode == 0, f"part {part}: {command!r} failed:\n{(run.stdout + run.stderr)[-3000:]}"
             ran.append(command)
-    assert {f"python -m pytest tests -k part{p}" for p in ("7", "8", "9", "10", "11")} <= set(ran)
+    assert {f"python -m pytest tests -k part{p}" for p in ("7", "8", "9", "10", "11", "12", "13")} <= set(ran)
     assert sum(c.startswith("python -m offrl.finetune") for c in ran) == 2
-    assert any("--algo cql" in c for c in ran) and any("--algo rcbc" in c for c in ran)
+    assert all(any(f"--algo {algo}" in c for c in ran) for algo in ("cql", "rcbc", "bcq", "mopo"))
     assert any(c.startswith("python -m offrl.offline_eval") for c in ran)
     assert any(c.startswith("python -m offrl.selection") for c in ran)

@@ -33,7 +33,7 @@ def gap():
 @pytest.fixture(scope="module")
 def model(gap):
     torch.set_num_threads(1)
-    return dynamics.fit(gap[1], SMALL, seed=0, progress=False)[0]
+    return dynamics.fit(gap[1], dynamics.model_terms("solutions"), SMALL, seed=0, progress=False)[0]
 
 
 def test_the_end_read_off_the_data_agrees_with_the_mazes_own_rule_on_unseen_and_imagined_states(gap, model):

@@ -1,5 +1,5 @@
-"""The optional parts (7 AWAC, 8 CQL, 9 return-conditioned BC, 10 fitted Q evaluation): graded like the core
-parts when a course assigns them, invisible when it does not.
+"""The optional parts (7 AWAC, 8 CQL, 9 return-conditioned BC, 10 fitted Q evaluation, 11 fine-tuning, 12 BCQ,
+13 MOPO): graded like the core parts when a course assigns them, invisible when it does not.
 
 Planted bugs and degenerate code are judged in this process (the child's answers computed here, then the
 grader's own verdicts): what they test is whether the checks tell right from wrong. The sandboxed path is
@@ -101,7 +101,9 @@ def test_the_default_course_assigns_no_optional_part_and_a_course_may(tmp_path):
 
 @pytest.mark.parametrize("file, forged, honest", [("awac.py", ["7a", "7c"], "9a"), ("cql.py", ["8a", "8b"], "7a"),
                                                   ("fqe.py", ["10a", "10b", "10c"], "9a"),
-                                                  ("finetune.py", ["11a", "11b", "11c", "11d"], "9a")])
+                                                  ("finetune.py", ["11a", "11b", "11c", "11d"], "9a"),
+                                                  ("bcq.py", ["12a", "12b", "12c"], "13a"),
+                                                  ("mopo.py", ["13a", "13b", "13c"], "12a")])
 def test_a_file_that_rewrites_the_harness_in_the_child_earns_nothing_by_it(tmp_path, file, forged, honest):
     """The optional file replaces the child's probes with forged answers of the right form (an update's: the
     networks as they start; a target's: the rewards; a penalty of 0); the grader compares them with the
@@ -116,9 +118,10 @@ def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own
     """cql.py, rcbc.py and fqe.py answer the probes of parts 8, 9 and 10 with crafted descriptions (words where
     shapes, kinds and metrics go, non-numbers, a huge shape, NaN): every check fails in the grader's own words."""
     sources = reference_sources()
-    for name in ("cql.py", "rcbc.py", "fqe.py", "finetune.py"):
+    for name in ("cql.py", "rcbc.py", "fqe.py", "finetune.py", "bcq.py", "mopo.py"):
         sources[name] += "\n\n" + CRAFTED_OPTIONAL_ANSWERS.strip() + "\n"
-    parts = ["8a", "8b", "9a", "9b", "10a", "10b", "10c", "11a", "11b", "11c", "11d"]
+    parts = ["8a", "8b", "9a", "9b", "10a", "10b", "10c", "11a", "11b", "11c", "11d", "12a", "12b", "12c", "13a",
+             "13b", "13c"]
     results = grade(write(tmp_path / "sub", sources), None, parts=parts)
     assert set(by_part(results)) == set(parts)
     assert results["score"] == 0, summary_table(results)
@@ -127,7 +130,7 @@ def test_crafted_answers_crash_nothing_earn_nothing_and_say_nothing_of_their_own
 
 
 @pytest.mark.parametrize("file, part", [("awac.py", "7a"), ("fqe.py", "10a"), ("fqe.py", "10d"),
-                                        ("finetune.py", "11b")])
+                                        ("finetune.py", "11b"), ("bcq.py", "12c"), ("mopo.py", "13c")])
 def test_a_symlinked_optional_file_is_rejected_not_read(tmp_path, file, part):
     sources = reference_sources()
     del sources[file]

@@ -87,6 +87,13 @@ def test_a_broken_convention_fails_its_public_test_in_one_line(tmp_path, name, b
     assert CONVENTION_WORDS[expected] in failed[expected] and "\n" not in failed[expected], failed[expected]
 
 
+# The public tests of parts 12 and 13 (their names are long)
+PART12A = "test_part12a_vae_loss_is_the_mean_squared_error_plus_half_the_mean_kl"
+PART12B = "test_part12b_the_perturbation_is_bounded_by_phi_and_stays_in_the_box"
+PART12C = "test_part12c_the_target_is_the_best_sample_of_the_soft_clipped_double_q"
+PART13A = "test_part13a_the_ensembles_nll_weighs_each_error_by_its_inverse_variance"
+PART13B = "test_part13b_u_is_the_largest_elites_norm_of_its_deviations"
+PART13C = "test_part13c_one_imagined_step_lays_out_the_rows_and_keeps_the_rows_that_go_on"
 # The natural slips of the optional parts' updates (a convention of the handout broken in the reference), the
 # public test that must fail on each and the words its one-line message must hold.
 OPTIONAL_SLIPS = [
@@ -121,6 +128,36 @@ OPTIONAL_SLIPS = [
     ("a timeout stored as a terminal", "finetune.py", "terminal = bool(terminated)",
      "terminal = bool(terminated or truncated)", "test_part11d_buffer_transition_normalizes_and_keeps_timeouts_apart",
      "is a timeout, not a terminal"),
+    ("the KL summed over the latent", "bcq.py", "sigma.pow(2))).mean()", "sigma.pow(2))).sum(1).mean()",
+     PART12A, "averaged over the latent dimensions"),
+    ("the whole KL, not half", "bcq.py", "+ 0.5 * kl", "+ kl", PART12A, "half the KL"),
+    ("log sigma for log sigma^2 in the KL", "bcq.py", "(1 + sigma.pow(2).log()", "(1 + sigma.log()",
+     PART12A, "log sigma^2 in the KL"),
+    ("the perturbation unbounded", "bcq.py", "phi * torch.tanh(raw)", "phi * raw",
+     PART12B, "tanh bounds xi"),
+    ("the perturbed action not clipped", "bcq.py", "return (act + phi * torch.tanh(raw)).clamp(-1.0, 1.0)",
+     "return act + phi * torch.tanh(raw)", PART12B, "the clip keeps"),
+    ("lambda on the max", "bcq.py", "lam * torch.min(next_q1, next_q2) + (1.0 - lam) * torch.max(next_q1, next_q2)",
+     "lam * torch.max(next_q1, next_q2) + (1.0 - lam) * torch.min(next_q1, next_q2)",
+     PART12C, "lambda weighs the min"),
+    ("the samples averaged, not the best", "bcq.py", "mixed.max(dim=1).values", "mixed.mean(dim=1)",
+     PART12C, "the best of the n samples"),
+    ("the NLL without its log-variance", "mopo.py", "torch.exp(-log_var) + log_var).mean()",
+     "torch.exp(-log_var)).mean()", PART13A, "the log-variance belongs in the loss"),
+    ("half the NLL", "mopo.py", "return ((mean - target)", "return 0.5 * ((mean - target)",
+     PART13A, "no factor 1/2"),
+    ("the variances' norm for the deviations'", "mopo.py", "log_var.mul(0.5).exp().norm", "log_var.exp().norm",
+     PART13B, "not of the variances"),
+    ("the elites' mean uncertainty for the largest", "mopo.py", ".norm(dim=-1).amax(dim=0)",
+     ".norm(dim=-1).mean(dim=0)", PART13B, "not the elites' mean"),
+    ("the penalty added", "mopo.py", "reward - penalty * uncertainty(log_var)",
+     "reward + penalty * uncertainty(log_var)", PART13C, "r~ = r - lambda u"),
+    ("the mean action in the rollout", "mopo.py", "act = policy.act(obs, deterministic=False)\n    next_obs",
+     "act = policy.act(obs)\n    next_obs", PART13C, "sampled from the policy"),
+    ("the reward not penalized", "mopo.py", "reward - penalty * uncertainty(log_var)", "reward",
+     PART13C, "the reward is penalized"),
+    ("the model's own ends", "mopo.py", "model.step(obs, act, generator, ends)", "model.step(obs, act, generator)",
+     PART13C, "the terminal of the end rule"),
 ]
 
 

@@ -483,7 +483,8 @@ BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": metho
           "selection-criteria": lambda: selection_table(per_candidate=False),
           "q-peak-results": q_peak_table, "expected-awac": lambda: expected_table(("awac",)),
           "expected-cql": lambda: expected_table(("cql", "actor_critic")),
-          "expected-rcbc": lambda: expected_table(("rcbc",)), "finetune-results": finetune_table,
+          "expected-rcbc": lambda: expected_table(("rcbc",)), "expected-bcq": lambda: expected_table(("bcq",)),
+          "expected-mopo": lambda: expected_table(("mopo", "combo")), "finetune-results": finetune_table,
           "dynamics-results": dynamics_table}
 
 

@@ -21,6 +21,8 @@ wrong its members disagree; what it penalizes is
     u(s, a) = max_i || sigma_i(s, a) ||_2          over the elites, in the standardized units of y
 
 (each member's own predicted noise), beside which `elite_disagreement` is how far the elites' means lie apart.
+The loss and u are those of a mopo.py (`ensemble_nll` and `uncertainty`, HOMEWORK.md section 13): `fit` takes
+them as `ModelTerms`, and `--impl` says whose (the reference's by default).
 `error_map` checks the premise with the simulator: per maze cell, both against the model's true one-step
 error. Not a student file; the model itself needs no simulator (the error map does).
 """
@@ -33,6 +35,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -40,6 +43,7 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from offrl import impl
 from offrl.data import (
     DEFAULT_DATASET,
     GAP_DATASET,
@@ -52,6 +56,7 @@ from offrl.data import (
     load_split,
     split_validation,
 )
+from offrl.impl import ImplementationError
 from offrl.networks import EnsembleLinear
 
 MODEL_FILE = "dynamics.pt"
@@ -72,9 +77,9 @@ class EnsembleConfig:
 class GaussianEnsemble(nn.Module):
     """`members` MLPs computed together: (s, a) [B, S + A] -> mean and log-variance of y, each [M, B, S + 1]."""
 
-    def __init__(self, obs_dim: int, act_dim: int, config: EnsembleConfig):
+    def __init__(self, obs_dim: int, act_dim: int, config: EnsembleConfig, terms: ModelTerms):
         super().__init__()
-        self.config, self.obs_dim = config, obs_dim
+        self.config, self.obs_dim, self.terms = config, obs_dim, terms
         out = obs_dim + 1
         dims = [obs_dim + act_dim] + [config.hidden] * config.layers
         blocks = []
@@ -104,8 +109,8 @@ class GaussianEnsemble(nn.Module):
 
     # Each from every member's outputs ([M, B, S + 1], `forward`'s), [B] or [B, S + 1]:
     def spread(self, log_var: torch.Tensor) -> torch.Tensor:
-        """u = max over the elites of || sigma_i ||_2."""
-        return log_var[self.elites].mul(0.5).exp().norm(dim=-1).amax(0)
+        """u over the elites, computed by the model's terms (mopo.py's `uncertainty`)."""
+        return self.terms.uncertainty(log_var[self.elites])
 
     def elite_disagreement(self, mean: torch.Tensor) -> torch.Tensor:
         """|| std over the elites of their means ||_2: how far the members' predictions lie apart."""
@@ -128,8 +133,9 @@ class GaussianEnsemble(nn.Module):
     @torch.no_grad()
     def step(self, obs: torch.Tensor, act: torch.Tensor, generator: torch.Generator, terminal_fn=None
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One imagined step from normalized states: (s' [B, S], r [B], terminal [B] bool, u(s, a) [B]), each
-        row from one elite drawn at random, y sampled from it. With `terminal_fn` (normalized s' [B, S] ->
+        """One imagined step from normalized states: (s' [B, S], r [B], terminal [B] bool, the elites'
+        log-variances at (s, a) [E, B, S + 1], from which mopo.py's `uncertainty` is u), each row from one
+        elite drawn at random, y sampled from it. With `terminal_fn` (normalized s' [B, S] ->
         [B] bool, the task's own rule) the episode ends where it says and the reward is the data's terminal
         reward there, its other reward elsewhere: a rare reward that regression smooths away (the maze's goal)
         then still ends imagined episodes."""
@@ -144,7 +150,7 @@ class GaussianEnsemble(nn.Module):
         else:
             terminal = terminal_fn(next_obs)
             reward = torch.where(terminal, self.rewards[1], self.rewards[0])
-        return next_obs, reward, terminal, self.spread(log_var)
+        return next_obs, reward, terminal, log_var[self.elites]
 
 
 class NearestEnd:
@@ -175,19 +181,29 @@ def raw_targets(data: Transitions) -> torch.Tensor:
     return torch.as_tensor(np.concatenate([data.next_observations - data.observations, data.rewards[:, None]], 1))
 
 
-def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """mean over members, rows and outputs of (mean - target)^2 exp(-log_var) + log_var: a scalar."""
-    return ((mean - target).pow(2) * torch.exp(-log_var) + log_var).mean()
+@dataclass(frozen=True)
+class ModelTerms:
+    """The ensemble's two pieces that part 13 asks for, from a mopo.py (`model_terms`): its training loss and
+    MOPO's uncertainty u."""
+    nll: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (mean, log_var, target) -> scalar
+    uncertainty: Callable[[torch.Tensor], torch.Tensor]  # the elites' log-variances [E, B, D] -> u [B]
 
 
-def fit(data: Transitions, config: EnsembleConfig | None = None, seed: int = 0, progress: bool = True
-        ) -> tuple[GaussianEnsemble, dict]:
-    """An ensemble trained on the training split of normalized transitions `data`, its elites picked on the
-    validation split; returns it and its metrics (each member's validation error, the elites, the time)."""
+def model_terms(implementation: str = "solutions") -> ModelTerms:
+    """The terms of the mopo.py of an implementation (`solutions`, `assignment` or a folder)."""
+    mopo = impl.load(implementation).module("mopo")
+    return ModelTerms(mopo.ensemble_nll, mopo.uncertainty)
+
+
+def fit(data: Transitions, terms: ModelTerms, config: EnsembleConfig | None = None, seed: int = 0,
+        progress: bool = True) -> tuple[GaussianEnsemble, dict]:
+    """An ensemble trained on the training split of normalized transitions `data` by the negative
+    log-likelihood `terms.nll`, its elites picked on the validation split; returns it and its metrics (each
+    member's validation error, the elites, the time)."""
     config = config or EnsembleConfig()
     torch.manual_seed(seed)
     training, validation = split_validation(data)
-    model = GaussianEnsemble(data.observations.shape[1], data.actions.shape[1], config)
+    model = GaussianEnsemble(data.observations.shape[1], data.actions.shape[1], config, terms)
     y_all = raw_targets(training)
     model.y_mean.copy_(y_all.mean(0))
     model.y_std.copy_(y_all.std(0).clamp_min(1e-6))
@@ -203,7 +219,7 @@ def fit(data: Transitions, config: EnsembleConfig | None = None, seed: int = 0, 
                   dynamic_ncols=True, file=sys.stdout):
         rows = torch.randint(len(y), (config.members, config.batch_size), generator=generator)
         mean, log_var = model(x[0][rows], x[1][rows])
-        loss = gaussian_nll(mean, log_var, y[rows]) + 0.01 * (model.max_log_var.sum() - model.min_log_var.sum())
+        loss = terms.nll(mean, log_var, y[rows]) + 0.01 * (model.max_log_var.sum() - model.min_log_var.sum())
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -211,10 +227,10 @@ def fit(data: Transitions, config: EnsembleConfig | None = None, seed: int = 0, 
         mean, log_var = model(torch.as_tensor(validation.observations), torch.as_tensor(validation.actions))
         target = model.targets(validation)
         errors = (mean - target).pow(2).mean((1, 2))
-        nll = [gaussian_nll(m, v, target) for m, v in zip(mean, log_var)]
+        likelihoods = [terms.nll(m, v, target) for m, v in zip(mean, log_var)]
     model.elites.copy_(torch.argsort(errors)[:config.elites])
     metrics = {"validation_mse": [round(float(e), 6) for e in errors],
-               "validation_nll": [round(float(e), 6) for e in nll], "elites": model.elites.tolist(),
+               "validation_nll": [round(float(e), 6) for e in likelihoods], "elites": model.elites.tolist(),
                "validation_mse_of_the_mean": round(float(target.pow(2).mean()), 6),
                "seconds": round(time.time() - start, 1)}
     return model.eval(), metrics
@@ -228,9 +244,9 @@ def save(model: GaussianEnsemble, normalizer: Normalizer, metrics: dict, folder:
          model.obs_dim, "normalizer": normalizer.to_json(), "metrics": metrics}, indent=2) + "\n")
 
 
-def load(folder: Path) -> tuple[GaussianEnsemble, Normalizer]:
+def load(folder: Path, terms: ModelTerms) -> tuple[GaussianEnsemble, Normalizer]:
     saved = json.loads((Path(folder) / "dynamics.json").read_text())
-    model = GaussianEnsemble(saved["obs_dim"], saved["act_dim"], EnsembleConfig(**saved["config"]))
+    model = GaussianEnsemble(saved["obs_dim"], saved["act_dim"], EnsembleConfig(**saved["config"]), terms)
     model.load_state_dict(torch.load(Path(folder) / MODEL_FILE, weights_only=True))
     return model.eval(), Normalizer.from_json(saved["normalizer"])
 
@@ -350,19 +366,20 @@ STUDY_DATASETS = (DEFAULT_DATASET, ROUTES_DATASET, GAP_DATASET)
 REFERENCE_FILE = "reference_dynamics.json"  # in notebooks/, written by `make dynamics-study`
 
 
-def study_run(dataset: str, seed: int, config: dict, per_cell: int) -> dict:
+def study_run(dataset: str, seed: int, config: dict, per_cell: int, implementation: str) -> dict:
     """One ensemble fitted on all of `dataset` and its error map: its metrics."""
     torch.set_num_threads(1)
     raw = load_split(dataset, "all")
     normalizer = Normalizer.fit(raw.observations)
-    model, metrics = fit(normalizer.apply(raw), EnsembleConfig(**config), seed, progress=False)
+    model, metrics = fit(normalizer.apply(raw), model_terms(implementation), EnsembleConfig(**config), seed,
+                         progress=False)
     return {"dataset": dataset, "seed": seed, **metrics,
             "error_map": error_map(model, normalizer, normalizer.apply(raw), per_cell, seed),
             "wall_contacts": wall_contacts(model, normalizer, seed=seed)}
 
 
 def study(seeds: list[int], datasets=STUDY_DATASETS, config: EnsembleConfig | None = None, per_cell: int = 64,
-          workers: int = 2) -> dict:
+          workers: int = 2, implementation: str = "solutions") -> dict:
     """Every (dataset, seed) run, `workers` processes at a time (one torch thread each), with the commit."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -373,7 +390,8 @@ def study(seeds: list[int], datasets=STUDY_DATASETS, config: EnsembleConfig | No
     jobs = [(dataset, seed) for dataset in datasets for seed in seeds]
     start = time.time()
     with ProcessPoolExecutor(max(1, workers), mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(study_run, dataset, seed, asdict(config), per_cell) for dataset, seed in jobs]
+        futures = [pool.submit(study_run, dataset, seed, asdict(config), per_cell, implementation)
+                   for dataset, seed in jobs]
         runs = [f.result() for f in tqdm(futures, desc=f"dynamics study: {len(jobs)} runs", unit="run",
                                          dynamic_ncols=True, file=sys.stdout)]
     return {"commit": git_commit(), "config": asdict(config), "per_cell": per_cell, "seeds": seeds,
@@ -386,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default=DEFAULT_DATASET)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--impl", default="solutions", help="whose mopo.py trains the model and computes u: "
+                        "solutions | assignment | PATH to a folder")
     parser.add_argument("--out", type=Path, default=None, help="default: results/dynamics/<dataset>/seed<seed>")
     parser.add_argument("--per-cell", type=int, default=64, help="states per maze cell in the error map")
     for name, value in asdict(EnsembleConfig()).items():
@@ -398,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     config = EnsembleConfig(**{name: getattr(args, name) for name in asdict(EnsembleConfig())})
     if args.study:
-        result = study(args.seeds, STUDY_DATASETS, config, args.per_cell, args.workers)
+        result = study(args.seeds, STUDY_DATASETS, config, args.per_cell, args.workers, args.impl)
         path = kit_root() / "notebooks" / REFERENCE_FILE if args.save_reference else Path(
             args.out or Path("results") / "dynamics" / REFERENCE_FILE)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -411,7 +431,11 @@ def main(argv: list[str] | None = None) -> int:
     except DatasetError as err:
         parser.exit(2, f"error: {err}\n")
     normalizer = Normalizer.fit(raw.observations)
-    model, metrics = fit(normalizer.apply(raw), config, args.seed, not args.no_progress)
+    try:
+        terms = model_terms(args.impl)
+    except ImplementationError as err:
+        parser.exit(2, f"error: {err}\n")
+    model, metrics = fit(normalizer.apply(raw), terms, config, args.seed, not args.no_progress)
     out = args.out or Path("results") / "dynamics" / Path(args.dataset).name / f"seed{args.seed}"
     save(model, normalizer, metrics, out)
     if json.loads(load_metadata(args.dataset).get("eval_env_spec") or "{}").get("id") == TASK_ENV_ID:
