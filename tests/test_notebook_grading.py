@@ -375,8 +375,8 @@ def test_a_hanging_cell_costs_its_exercise_only(tmp_path, grader_tmp):
 def test_every_source_notebook_cell_of_points_is_a_written_answer_and_none_holds_hidden_tests():
     """nbgrader's feedback shows a test cell's hidden tests (nbgrader #917, #1363): there are none, and no
     cell gives automatic points that the notebook's own code could forge."""
-    for name in notebooks.NOTEBOOK_FILES:
-        text = (SOURCE / name).read_text()
+    for path in sorted(SOURCE.glob("*.ipynb")):  # those without exercises too
+        text = path.read_text()
         assert "BEGIN HIDDEN TESTS" not in text
         for cell in json.loads(text)["cells"]:
             meta = cell["metadata"].get("nbgrader", {})

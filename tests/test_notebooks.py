@@ -20,7 +20,7 @@ from autograder.course import written_answer_points
 from conftest import ROOT
 
 NOTEBOOKS = ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb", "03_knobs.ipynb", "04_which_method.ipynb",
-             "05_tuning_without_rollouts.ipynb", "06_finetuning_online.ipynb")
+             "05_tuning_without_rollouts.ipynb", "06_finetuning_online.ipynb", "07_models_and_constraints.ipynb")
 
 
 def nbgrader(course: Path, *args, timeout=900):
@@ -82,7 +82,8 @@ def test_each_source_notebook_runs_top_to_bottom_and_saves_its_figures(executed)
             "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
             "04_routes.png", "04_overestimation.png", "04_target_sweep.png", "05_criteria_scatter.png",
             "05_criteria_bars.png", "05_fqe_error.png", "05_q_peak.png", "06_gap.png", "06_finetuning.png",
-            "06_dip.png", "06_q_at_start.png", "06_mixing.png"} <= figures
+            "06_dip.png", "06_q_at_start.png", "06_mixing.png", "07_uncertainty_map.png", "07_walls.png",
+            "07_rollouts.png", "07_drift.png", "07_vae_samples.png", "07_phi_sweep.png"} <= figures
 
 
 # --------------------------------------------------------------------------------- nbgrader's side

@@ -29,8 +29,10 @@ def test_released_notebooks_hold_no_solution_and_no_hidden_test(course):
         text = (course / "release" / "offrl" / name).read_text()
         source = (course / "source" / "offrl" / name).read_text()
         assert "BEGIN SOLUTION" not in text and "BEGIN HIDDEN TESTS" not in text
-        assert "raise NotImplementedError()" in text and "YOUR ANSWER HERE" in text
-        assert "BEGIN SOLUTION" in source  # the source has them: the check above can fail
+        assert "YOUR ANSWER HERE" in text
+        if name in notebooks.NOTEBOOK_FILES:  # a notebook with exercises (notebook 7 has written answers only)
+            assert "raise NotImplementedError()" in text
+            assert "BEGIN SOLUTION" in source  # the source has them: the check above can fail
 
 
 def test_released_notebooks_score_zero_with_a_clear_message(course):

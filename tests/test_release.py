@@ -365,8 +365,10 @@ def test_student_zip_holds_what_a_student_needs_and_nothing_else(student_zip):
     assert {f"offrl-homework/notebooks/offrl/{n}" for n in ("01_expectiles_and_weights.ipynb", "02_stitching.ipynb",
                                                             "03_knobs.ipynb", "04_which_method.ipynb",
                                                             "05_tuning_without_rollouts.ipynb",
-                                                            "06_finetuning_online.ipynb")} <= names
+                                                            "06_finetuning_online.ipynb",
+                                                            "07_models_and_constraints.ipynb")} <= names
     assert "offrl-homework/notebooks/reference_finetune.json" in names  # notebook 6's reference curves
+    assert "offrl-homework/notebooks/reference_dynamics.json" in names  # notebook 7's dynamics study
     assert "offrl-homework/notebooks/cql_q_peak.json" in names  # notebook 5's Q-peak study
     assert not any("__pycache__" in n for n in names)
     with zipfile.ZipFile(student_zip) as z:  # no path of the machine that made it (criteria.json had one)

@@ -402,6 +402,7 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
         members[str(curves.relative_to(ROOT))] = curves
     members["notebooks/cql_q_peak.json"] = ROOT / "notebooks" / "cql_q_peak.json"  # notebook 5's Q-peak study
     members["notebooks/reference_finetune.json"] = ROOT / "notebooks" / "reference_finetune.json"  # notebook 6's
+    members["notebooks/reference_dynamics.json"] = ROOT / "notebooks" / "reference_dynamics.json"  # notebook 7's
     members.update({f"notebooks/{name}": text for name, text in released_notebooks().items()})
     return members
 

@@ -47,6 +47,17 @@ def draw_maze(ax, maze_map, start_cell=None, goal_cell=None):
     ax.set_ylabel("y (m)")
 
 
+def draw_cell_values(ax, maze_map, cells, values, norm, cmap: str = "viridis", label: str = ""):
+    """The maze with each free cell of `cells` filled by the colour of its value (`norm` maps values to [0, 1]),
+    and a colour bar labelled `label`."""
+    draw_maze(ax, maze_map)
+    colormap = plt.get_cmap(cmap)
+    for cell, value in zip(cells, values):
+        x, y = cell_xy(maze_map, *cell)
+        ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color=colormap(norm(value))))
+    ax.figure.colorbar(plt.cm.ScalarMappable(norm, colormap), ax=ax, label=label, shrink=0.85)
+
+
 def curve_style(name: str, index: int) -> dict:
     """A method's colour and marker; "reference <algo>" keeps the algo's colour, "yours: <algo>" is black."""
     if name.startswith("yours"):
