@@ -302,9 +302,9 @@ def default_workers() -> int:
 
 def _workers_for(runs: int) -> int:
     """The fewest workers, one per core at least, whose last round of runs leaves no core idle. Workers that
-    share a core (one torch thread each) lose some 10% to each other: on 2 cores one IQL run trains 235
-    steps/s alone, two 378 together, three 330, four 340. So 3 runs go to 3 workers (191 s against 203 s
-    on 2, where the third trains alone), 4 to 2 (two even rounds), 5 to 3, 7 to 4."""
+    share a core (one torch thread each) slow each other a little, less than a core left idle for a whole
+    round costs: so on 2 cores 3 runs go to 3 workers (not two rounds, the second of one run alone), 4 to 2
+    (two even rounds), 5 to 3, 7 to 4. `python -m offrl.bench` measures the throughput behind it."""
     cores = default_workers()
     for workers in range(cores, 2 * cores + 1):
         if runs % workers == 0 or runs % workers >= cores:
