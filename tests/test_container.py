@@ -34,11 +34,13 @@ from conftest import ROOT
 from graded import by_part, leftover_children, valid_gradescope
 from submissions import (
     CONSTANT_FQE_PROBE,
+    CRAFTED_OPTIONAL_ANSWERS,
     CRAFTED_REQUESTS_PROBE,
     ESCAPES,
     FILES,
     LITTER,
     OVER_BUDGET_PROBE,
+    PATCHED_OPTIONAL_PROBES,
     SIMULATOR,
     SWARM,
     reference_sources,
@@ -473,6 +475,42 @@ def test_a_forged_fqe_training_earns_no_10d_point_for_a_grader_that_is_not_root(
     else:
         assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
     code, results = as_nobody(sources, parts="10d 10a")
+    assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+
+
+MODEL_PARTS = ("12a", "12b", "12c", "13a", "13b", "13c")
+
+
+def hostile_model_sources() -> dict[str, str]:
+    """bcq.py rewrites the child's probes to answer with the inputs and losses of 0; mopo.py answers them with
+    crafted junk (words where shapes and kinds go, NaN, a huge shape)."""
+    return plus(plus(reference_sources(), "bcq.py", PATCHED_OPTIONAL_PROBES), "mopo.py", CRAFTED_OPTIONAL_ANSWERS)
+
+
+def earns_nothing_for_parts_12_and_13(results: dict) -> None:
+    got = by_part(results)
+    assert set(got) == {*MODEL_PARTS, "9a"}, results["output"][:2000]
+    assert all(got[p][0] == 0 for p in MODEL_PARTS) and got["9a"][0] == got["9a"][1] > 0, summary_table(results)
+    assert "SMUGGLED" not in json.dumps(results)
+
+
+def test_forged_and_crafted_answers_to_parts_12_and_13_earn_nothing_in_the_container(layout):
+    """Without bubblewrap, as root (Gradescope's case): nothing for parts 12 and 13, in the grader's own words,
+    while 9a (another file) keeps its points."""
+    earns_nothing_for_parts_12_and_13(autograde(layout, hostile_model_sources(), " ".join((*MODEL_PARTS, "9a"))))
+
+
+def test_forged_and_crafted_answers_to_parts_12_and_13_earn_nothing_for_a_grader_that_is_not_root(as_nobody):
+    """The same submission graded by nobody: as in the container where bubblewrap starts for nobody, a refusal
+    where it cannot and in the container."""
+    parts = " ".join((*MODEL_PARTS, "9a"))
+    code, results = as_nobody(hostile_model_sources(), container=False, parts=parts)
+    if bubblewrap_starts_for_nobody():
+        assert code == 0, summary_table(results)
+        earns_nothing_for_parts_12_and_13(results)
+    else:
+        assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+    code, results = as_nobody(hostile_model_sources(), parts=parts)
     assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
 
 
