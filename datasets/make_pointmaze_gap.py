@@ -7,7 +7,7 @@ them: no offline method can carry the goal's value to the start, and an agent th
 once, online, finds the rest of the way already learned. The task, reward and reference scores are the
 stitching data's.
 
-    python datasets/make_pointmaze_gap.py --out datasets         # about 20 s on one core
+    python datasets/make_pointmaze_gap.py --out datasets         # prints its wall time
 """
 
 from __future__ import annotations

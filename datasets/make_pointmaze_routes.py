@@ -15,7 +15,7 @@ So whole start-to-goal routes of every quality are in the data: keeping the best
 them (filtered BC) works here, while imitating all of them (BC) averages the way to the goal with the way
 up into the maze's top, where half the episodes go.
 
-    python datasets/make_pointmaze_routes.py --out datasets         # about 15 s on one core
+    python datasets/make_pointmaze_routes.py --out datasets         # prints its wall time
 """
 
 from __future__ import annotations

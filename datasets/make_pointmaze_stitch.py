@@ -11,7 +11,7 @@ stitching them together solves the task.
 Reference scores for the normalized score, each averaged over 100 episodes of the evaluation task:
 a uniformly random policy (0) and the same noisy controller driving the whole route itself (100).
 
-    python datasets/make_pointmaze_stitch.py --out datasets         # about 20 s on one core
+    python datasets/make_pointmaze_stitch.py --out datasets         # prints its wall time
 """
 
 from __future__ import annotations

@@ -6,8 +6,7 @@ on the stubs, passing once the reference files stand in for a finished homework)
 notebooks' Jupyter server. Training commands get a short step budget appended (`--steps`, later flags win
 in argparse, so the command as typed is still the one parsed), a placeholder such as `<your run folder>` is
 filled in, and the Jupyter server is stopped once it serves. A file of its own, handed out first: most of
-its time is pip waiting on the package indexes (from 140 s to over 500 s here), while the other worker
-runs the rest.
+its time is pip waiting on the package indexes, while the other worker runs the rest.
 """
 
 import json

@@ -1,6 +1,6 @@
 """The CQL paper's early-stopping heuristic, measured: "look at peak average Q-value before decline".
 
-    python tools/cql_q_peak.py            # notebooks/cql_q_peak.json (notebook 5 reads it); about 25 min
+    python tools/cql_q_peak.py            # notebooks/cql_q_peak.json (notebook 5 reads it)
 
 Trains CQL on the full routes' training split (the validation tenth held out) at each of ALPHAS over SEEDS,
 saving the critics every EVAL_EVERY steps. For every checkpoint: the average of min(Q1, Q2)(s, a) over the

@@ -1,6 +1,6 @@
 """The lecture's central result in one command: BC, filtered BC, AWR and IQL on the stitching maze.
 
-    python -m offrl.demo                       # what `make demo` runs: one seed, about 2 minutes on 2 cores
+    python -m offrl.demo                       # what `make demo` runs: one seed
     python -m offrl.demo --seeds 0 1 2         # the same claim on three seeds
     python -m offrl.demo --algos all --datasets offrl/pointmaze-medium-stitch-v0 offrl/pointmaze-medium-routes-v0
                                                # every method on both datasets (`make demo-all`)

@@ -58,8 +58,8 @@ ALGOS = {
     "bcq": ("bcq", "BCQ", "BCQConfig", {}),
 }
 # One torch thread by default: idle, a second thread gains little at the kit's sizes, and when another job
-# keeps the cores busy (a laptop with a browser open) two threads wait on each other and run 10x or more
-# slower than one (`make bench` measures both).
+# keeps the cores busy (a laptop with a browser open) two threads wait on each other and run many times
+# slower than one (`make bench` measures both: docs/benchmarks.md).
 DEFAULT_THREADS = 1
 DEFAULT_STEPS = 15_000  # the reference curves' budget: a default run is comparable with them
 PROGRESS_EVERY = 100  # steps between a run's reports to `train_many`'s progress bar
