@@ -1,6 +1,6 @@
 """Helpers for the notebooks: quick or full mode, training runs as curves, figures saved as PNG.
 
-    OFFRL_QUICK=1      run every experiment short, on one seed (what CI does; a few minutes in all)
+    OFFRL_QUICK=1      run every experiment short, on one seed (what CI does)
     OFFRL_IMPL=...     which student files the notebooks use: `assignment` (yours, the default), `solutions`
                        (the instructors' reference) or a folder
 
