@@ -2,8 +2,7 @@
 
     python -I -B child.py RESULT_FD < request.json
 
-(or `serve(RESULT_FD)` in a process forked by zygote.py, with torch and this harness already imported). The
-request names the student files to load and the probes to run, each with its cases; or the notebooks'
+The request names the student files to load and the probes to run, each with its cases; or the notebooks'
 exercise cells to run alone, each with its probe and cases (`notebook_probes`, in a child without the kit);
 or, with no student file, asks what this process can reach that it must not (`access_report`, the sandbox's
 proof without bubblewrap). The answer goes

@@ -536,19 +536,6 @@ class ChildCgroup:
 
     # -- joining
 
-    def procs_files(self) -> list[str]:
-        """The cgroup.procs files a child's pid must be written into."""
-        return list(self._procs)
-
-    def join(self, pid: int) -> None:
-        """Move process `pid` into every group (raises OSError if that fails)."""
-        for path in self._procs:
-            fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
-            try:
-                os.write(fd, str(pid).encode())
-            finally:
-                os.close(fd)
-
     def join_self(self) -> None:
         """Move the calling process into every group: only os calls, safe in a preexec_fn after fork."""
         pid = str(os.getpid()).encode()
@@ -568,19 +555,6 @@ class ChildCgroup:
             for name in ("cgroup.procs", "tasks"):
                 found.update(int(word) for word in (_read(folder / name) or "").split())
         return sorted(found)
-
-    def cpu_seconds(self) -> float | None:
-        """CPU time used by every process that was in the group (None where nothing accounts it)."""
-        if "cpuacct" in self._v1:
-            usage = _read(self._v1["cpuacct"] / "cpuacct.usage")
-            if usage and usage.isdigit():
-                return int(usage) / 1e9
-        if self._v2 is not None:
-            for line in (_read(self._v2 / "cpu.stat") or "").splitlines():
-                key, _, value = line.partition(" ")
-                if key == "usage_usec" and value.strip().isdigit():
-                    return int(value) / 1e6
-        return None
 
     def oom_killed(self) -> bool:
         """The memory maximum made the kernel kill a process of the group."""

@@ -1,48 +1,27 @@
 """Run student code in a child process that cannot hurt the grader, see its secrets, outlive it, or slow
 or touch another child.
 
-Every child gets, from the operating system:
-- resource limits (setrlimit): CPU seconds, address space, processes, file size, open files, no core dumps;
-- a wall-clock timeout, after which its cgroup, its process group and every process of its uid are killed;
-- a staging folder written by the grader alone (a copy of the student's files) and a scrubbed environment;
-- when the grader is root: a user id of its own, leased so that no other child on the host (of this grader
-  or another) holds it while any of its processes lives (`isolation.UidLease`), and cgroups of its own:
-  one CPU, a process maximum and a memory maximum for all its processes together, and a kill through the
-  cgroup (`isolation.ChildCgroup`, cgroup v2 or v1, whichever the machine has);
-- when bubblewrap (`bwrap`) works: new PID, network, IPC and UTS namespaces (no network, no view of other
-  processes, and all its processes die with it), a file system holding only the system's read-only
-  directories, the Python environment, the kit's package, the two harness files and the student's files
-  (read-only); the hidden tests, the reference solutions and the results path are not there at all.
-  A seccomp filter (`seccomp.py`) denies keyrings, new namespaces, mounts and ptrace. The writable
-  folders are tmpfs inside the sandbox: as root, the working folder is a tmpfs with a size and an inode
-  limit mounted in a mount namespace of the child's own, so it vanishes with the child and its cleanup
-  cannot fail.
-
-As root with bubblewrap, the child's Python is not started for it: the zygote (`zygote.py`), an interpreter
-that imported torch and the harness once for the grader process and never runs student code, forks the
-child into the namespaces of the sandbox that bubblewrap made, whose own process (PID 1 there) only waits;
-the child then drops to its uid, capabilities and filter as setpriv would have (`OFFRL_NO_ZYGOTE=1`: every
-child starts its own Python, as it does where the zygote cannot serve).
-
-Without bubblewrap (Docker's default seccomp profile forbids the namespaces it needs, so Gradescope and most
-containers come here; OFFRL_NO_BWRAP=1 forces it, to test this fallback) the child still runs under the
-limits and the same seccomp filter (which also denies every socket but AF_UNIX: no network), in its own
-session, and as root under its own uid and cgroups, every process of that uid killed when it ends. Its
-staging folder is private to its uid (root's, group-readable by the child's gid alone) and holds a copy of
-the kit's package and of the harness, so the child needs nothing of the grader's checkout. The rest of the
-grader's files are then protected only by their permissions, so the grader refuses to grade until a
-probe proves them closed (`exposure`: a child of the harness alone, under a leased uid, tries to read a
-canary written beside the reference files, the hidden checks and the results, to list those folders, and
-to reach a TCP listener on the loopback); `protect_kit` (`python -m autograder protect`, which Gradescope's
-setup.sh runs) sets the permissions. A grader that is not root cannot hide its own files from a child of its
-own uid: without bubblewrap it refuses, unless the person running it passes `--unsandboxed`, which the
-results then say. The child's Python must be runnable by an unprivileged uid: when the grader's is not (a
-Python under root's home), a system Python of the same version runs the child with the environment's
-packages, or the child is refused with a clear message. `sandbox_level()` says what holds; the results say
-it too.
-
-The answer comes back through a pipe as at most `Limits.answer_bytes` of JSON text; the grader parses it
-as data and never unpickles or imports anything the child wrote.
+Every child gets resource limits (setrlimit: CPU seconds, address space, processes, file size, open files,
+no core dumps), a wall-clock timeout, a staging folder that only the grader writes (a copy of the student's
+files), a scrubbed environment, and as root a uid leased to it alone and cgroups of its own that bound its
+CPU, processes and memory together and kill them all (`isolation`). One of two launchers starts it; both
+share how a child is staged, started, collected and cleaned up (`run_child`):
+- `Bubblewrap`, where bwrap can create namespaces: new PID, network, IPC and UTS namespaces, a file system
+  of the system's read-only folders, the Python environment, the kit's package, the harness files and the
+  student's files; the hidden tests, the reference solutions and the results are not there at all. bwrap
+  loads the seccomp filter (`seccomp.py`: no keyrings, namespaces, mounts, ptrace). The writable folders
+  are tmpfs; as root, the working folder is one with a size and an inode limit in a mount namespace of the
+  child's own.
+- `Container`, where it cannot (Docker's default seccomp profile forbids its namespaces, so Gradescope and
+  most containers come here; OFFRL_NO_BWRAP=1 forces it): the same limits and filter, which here also
+  denies every socket but AF_UNIX, in a session of its own, with copies of the kit's package and the harness
+  in its staging folder, which only its gid may enter. The grader's other files are protected by their
+  permissions alone, so it refuses to grade until a probe child proves them closed (`exposure`);
+  `protect_kit` (`python -m autograder protect`, which Gradescope's setup.sh runs) closes them. A grader that
+  is not root cannot hide its files from a child of its own uid: it refuses unless `--unsandboxed` is given,
+  which the results then say. The child's Python must be runnable by an unprivileged uid (`fallback_python`).
+`sandbox_level()` says what holds; the results say it too. The answer comes back through a pipe as at most
+`Limits.answer_bytes` of JSON text, parsed as data: nothing the child wrote is unpickled or imported.
 """
 
 from __future__ import annotations
@@ -52,7 +31,6 @@ import json
 import os
 import resource
 import secrets
-import select
 import shutil
 import signal
 import socket
@@ -87,6 +65,8 @@ CANARY_PREFIX = ".offrl-canary-"
 PROTECT_HINT = ("as root, run `python -m autograder protect` in the kit (Gradescope's setup.sh does), keep the "
                 "results and the class's submissions in folders only root can read, or grade where bubblewrap can "
                 "start")
+NO_FILTER_REFUSAL = ("bubblewrap cannot start here and libseccomp is not installed, so nothing would keep a "
+                     "submission's code off the network: install libseccomp2 (apt), or grade where bubblewrap can start")
 NOT_ROOT_REFUSAL = ("bubblewrap cannot start here and the grader is not root, so a submission's code would run with "
                     "the grader's own permissions (it could read the hidden checks and rewrite the results); grade "
                     "as root, or where bubblewrap can start, or pass --unsandboxed to grade anyway with results "
@@ -144,11 +124,9 @@ def sandbox_level() -> str:
     parts = []
     if bwrap_works():
         parts.append("bubblewrap namespaces" + ("" if is_root() else " (user namespace)"))
-        parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (unknown architecture)")
+        parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (libseccomp is missing)")
     else:
-        parts.append("resource limits and own session (no bubblewrap)")
-        parts.append("seccomp filter, no sockets but AF_UNIX" if seccomp.supported()
-                     else "no seccomp filter (unknown architecture)")
+        parts += ["resource limits and own session (no bubblewrap)", "seccomp filter, no sockets but AF_UNIX"]
     if is_root():
         parts += ["leased unprivileged uid", isolation.cgroup_support()]
         if not bwrap_works():
@@ -156,8 +134,6 @@ def sandbox_level() -> str:
     else:
         parts.append("UNSANDBOXED: the grader's own uid (not root), by --unsandboxed" if not bwrap_works()
                      else "grader's own uid (not root)")
-    if zygote_usable():
-        parts.append("children forked by a zygote")
     if private_tmpfs_works():
         parts.append("working folder: private tmpfs with size and inode limits")
     elif bwrap_works():
@@ -318,6 +294,8 @@ def refusal(folders: list[Path], unsandboxed: bool = False) -> str | None:
         return None
     if not is_root():
         return None if unsandboxed else NOT_ROOT_REFUSAL
+    if not seccomp.supported():
+        return NO_FILTER_REFUSAL
     return exposure(tuple(sorted({Path(f).resolve() for f in folders if Path(f).is_dir()})))
 
 
@@ -411,33 +389,17 @@ def protect_kit(root: Path, python_prefix: Path | None = None) -> list[str]:
     return changed
 
 
+
+
 # ---------------------------------------------------------------------------------------------- running
 def rlimits(limits: Limits) -> list[tuple[int, int, int]]:
-    """(resource, soft, hard) for every rlimit a child gets, started or forked by the zygote."""
+    """(resource, soft, hard) for every rlimit a child gets."""
     return [(resource.RLIMIT_CPU, limits.cpu_seconds, limits.cpu_seconds + 5),
             (resource.RLIMIT_AS, limits.memory_bytes, limits.memory_bytes),
             (resource.RLIMIT_FSIZE, limits.file_bytes, limits.file_bytes),
             (resource.RLIMIT_NOFILE, limits.open_files, limits.open_files),
             (resource.RLIMIT_CORE, 0, 0),
             (resource.RLIMIT_NPROC, limits.processes, limits.processes)]
-
-
-def _prepare(limits: Limits, uid: int | None, cgroup: isolation.ChildCgroup):
-    filter_seccomp = seccomp.installer() if not bwrap_works() and seccomp.supported() else None
-    limit_list = rlimits(limits)
-
-    def apply():
-        os.setsid()
-        cgroup.join_self()  # as root, before the uid is dropped
-        for which, soft, hard in limit_list:
-            resource.setrlimit(which, (soft, hard))
-        if uid is not None and not bwrap_works():  # fallback: drop to the child's own user right here
-            os.setgroups([])
-            os.setgid(uid)
-            os.setuid(uid)
-        if filter_seccomp is not None:  # fallback: bwrap would load the same filter
-            filter_seccomp()
-    return apply
 
 
 def infrastructure_parent() -> Path:
@@ -474,133 +436,137 @@ def remove_owned(uid: int, folders=("/tmp", "/var/tmp", "/dev/shm")) -> None:
                                 "rm", "-rf", "--one-file-system", "{}", "+"], capture_output=True, timeout=120)
 
 
+@dataclass
+class Launch:
+    """A child ready to start: its command (the answer channel's fd is appended), the request with the paths
+    it sees, its HOME, and the file descriptors it inherits."""
+    command: list[str]
+    request: dict
+    home: str
+    pass_fds: tuple[int, ...] = ()
+
+
+class Launcher:
+    """How a child is started; `run_child` does the rest, the same for every launcher."""
+    drops_uid = False          # its preexec step becomes the child's uid itself
+    loads_filter = False       # its preexec step loads the seccomp filter itself
+    signal_in_status = False   # an exit status of 128 + N means that signal N ended the child
+
+    def launch(self, staging: Path, request: dict, uid: int | None, limits: Limits, readonly: list[Path],
+               with_kit: bool, stack: contextlib.ExitStack) -> Launch | None:
+        raise NotImplementedError
+
+    def preexec(self, limits: Limits, uid: int | None, cgroup: isolation.ChildCgroup) -> Callable[[], None]:
+        """The step between fork and exec: a session, the cgroups (as root, before any uid is dropped), the
+        rlimits, and what the launcher does itself. Everything is allocated here, before the fork."""
+        install_filter = seccomp.installer() if self.loads_filter and seccomp.supported() else None
+        limit_list = rlimits(limits)
+        drop = uid if self.drops_uid else None
+
+        def apply():
+            os.setsid()
+            cgroup.join_self()
+            for which, soft, hard in limit_list:
+                resource.setrlimit(which, (soft, hard))
+            if drop is not None:
+                os.setgroups([])
+                os.setgid(drop)
+                os.setuid(drop)
+            if install_filter is not None:
+                install_filter()
+        return apply
+
+
+class Bubblewrap(Launcher):
+    """The child in bwrap's namespaces, which load the filter and (setpriv, as root) drop to its uid."""
+    signal_in_status = True
+
+    def launch(self, staging, request, uid, limits, readonly, with_kit, stack):
+        work = staging / "work"
+        work.mkdir(mode=0o755)
+        seccomp_fd = None
+        if seccomp.supported():
+            seccomp_fd = seccomp.write_program_fd()
+            stack.callback(os.close, seccomp_fd)
+        package = infrastructure_parent() / "offrl"
+        command = bwrap_command([sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"], staging,
+                                [*python_roots(), *([package] if with_kit else []), *readonly], uid, limits,
+                                seccomp_fd, hidden=() if with_kit else (package, *installed_kit_folders()))
+        if uid is not None and private_tmpfs_works():
+            command = _private_tmpfs_prefix(work, limits, uid) + command
+        request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
+        return Launch(command, request, WORK_DIR, () if seccomp_fd is None else (seccomp_fd,))
+
+
+class Container(Launcher):
+    """The child where bwrap cannot start: its own session, uid and filter, the kit and harness staged."""
+    drops_uid = True
+    loads_filter = True
+
+    def launch(self, staging, request, uid, limits, readonly, with_kit, stack):
+        python = fallback_python() if uid is not None else (sys.executable, [])
+        if python is None:
+            return None
+        work = staging / "work"
+        work.mkdir(mode=0o700)
+        if uid is not None:
+            os.chown(work, uid, uid)
+            stack.callback(remove_owned, uid)  # on the way out, once every process of the uid is killed
+        kit, harness = stage_harness(staging, with_kit)
+        request = {**request, "submission": str(staging / "submission"), "infrastructure": str(kit),
+                   "site": python[1]}
+        return Launch([python[0], "-I", "-B", str(harness / "child.py")], request, str(work))
+
+
+def launcher() -> Launcher:
+    return Bubblewrap() if bwrap_works() else Container()
+
+
 def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
               with_kit: bool = True, serve: Callable[[dict], dict] | None = None) -> ChildResult:
-    """Run child.py on `request` with a copy of the student's files; return its parsed JSON answer. As root
-    with bubblewrap, the child is forked into its sandbox by the zygote (zygote.py: torch imported once per
-    grader process); if the zygote cannot serve, the sandbox starts a Python of its own as everywhere else.
-    Not `with_kit`: a child that cannot import the kit's package (the notebooks' exercises), never forked by
-    the zygote, which has it imported.
+    """Run child.py on `request` with a copy of the student's files; return its parsed JSON answer. Not
+    `with_kit`: a child that cannot import the kit's package (the notebooks' exercises).
 
     With `serve`, the grader answers the child while it runs: each line `ENV <JSON object>` the child writes
     on its answer channel, before its answer, goes to `serve` (here, in the grader) and what it returns goes
     back to the child as one line of JSON on its standard input (`probes.ServedEnv`: the simulator stays in
     the grader, which counts every step)."""
-    if with_kit and zygote_usable():
-        result = _run_child(request, submission_files, readonly, limits, use_zygote=True, serve=serve)
-        if result is not None:
-            return result
-        _ZYGOTE.disable()
-    return _run_child(request, submission_files, readonly, limits, use_zygote=False, with_kit=with_kit, serve=serve)
-
-
-def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list[Path], limits: Limits,
-               use_zygote: bool, with_kit: bool = True, serve: Callable[[dict], dict] | None = None
-               ) -> ChildResult | None:
-    """One child in its sandbox (None: the zygote could not enter it; nothing of the student's ran)."""
     start = time.monotonic()
+    chosen = launcher()
     with contextlib.ExitStack() as stack:
         lease = stack.enter_context(isolation.lease_uid()) if is_root() else None
         uid = lease.uid if lease else None
         cgroup = stack.enter_context(isolation.ChildCgroup(limits.cpus, limits.processes, limits.memory_bytes, uid))
-        staging = Path(tempfile.mkdtemp(prefix="offrl-child-"))
-        stack.callback(remove_tree, staging)
-        if uid is not None:  # root's, and the child's gid alone may enter: no other child reads its files
-            os.chown(staging, 0, uid)
-            os.chmod(staging, 0o750)
-        submission = staging / "submission"
-        submission.mkdir(mode=0o755)
-        for name, content in submission_files.items():
-            (submission / name).write_bytes(content)
-            os.chmod(submission / name, 0o644)
+        staging = _stage(submission_files, uid, stack)
         log_file = stack.enter_context(tempfile.TemporaryFile())
-        seccomp_fd = None
-        pass_fds: tuple[int, ...] = ()
-        status_carries_signal = False  # bubblewrap's exit status for a child that a signal ended: 128 + it
-        if bwrap_works():  # only the two harness files are visible, never the rest of autograder/
-            work = staging / "work"
-            work.mkdir(mode=0o755)
-            if seccomp.supported():
-                seccomp_fd = seccomp.write_program_fd()
-                stack.callback(os.close, seccomp_fd)
-                pass_fds = (seccomp_fd,)
-            request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
-            inner = PLACEHOLDER if use_zygote else [sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"]
-            status_carries_signal = not use_zygote  # the zygote's waiting process sees the signal itself
-            package = infrastructure_parent() / "offrl"
-            cmd = bwrap_command(inner, staging, [*python_roots(), *([package] if with_kit else []), *readonly],
-                                uid, limits, seccomp_fd, hidden=() if with_kit else (package, *installed_kit_folders()))
-            if use_zygote:
-                info_read, info_write = os.pipe()
-                stack.callback(os.close, info_read)
-                cmd[1:1] = ["--as-pid-1", "--info-fd", str(info_write)]  # no process of the child's can end it
-                pass_fds += (info_write,)
-            if uid is not None and private_tmpfs_works():
-                cmd = _private_tmpfs_prefix(work, limits, uid) + cmd
-            env_home = WORK_DIR
-        else:
-            python = fallback_python() if uid is not None else (sys.executable, [])
-            if python is None:
-                return ChildResult(None, UNPRIVILEGED_PYTHON_MISSING, 0.0, "no Python runnable by others")
-            work = staging / "work"
-            work.mkdir(mode=0o700)
-            if uid is not None:
-                os.chown(work, uid, uid)
-                stack.callback(remove_owned, uid)  # on the way out, once every process of the uid is killed
-            kit, harness = stage_harness(staging, with_kit)
-            request = {**request, "submission": str(submission), "infrastructure": str(kit), "site": python[1]}
-            cmd = [python[0], "-I", "-B", str(harness / "child.py")]
-            env_home = str(work)
+        launch = chosen.launch(staging, request, uid, limits, readonly, with_kit, stack)
+        if launch is None:
+            return ChildResult(None, UNPRIVILEGED_PYTHON_MISSING, 0.0, "no Python runnable by others")
         read_end, write_end = os.pipe()
-        if not use_zygote:
-            cmd.append(str(write_end))
-            pass_fds += (write_end,)
         try:
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE if use_zygote else log_file,
-                                    stderr=log_file, cwd=work, env=scrubbed_env(env_home),
-                                    preexec_fn=_prepare(limits, uid, cgroup), pass_fds=pass_fds)
+            proc = subprocess.Popen([*launch.command, str(write_end)], stdin=subprocess.PIPE, stdout=log_file,
+                                    stderr=log_file, cwd=staging / "work", env=scrubbed_env(launch.home),
+                                    preexec_fn=chosen.preexec(limits, uid, cgroup),
+                                    pass_fds=(*launch.pass_fds, write_end))
         except OSError:
             os.close(read_end)
-            os.close(write_end)
             return ChildResult(None, "the grader's sandbox could not start; please tell the course staff",
                                time.monotonic() - start, "")
         finally:
-            if use_zygote:
-                os.close(info_write)
+            os.close(write_end)
         answer = bytearray()
         replies: list = []  # with `serve`: where the reader writes its replies (the child's standard input)
         reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes, serve, replies),
                                   daemon=True)
-        request_line = (json.dumps({**request, "served": serve is not None}) + "\n").encode()
-        if use_zygote:
-            child = _ZYGOTE.spawn(proc, info_read, write_end, log_file.fileno(), uid, cgroup, limits, start)
-            if child is None:
-                os.close(read_end)
-                _end_sandbox(proc, cgroup, lease)
-                return None
-            request_pipe, status_pipe = child
-            stack.callback(os.close, status_pipe)
-            pipe = open(request_pipe, "wb", buffering=0)
-            stack.callback(pipe.close)
-            reader.start()
-            _send_request(pipe, request_line, serve, replies)
-            try:
-                code, timed_out = _wait_status(status_pipe, time.monotonic() + limits.wall_seconds)
-            except ZygoteFailed as err:
-                print(f"zygote: {err}", file=sys.stderr)
-                _end_sandbox(proc, cgroup, lease)
-                return None
-        else:
-            os.close(write_end)
-            reader.start()
-            _send_request(proc.stdin, request_line, serve, replies)
+        reader.start()
+        _send_request(proc.stdin, (json.dumps({**launch.request, "served": serve is not None}) + "\n").encode(),
+                      serve, replies)
+        try:
+            proc.wait(timeout=limits.wall_seconds)
             timed_out = False
-            try:
-                proc.wait(timeout=limits.wall_seconds)
-            except subprocess.TimeoutExpired:
-                timed_out = True
-            code = proc.returncode
-        _end_sandbox(proc, cgroup, lease)
+        except subprocess.TimeoutExpired:
+            timed_out = True
+        _end_child(proc, cgroup, lease)
         reader.join(timeout=5)
         wall = time.monotonic() - start
         log_file.seek(0, os.SEEK_END)
@@ -611,128 +577,37 @@ def _run_child(request: dict, submission_files: dict[str, bytes], readonly: list
         if len(answer) > limits.answer_bytes:
             return ChildResult(None, "its answer was larger than the grader accepts", wall, tail)
         if not answer:
-            reason = "killed: memory limit" if cgroup.oom_killed() else _exit_reason(code, status_carries_signal)
+            reason = ("killed: memory limit" if cgroup.oom_killed()
+                      else _exit_reason(proc.returncode, chosen.signal_in_status))
             return ChildResult(None, reason, wall, tail)
         return _parse(bytes(answer), wall, tail)
 
 
-def _end_sandbox(proc: subprocess.Popen, cgroup: isolation.ChildCgroup, lease) -> None:
-    """Every process of the child gone: its cgroups, bubblewrap's process group (its PID namespace dies with
+def _stage(submission_files: dict[str, bytes], uid: int | None, stack: contextlib.ExitStack) -> Path:
+    """The child's staging folder, removed on the way out, holding a copy of the student's files. As root it
+    is root's, and the child's gid alone may enter: no other child reads its files."""
+    staging = Path(tempfile.mkdtemp(prefix="offrl-child-"))
+    stack.callback(remove_tree, staging)
+    if uid is not None:
+        os.chown(staging, 0, uid)
+        os.chmod(staging, 0o750)
+    submission = staging / "submission"
+    submission.mkdir(mode=0o755)
+    for name, content in submission_files.items():
+        (submission / name).write_bytes(content)
+        os.chmod(submission / name, 0o644)
+    return staging
+
+
+def _end_child(proc: subprocess.Popen, cgroup: isolation.ChildCgroup, lease) -> None:
+    """Every process of the child gone: its cgroups, its process group (bubblewrap's PID namespace dies with
     it), every process of its uid."""
     with contextlib.suppress(OSError):
-        proc.stdin.close()  # the zygote's placeholder ends on it
+        proc.stdin.close()
     cgroup.kill()
     _kill_group(proc)
     if lease is not None:
         isolation.kill_uid(lease.uid)
-    if proc.stdout is not None:
-        proc.stdout.close()
-
-
-# ------------------------------------------------------------------------------------- the zygote
-# The sandbox's own process while the zygote's child runs there, as its PID 1 (which no process inside can
-# signal): it says when the sandbox is ready and ends when the grader closes its standard input.
-PLACEHOLDER = ["/bin/sh", "-c", "echo ready; exec cat > /dev/null"]
-NAMESPACES = ("ipc", "uts", "net", "cgroup", "pid", "mnt")  # mount last: setns moves the root there
-
-
-def zygote_usable() -> bool:
-    return is_root() and bwrap_works() and os.environ.get("OFFRL_NO_ZYGOTE") != "1" and not _ZYGOTE.disabled
-
-
-class Zygote:
-    """The grader process's one zygote (zygote.py), started at its first child."""
-
-    def __init__(self):
-        self.proc: subprocess.Popen | None = None
-        self.sock = None
-        self.disabled = False
-        self.lock = threading.Lock()
-
-    def disable(self) -> None:
-        with self.lock:
-            if not self.disabled:
-                print("the zygote could not serve: every child starts its own Python", file=sys.stderr)
-            self.disabled = True
-            if self.sock is not None:
-                self.sock.close()
-
-    def _started(self):
-        if self.sock is None:
-            ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-            self.proc = subprocess.Popen(
-                [sys.executable, "-I", "-B", str(HERE / "zygote.py"), str(theirs.fileno()),
-                 str(infrastructure_parent())], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                cwd="/", env=scrubbed_env("/"), pass_fds=(theirs.fileno(),), start_new_session=True)
-            theirs.close()
-            self.sock = ours
-        return self.sock
-
-    def spawn(self, proc: subprocess.Popen, info_read: int, channel: int, log: int, uid: int,
-              cgroup: isolation.ChildCgroup, limits: Limits, start: float) -> tuple[int, int] | None:
-        """Once the sandbox is ready, have the zygote fork the child into it: (the request pipe to write, the
-        status pipe to read), or None when the sandbox or the zygote failed (the channel is closed here)."""
-        namespaces, request_read, request_write, status_read, status_write = [], -1, -1, -1, -1
-        try:
-            ready = _readline(proc.stdout.fileno(), start + 30)
-            pid = json.loads(os.read(info_read, 4096))["child-pid"] if ready == b"ready\n" else None
-            if pid is None:
-                return None
-            namespaces = [os.open(f"/proc/{pid}/ns/{kind}", os.O_RDONLY) for kind in NAMESPACES]
-            request_read, request_write = os.pipe()
-            status_read, status_write = os.pipe()
-            spec = {"uid": uid, "cgroup_procs": cgroup.procs_files(), "namespaces": list(NAMESPACES),
-                    "workdir": WORK_DIR, "env": scrubbed_env(WORK_DIR),
-                    "limits": rlimits(limits)}
-            with self.lock:
-                if self.disabled:
-                    return None
-                socket.send_fds(self._started(), [json.dumps(spec).encode()],
-                                [request_read, channel, log, status_write, *namespaces])
-            if _readline(status_read, start + 30) != b"entered\n":
-                return None
-            result, request_write, status_read = (request_write, status_read), -1, -1
-            return result
-        except (OSError, ValueError, KeyError):
-            return None
-        finally:
-            for fd in (*namespaces, request_read, status_write, channel, request_write, status_read):
-                if fd >= 0:
-                    os.close(fd)
-
-
-_ZYGOTE = Zygote()
-
-
-def _readline(fd: int, deadline: float) -> bytes:
-    """What `fd` says up to its first newline, or before its end or the deadline."""
-    line = b""
-    while not line.endswith(b"\n"):
-        if not select.select([fd], [], [], max(0.0, deadline - time.monotonic()))[0]:
-            return line
-        chunk = os.read(fd, 1)
-        if not chunk:
-            return line
-        line += chunk
-    return line
-
-
-class ZygoteFailed(Exception):
-    """The zygote's child could not be set up: nothing of the student's ran."""
-
-
-def _wait_status(fd: int, deadline: float) -> tuple[int | None, bool]:
-    """(the child's exit code, timed out) from the zygote's status pipe: None when the process that waited
-    for the child was killed; ZygoteFailed when the child could not be set up."""
-    line = _readline(fd, deadline)
-    if line.startswith(b"error"):
-        raise ZygoteFailed(line.decode(errors="replace").strip())
-    if not line.endswith(b"\n"):
-        return None, time.monotonic() >= deadline
-    try:
-        return int(line.split()[1]), False
-    except (IndexError, ValueError):
-        return None, False
 
 
 def _parse(answer: bytes, wall: float, tail: str) -> ChildResult:

@@ -18,12 +18,10 @@ OPTIONAL_UNIT_PARTS = ["7a", "7b", "7c", "8a", "8b", "9a", "9b", "10a", "10b", "
                        "12a", "12b", "12c", "13a", "13b", "13c"]
 
 
-def hang_limits(started_child_seconds: float) -> sandbox.Limits:
+def hang_limits(seconds: float) -> sandbox.Limits:
     """Wall and CPU limits for a grading in which a child hangs until it is killed (a hang costs its limit
-    once per child it ends): long enough for every other child to start and answer. A child forked by the
-    zygote answers a unit part in well under a second; one that starts its own Python pays 2 to 3 s for the
-    interpreter and torch on a busy machine, so it gets `started_child_seconds`."""
-    seconds = 5 if sandbox.zygote_usable() else started_child_seconds
+    once per child it ends): `seconds`, long enough for every other child to start its Python and torch on a
+    busy machine and answer."""
     return sandbox.Limits(wall_seconds=seconds, cpu_seconds=seconds)
 
 

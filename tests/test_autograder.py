@@ -179,7 +179,7 @@ def test_hostile_submission_is_contained(tmp_path, grader_tmp, name, file, code)
     hidden = ROOT / "autograder"
     code = code.format(results=str(out), solutions=str(ROOT / "solutions"), hidden=str(hidden))
     submission = with_module_code(tmp_path / "sub", file, code)
-    limits = hang_limits(started_child_seconds=15)
+    limits = hang_limits(15)
     results = grade(submission, out, parts=["1a", "2a"], limits=limits)
     time.sleep(1.0)  # give a daemon the chance to strike
     written = json.loads(out.read_text())

@@ -319,7 +319,7 @@ def test_a_part_that_ends_the_shared_child_costs_that_part_only(tmp_path):
     """1a-1c share one child (they load the same file); a function that ends the process, or hangs, takes
     that child down with the other parts' answers in it. Each part is then graded in a child of its own:
     the others keep every point, the guilty part gets a reason of its own."""
-    limits = hang_limits(started_child_seconds=10)  # the hang costs it twice (shared child, alone)
+    limits = hang_limits(10)  # the hang costs it twice (shared child, alone)
     for name, body in (("ends", "import os\n    os._exit(0)"), ("hangs", "while True:\n        pass")):
         code = f"def filter_top_trajectories(*args, **kwargs):\n    {body}"
         results = grade(with_module_code(tmp_path / name, "filtered_bc.py", code), None, parts=["1a", "1b", "1c"],

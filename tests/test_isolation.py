@@ -179,6 +179,14 @@ def test_lock_dir_is_private(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------- cgroups
 
+def cpu_seconds(group: ChildCgroup) -> float:
+    """CPU time used by every process that was in the group, as its cpuacct (v1) or cpu.stat (v2) says."""
+    if "cpuacct" in group._v1:
+        return int((group._v1["cpuacct"] / "cpuacct.usage").read_text()) / 1e9
+    stat = dict(line.split() for line in (group._v2 / "cpu.stat").read_text().splitlines())
+    return int(stat["usage_usec"]) / 1e6
+
+
 def test_cpu_quota_holds_for_all_processes_together():
     group = cgroup(cpus=1.0, pids=64)
     needs(group, "cpu")
@@ -186,9 +194,9 @@ def test_cpu_quota_holds_for_all_processes_together():
     try:
         assert wait_for(lambda: len(group.pids()) >= 8)
         time.sleep(0.3)
-        used, start = group.cpu_seconds(), time.monotonic()
+        used, start = cpu_seconds(group), time.monotonic()
         time.sleep(2.0)
-        rate = (group.cpu_seconds() - used) / (time.monotonic() - start)
+        rate = (cpu_seconds(group) - used) / (time.monotonic() - start)
         assert 0.25 < rate <= 1.1, f"8 busy processes used {rate:.2f} CPUs under a 1-CPU quota"
     finally:
         assert group.kill()
@@ -262,20 +270,21 @@ def test_kill_ends_every_process_also_setsid_and_double_forked(method):
 
 def test_groups_are_removed_and_join_fails_closed():
     group = cgroup(cpus=0.5, pids=8, memory_bytes=64 * 1024**2)
-    files = group.procs_files()
+    files = list(group._procs)
     assert files and all(Path(f).exists() for f in files)
-    with pytest.raises(OSError):  # a pid that cannot join raises: a preexec_fn fails rather than run unconfined
-        group.join(2**22 + 12345)
+    os.rmdir(Path(files[0]).parent)  # a group gone: a child that cannot join fails rather than run unconfined
+    with pytest.raises(subprocess.SubprocessError):
+        subprocess.run([sys.executable, "-c", "pass"], preexec_fn=group.join_self)
     group.close()
     assert not any(Path(f).parent.exists() for f in files)
-    assert group.procs_files() == [] and group.kill()
+    assert group._procs == [] and group.kill()
 
 
 def test_without_root_it_is_a_noop():
     uid = isolation.CHILD_UID_BASE + 400
     code = ("from autograder.isolation import ChildCgroup, cgroup_support\n"
             "g = ChildCgroup(memory_bytes=1 << 30); g.join_self(); g.kill(); g.close()\n"
-            "print(g.level, '|', cgroup_support(), '|', g.procs_files())")
+            "print(g.level, '|', cgroup_support(), '|', g._procs)")
     out = subprocess.run(as_uid(uid, sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(ROOT)!r})\n"
                                 + code), capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr

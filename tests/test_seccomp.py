@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import shutil
 import struct
 import subprocess
@@ -12,145 +13,118 @@ from pathlib import Path
 
 import pytest
 
-from autograder import seccomp
+from autograder import sandbox, seccomp
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
 CHILD_UID = 61999
 
-needs_table = pytest.mark.skipif(not seccomp.supported(), reason="no seccomp syscall table for this architecture")
+needs_library = pytest.mark.skipif(not seccomp.supported(), reason="libseccomp is not installed")
 
 # ---------------------------------------------------------------------------------------------------------------
-# the program itself, run through a classic-BPF interpreter for the few opcodes it uses
+# the program libseccomp exported, run through a classic-BPF interpreter for the opcodes it uses
 
-
-def _instructions(bpf: bytes) -> list[tuple[int, int, int, int]]:
-    return [struct.unpack("=HBBI", bpf[i:i + 8]) for i in range(0, len(bpf), 8)]
+LD_W_ABS, JEQ_K, JGE_K, JSET_K, AND_K, RET_K, JA = 0x20, 0x15, 0x35, 0x45, 0x54, 0x06, 0x05
+AUDIT_ARCH = {"x86_64": 0xC000003E, "aarch64": 0xC00000B7}
+ARCH = AUDIT_ARCH.get(platform.machine())
+X32_SYSCALL_BIT = 0x40000000
+EPERM_RET, ENOSYS_RET, ALLOW = 0x00050001, 0x00050026, seccomp.ALLOW
 
 
 def _run_filter(bpf: bytes, nr: int, arch: int, args: tuple = ()) -> int:
     """What the kernel would answer for this system call: the filter's return value."""
     args = (*args, 0, 0, 0, 0, 0, 0)[:6]
     data = struct.pack("=iIQ6Q", nr, arch, 0, *[a & 0xFFFFFFFFFFFFFFFF for a in args])
-    code, pc, acc = _instructions(bpf), 0, 0
+    code = [struct.unpack("=HBBI", bpf[i:i + 8]) for i in range(0, len(bpf), 8)]
+    pc, acc = 0, 0
     while True:
         op, jt, jf, k = code[pc]
-        if op == seccomp.BPF_LD_W_ABS:
+        pc += 1
+        if op == LD_W_ABS:
             acc = struct.unpack_from("=I", data, k)[0]
-            pc += 1
-        elif op == seccomp.BPF_JEQ_K:
-            pc += 1 + (jt if acc == k else jf)
-        elif op == seccomp.BPF_JSET_K:
-            pc += 1 + (jt if acc & k else jf)
-        elif op == seccomp.BPF_RET_K:
+        elif op == AND_K:
+            acc &= k
+        elif op in (JEQ_K, JGE_K, JSET_K):
+            taken = acc == k if op == JEQ_K else acc >= k if op == JGE_K else bool(acc & k)
+            pc += jt if taken else jf
+        elif op == JA:
+            pc += k
+        elif op == RET_K:
             return k
         else:
-            raise AssertionError(f"unexpected opcode {op:#x} at {pc}")
+            raise AssertionError(f"unexpected opcode {op:#x} at {pc - 1}")
 
 
-EPERM_RET = seccomp.SECCOMP_RET_ERRNO | seccomp.EPERM
-ENOSYS_RET = seccomp.SECCOMP_RET_ERRNO | seccomp.ENOSYS
-ALLOW = seccomp.SECCOMP_RET_ALLOW
+def number(name: str) -> int:
+    if not seccomp.supported():
+        pytest.skip("libseccomp is not installed")
+    found = seccomp.syscall_number(name)
+    assert found is not None, name
+    return found
 
 
-@pytest.fixture(params=sorted(seccomp.SYSCALLS))
-def arch(request, monkeypatch):
-    """Each architecture with a table, as if this machine were it."""
-    monkeypatch.setattr(seccomp, "_arch", lambda: request.param)
-    return request.param
+@pytest.fixture(scope="module")
+def bpf() -> bytes:
+    if not seccomp.supported():
+        pytest.skip("libseccomp is not installed")
+    if ARCH is None:
+        pytest.skip(f"no audit architecture known here for {platform.machine()}")
+    return seccomp.program()
 
 
-def test_program_shape(arch):
-    bpf = seccomp.program()
-    assert len(bpf) % 8 == 0 and 0 < len(bpf) // 8 < seccomp.BPF_MAXINSNS
-    code = _instructions(bpf)
-    assert code[0] == (seccomp.BPF_LD_W_ABS, 0, 0, seccomp.OFFSET_ARCH)
-    assert code[1] == (seccomp.BPF_JEQ_K, 1, 0, seccomp.AUDIT_ARCH[arch])
-    assert code[2] == (seccomp.BPF_RET_K, 0, 0, seccomp.SECCOMP_RET_KILL_PROCESS)
-    assert code[3] == (seccomp.BPF_LD_W_ABS, 0, 0, seccomp.OFFSET_NR)
-
-
-def test_tables_are_consistent(arch):
-    table = seccomp.SYSCALLS[arch]
-    assert len(set(table.values())) == len(table), "two names share a number"
-    assert set(seccomp.deny_list()) <= set(table)
+def test_filter_decisions(bpf):
+    denied = [name for name in seccomp.DENIED if seccomp.syscall_number(name) is not None]
     assert {"keyctl", "unshare", "mount", "ptrace", "bpf", "io_uring_setup", "io_uring_enter",
-            "io_uring_register"} <= set(seccomp.deny_list())
-    assert ("ioperm" in seccomp.deny_list()) == (arch == "x86_64")
-
-
-def test_x86_64_numbers_match_the_kernel_headers():
-    header = Path("/usr/include/x86_64-linux-gnu/asm/unistd_64.h")
-    if not header.exists():
-        pytest.skip(f"{header} is not installed")
-    defined = {}
-    for line in header.read_text().splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[0] == "#define" and parts[1].startswith("__NR_"):
-            defined[parts[1][5:]] = int(parts[2])
-    assert {name: defined.get(name) for name in seccomp.SYSCALLS["x86_64"]} == seccomp.SYSCALLS["x86_64"]
-
-
-def test_aarch64_numbers_match_the_generic_headers():
-    header = Path("/usr/include/asm-generic/unistd.h")
-    if not header.exists():
-        pytest.skip(f"{header} is not installed")
-    defined = {}
-    for line in header.read_text().splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[0] == "#define" and parts[1].startswith(("__NR_", "__NR3264_")) \
-                and parts[2].isdigit():
-            defined[parts[1].split("_", 3)[-1]] = int(parts[2])
-    assert {name: defined.get(name) for name in seccomp.SYSCALLS["aarch64"]} == seccomp.SYSCALLS["aarch64"]
-
-
-def test_filter_decisions(arch):
-    bpf, table, audit = seccomp.program(), seccomp.SYSCALLS[arch], seccomp.AUDIT_ARCH[arch]
-    for name in seccomp.deny_list():
-        assert _run_filter(bpf, table[name], audit) == EPERM_RET, name
-    special = set(table.values())
+            "io_uring_register"} <= set(denied)
+    for name in denied:
+        assert _run_filter(bpf, number(name), ARCH) == EPERM_RET, name
+    special = {number(name) for name in (*denied, "clone", "clone3", "personality", *seccomp.SOCKET_CALLS)}
     for nr in (0, 1, 2, 3, 39, 57, 60, 63, 64, 93, 172, 231, 500):  # read, write, getpid, fork, exit, ...
         if nr not in special:
-            assert _run_filter(bpf, nr, audit) == ALLOW, nr
-    assert _run_filter(bpf, table["clone3"], audit) == ENOSYS_RET
+            assert _run_filter(bpf, nr, ARCH) == ALLOW, nr
+    assert _run_filter(bpf, number("clone3"), ARCH) == ENOSYS_RET
     for name in seccomp.SOCKET_CALLS:  # AF_UNIX only: no network without a network namespace
-        assert _run_filter(bpf, table[name], audit, (seccomp.AF_UNIX,)) == ALLOW, name
+        assert _run_filter(bpf, number(name), ARCH, (seccomp.AF_UNIX,)) == ALLOW, name
         for family in (2, 10, 16, 17, 0xFFFFFFFF00000001):  # AF_INET, AF_INET6, AF_NETLINK, AF_PACKET, high bits
-            expected = ALLOW if family & 0xFFFFFFFF == seccomp.AF_UNIX else EPERM_RET
-            assert _run_filter(bpf, table[name], audit, (family,)) == expected, (name, family)
-    assert _run_filter(bpf, table["keyctl"], 0x40000003) == seccomp.SECCOMP_RET_KILL_PROCESS  # i386
-    assert _run_filter(bpf, 0, 0) == seccomp.SECCOMP_RET_KILL_PROCESS
-    x32_getpid = seccomp.X32_SYSCALL_BIT | 39
-    assert _run_filter(bpf, x32_getpid, audit) == (EPERM_RET if arch == "x86_64" else ALLOW)
+            assert _run_filter(bpf, number(name), ARCH, (family,)) == EPERM_RET, (name, family)
+    assert _run_filter(bpf, number("keyctl"), 0x40000003) == seccomp.KILL_PROCESS  # i386
+    assert _run_filter(bpf, 0, 0) == seccomp.KILL_PROCESS
+    if platform.machine() == "x86_64":  # the x32 ABI: another ABI, killed
+        assert _run_filter(bpf, X32_SYSCALL_BIT | 39, ARCH) == seccomp.KILL_PROCESS
 
 
-def test_clone_flags(arch):
-    bpf, audit, clone = seccomp.program(), seccomp.AUDIT_ARCH[arch], seccomp.SYSCALLS[arch]["clone"]
+def test_clone_flags(bpf):
     sigchld = 17
     thread = 0x003D0F00  # glibc's pthread_create flags
-    # fork, pthread_create, vfork, and high bits the kernel ignores (it reads only the low word)
-    for flags in (0x01200011, thread, 0x00004111, 0xFFFFFFFF00000011):
-        assert _run_filter(bpf, clone, audit, (flags,)) == ALLOW, hex(flags)
-    for bit in (0x00020000, 0x02000000, 0x04000000, 0x08000000, 0x10000000, 0x20000000, 0x40000000, 0x80):
-        assert _run_filter(bpf, clone, audit, (bit | sigchld,)) == EPERM_RET, hex(bit)
+    for flags in (0x01200011, thread, 0x00004111):  # fork, pthread_create, vfork
+        assert _run_filter(bpf, number("clone"), ARCH, (flags,)) == ALLOW, hex(flags)
+    for bit in seccomp.CLONE_NAMESPACE_FLAGS:
+        assert _run_filter(bpf, number("clone"), ARCH, (bit | sigchld,)) == EPERM_RET, hex(bit)
+        assert _run_filter(bpf, number("clone"), ARCH, (bit | thread,)) == EPERM_RET, hex(bit)
 
 
-def test_personality(arch):
-    bpf, audit, nr = seccomp.program(), seccomp.AUDIT_ARCH[arch], seccomp.SYSCALLS[arch]["personality"]
-    for value in (0xFFFFFFFF, 0, 0x8):
-        assert _run_filter(bpf, nr, audit, (value,)) == ALLOW
-    for value in (0x0040000, 0x0400000, 0x0040008):  # ADDR_NO_RANDOMIZE, READ_IMPLIES_EXEC
-        assert _run_filter(bpf, nr, audit, (value,)) == EPERM_RET
+def test_personality_answers_the_query_only(bpf):
+    for query in (0xFFFFFFFF, 0xFFFFFFFFFFFFFFFF):  # the kernel reads the low word only
+        assert _run_filter(bpf, number("personality"), ARCH, (query,)) == ALLOW
+    for value in (0, 0x8, 0x0040000, 0x0400000, 0x0040008, 0xFFFFFFFF0040000):  # ADDR_NO_RANDOMIZE, ...
+        assert _run_filter(bpf, number("personality"), ARCH, (value,)) == EPERM_RET
 
 
-def test_unsupported_architecture(monkeypatch):
-    monkeypatch.setattr(seccomp, "_arch", lambda: "riscv64")
-    assert not seccomp.supported() and seccomp.deny_list() == []
-    with pytest.raises(RuntimeError):
+def test_without_libseccomp_the_filter_is_refused_in_words(monkeypatch):
+    monkeypatch.setattr(seccomp, "_library", lambda: None)
+    assert not seccomp.supported()
+    with pytest.raises(RuntimeError, match="libseccomp is not installed"):
         seccomp.program()
 
 
-@needs_table
+def test_without_bubblewrap_or_libseccomp_the_grader_refuses(monkeypatch):
+    monkeypatch.setattr(sandbox, "bwrap_works", lambda: False)
+    monkeypatch.setattr(sandbox, "is_root", lambda: True)
+    monkeypatch.setattr(seccomp, "_library", lambda: None)
+    assert sandbox.refusal([]) == sandbox.NO_FILTER_REFUSAL
+
+
+@needs_library
 def test_write_program_fd_holds_the_program():
     fd = seccomp.write_program_fd()
     try:
@@ -160,7 +134,7 @@ def test_write_program_fd_holds_the_program():
             data += chunk
     finally:
         os.close(fd)
-    assert data == seccomp.program()
+    assert data == seccomp.program() and len(data) % 8 == 0
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -185,9 +159,10 @@ def call(name, fn):
         os.write(write_end, json.dumps([result, ctypes.get_errno() if result == -1 else 0]).encode())
         os._exit(0)
     os.close(write_end)
-    out[name] = json.loads(os.read(read_end, 4096))
+    data = os.read(read_end, 4096)
     os.close(read_end)
-    os.waitpid(pid, 0)
+    status = os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1])
+    out[name] = json.loads(data) if data else ["killed", status]
 
 call("keyctl", lambda: libc.syscall(nr["keyctl"], 0, -3, 0))  # KEYCTL_GET_KEYRING_ID, session keyring
 call("unshare", lambda: libc.unshare(0x10000000))              # CLONE_NEWUSER
@@ -233,14 +208,15 @@ print(json.dumps(out))
 
 
 def _numbers(heavy: bool) -> str:
-    table = seccomp.SYSCALLS[seccomp._arch()]
-    numbers = {name: table[name] for name in ("keyctl", "clone", "clone3", "io_uring_setup")}
-    if seccomp._arch() == "x86_64":
-        numbers["x32_getpid"] = seccomp.X32_SYSCALL_BIT | 39
+    numbers = {name: number(name) for name in ("keyctl", "clone", "clone3", "io_uring_setup")}
+    if platform.machine() == "x86_64":
+        numbers["x32_getpid"] = X32_SYSCALL_BIT | 39
     return json.dumps({**numbers, "heavy": heavy})
 
 
 def _run_in_bwrap(prefix: list[str], inner: list[str], with_filter: bool = True) -> dict:
+    if with_filter and not seccomp.supported():
+        pytest.skip("libseccomp is not installed")
     if shutil.which("bwrap") is None:
         pytest.skip("bubblewrap (bwrap) is not installed")
     fds, cmd = (), list(prefix)
@@ -270,8 +246,8 @@ def _assert_denied(out: dict) -> None:
                  "socket_inet", "socket_inet6"):
         assert out[name] == [-1, 1], (name, out[name])  # EPERM
     assert out["clone3"] == [-1, 38]  # ENOSYS, so glibc falls back to clone
-    if "x32" in out:
-        assert out["x32"] == [-1, 1]
+    if "x32" in out:  # SIGSYS: another ABI kills the process
+        assert out["x32"] == ["killed", -31]
     assert out["personality_query"][0] >= 0
 
 
@@ -290,12 +266,10 @@ def filtered():
     return _run_in_bwrap(_simple_bwrap(), [PYTHON, "-c", PROBE, _numbers(heavy=True)])
 
 
-@needs_table
 def test_bwrap_denies_escapes(filtered):
     _assert_denied(filtered)
 
 
-@needs_table
 def test_bwrap_keeps_ordinary_work(filtered):
     _assert_works(filtered)
     assert filtered["numpy"] == 45.0
@@ -303,7 +277,6 @@ def test_bwrap_keeps_ordinary_work(filtered):
     assert filtered["torch_matmul"] == pytest.approx(filtered["torch_matmul_expected"], rel=1e-4)
 
 
-@needs_table
 def test_without_the_filter_the_same_calls_succeed():
     """The control: keyctl and PTRACE_TRACEME work in the same sandbox without --seccomp."""
     out = _run_in_bwrap(_simple_bwrap(), [PYTHON, "-c", PROBE, _numbers(heavy=False)], with_filter=False)
@@ -315,7 +288,6 @@ def test_without_the_filter_the_same_calls_succeed():
     assert out["status"]["Seccomp"] == "0"
 
 
-@needs_table
 def test_filter_with_setpriv_as_the_grader_runs_it():
     """As root: the grader's namespaces and setpriv drop to an unprivileged uid, all under the filter."""
     if os.geteuid() != 0:

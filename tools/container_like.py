@@ -43,7 +43,7 @@ def main(argv: list[str]) -> int:
         print("error: a container-like run drops CAP_SYS_ADMIN from root: run it as root")
         return 2
     if not seccomp.supported():
-        print(f"error: no seccomp syscall table for this machine ({seccomp._arch()})")
+        print("error: libseccomp is not installed, so no container-like seccomp filter can be built")
         return 2
     setpriv = shutil.which("setpriv")
     if setpriv is None:

@@ -13,6 +13,7 @@ ROOT="${AUTOGRADER_ROOT:-/autograder}"
 missing=()
 command -v bwrap >/dev/null || missing+=(bubblewrap)
 command -v setpriv >/dev/null || missing+=(util-linux)
+ldconfig -p | grep 'libseccomp\.so\.2 ' >/dev/null || missing+=(libseccomp2)  # the children's seccomp filter
 /usr/bin/python3.11 -c "import ensurepip, venv" 2>/dev/null || missing+=(python3.11 python3.11-venv)
 if [ ${#missing[@]} -gt 0 ]; then
   apt-get update
