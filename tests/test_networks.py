@@ -1,5 +1,6 @@
 """The given networks: shapes, log-probabilities, deterministic actions, independent twin critics."""
 
+import io
 import math
 
 import torch
@@ -74,22 +75,35 @@ def test_adam_steps_downhill():
     assert loss.item() < first
 
 
-def test_adam_is_torch_fused_adam_bit_for_bit():
-    """The kit's Adam against torch.optim.Adam(fused=True): the same parameters after every step, with a
-    parameter that gets no gradient (log_std: the loss uses only the mean) and the learning rate changed
-    between steps through param_groups (as the grader does)."""
+def test_adam_is_torch_fused_adam_and_resumes_from_its_state_dict():
+    """adam() is torch.optim.Adam on the fused kernel with torch's defaults: a run resumed from its saved
+    state_dict takes the same steps bit for bit, a parameter that gets no gradient (log_std: the loss uses only
+    the mean) stays put, and the learning rate may be changed between steps through param_groups (as the grader
+    does)."""
     torch.manual_seed(0)
-    ours, theirs = GaussianPolicy(3, 2, hidden=16), GaussianPolicy(3, 2, hidden=16)
-    theirs.load_state_dict(ours.state_dict())
-    opt_ours, opt_theirs = adam(ours, 1e-2), torch.optim.Adam(theirs.parameters(), lr=1e-2, fused=True)
+    net = GaussianPolicy(3, 2, hidden=16)
+    opt = adam(net, 1e-2)
+    assert isinstance(opt, torch.optim.Adam) and opt.defaults["fused"]
+    assert opt.defaults["betas"] == (0.9, 0.999) and opt.defaults["eps"] == 1e-8 and opt.defaults["weight_decay"] == 0
     x, y = torch.randn(32, 3), torch.rand(32, 2) * 2 - 1
-    for lr in (1e-2, 1e-2, 0.0, 3e-3, 3e-3):
-        for net, opt in ((ours, opt_ours), (theirs, opt_theirs)):
+
+    def train(net, opt, rates):
+        for lr in rates:
             opt.param_groups[0]["lr"] = lr
             opt.zero_grad()
             ((net.mean(x) - y) ** 2).mean().backward()
             opt.step()
-        assert ours.log_std.grad is None
-        for a, b in zip(ours.parameters(), theirs.parameters()):
-            assert torch.equal(a, b), lr
-    assert torch.equal(ours.log_std, torch.zeros(2))
+
+    train(net, opt, (1e-2, 1e-2, 0.0))
+    resumed = GaussianPolicy(3, 2, hidden=16)
+    resumed.load_state_dict(net.state_dict())
+    resumed_opt = adam(resumed, 1e-2)
+    saved = io.BytesIO()  # through a file, as a checkpoint: an in-memory state_dict shares its tensors
+    torch.save(opt.state_dict(), saved)
+    saved.seek(0)
+    resumed_opt.load_state_dict(torch.load(saved, weights_only=True))
+    train(net, opt, (3e-3, 3e-3))
+    train(resumed, resumed_opt, (3e-3, 3e-3))
+    assert net.log_std.grad is None and torch.equal(net.log_std, torch.zeros(2))
+    for a, b in zip(net.parameters(), resumed.parameters()):
+        assert torch.equal(a, b)

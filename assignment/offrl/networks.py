@@ -120,44 +120,7 @@ class TwinQ(nn.Module):
         return self(obs, act)[1]
 
 
-class Adam:
-    """Adam (Kingma & Ba, 2015) with torch's defaults, through the same fused kernel as
-    `torch.optim.Adam(params, lr, fused=True)` and with the same results, bit for bit.
-
-    torch.optim's bookkeeping around each step (hooks, grouping parameters by device and dtype, checks) costs
-    more than the step itself at the kit's network sizes; this class keeps only the kernel call. `zero_grad()`
-    and `step()` are used as with torch.optim; `param_groups[0]["lr"]` may be changed between steps. A
-    parameter with no gradient is skipped (its moments stay as they are), as in torch.optim.
-    """
-
-    def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
-        self.params = [p for p in params if p.requires_grad]
-        self.param_groups = [{"params": self.params, "lr": lr, "betas": betas, "eps": eps, "weight_decay": 0.0}]
-        self.exp_avg = [torch.zeros_like(p) for p in self.params]
-        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
-        self.step_count = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        for p in self.params:
-            if set_to_none:
-                p.grad = None
-            elif p.grad is not None:
-                p.grad.zero_()
-
-    @torch.no_grad()
-    def step(self) -> None:
-        live = [i for i, p in enumerate(self.params) if p.grad is not None]
-        if not live:
-            return
-        group = self.param_groups[0]
-        steps = [self.step_count[i] for i in live]
-        torch._foreach_add_(steps, 1)
-        torch._fused_adam_([self.params[i] for i in live], [self.params[i].grad for i in live],
-                           [self.exp_avg[i] for i in live], [self.exp_avg_sq[i] for i in live], [], steps,
-                           lr=group["lr"], beta1=group["betas"][0], beta2=group["betas"][1], weight_decay=0.0,
-                           eps=group["eps"], amsgrad=False, maximize=False, grad_scale=None, found_inf=None)
-
-
-def adam(module: nn.Module, lr: float) -> Adam:
-    """Adam over a module's parameters (the kit's optimizer for every network)."""
-    return Adam(module.parameters(), lr=lr)
+def adam(module: nn.Module, lr: float) -> torch.optim.Adam:
+    """Adam (Kingma & Ba, 2015) over a module's parameters with torch's defaults, on torch's fused kernel
+    (the kit's optimizer for every network)."""
+    return torch.optim.Adam(module.parameters(), lr=lr, fused=True)
