@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import DATASET, make_transitions
+from conftest import DATASET, dataset_script, make_transitions
 from offrl.data import (
     ROUTES_DATASET,
     BatchSampler,
@@ -84,6 +84,52 @@ def test_malformed_datasets_give_clear_errors(tmp_path):
     (broken / "data" / "metadata.json").unlink()
     with pytest.raises(DatasetError, match="missing"):
         load_transitions(broken)
+
+
+@pytest.mark.filterwarnings("ignore:`eval_env` is set to None", "ignore:env_spec is None")
+@pytest.mark.parametrize("dict_obs", [False, True], ids=["box", "dict"])
+def test_the_reader_gives_minaris_own_episodes(tmp_path, monkeypatch, dict_obs):
+    """The kit's reader of Minari's HDF5 layout against Minari's own (`MinariDataset.iterate_episodes`), on a
+    dataset written by Minari: Box observations or PointMaze's Dict (the kit keeps its `observation`), an
+    episode that ends in a terminal, one in a truncation and one the recorder cut short (a truncation for the
+    kit), as Minari writes the file and as the generators compact it."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    rng = np.random.default_rng(0)
+    box = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)
+    obs_space = gym.spaces.Dict({"achieved_goal": gym.spaces.Box(-np.inf, np.inf, (2,), np.float64),
+                                 "observation": box}) if dict_obs else box
+    buffers = []
+    for i, (steps, terminal, truncated) in enumerate([(3, True, False), (2, False, True), (4, False, False)]):
+        obs = ({k: rng.normal(size=(steps + 1, *space.shape)) for k, space in obs_space.spaces.items()} if dict_obs
+               else rng.normal(size=(steps + 1, 4)))
+        buffers.append(EpisodeBuffer(id=i, observations=obs, actions=rng.uniform(-1, 1, (steps, 2)).astype(np.float32),
+                                     rewards=list(rng.normal(size=steps)),
+                                     terminations=[False] * (steps - 1) + [terminal],
+                                     truncations=[False] * (steps - 1) + [truncated]))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    minari.create_dataset_from_buffers(
+        dataset_id="test/written-by-minari-v0", buffer=buffers, observation_space=obs_space,
+        action_space=gym.spaces.Box(-1, 1, (2,), np.float32), env=None, eval_env=None, algorithm_name="random",
+        author="offrl kit", author_email="offrl@example.org", code_permalink="tests/test_data.py",
+        description="three random episodes", data_format="hdf5")
+    folder = tmp_path / "test" / "written-by-minari-v0"
+    for compact in (False, True):
+        if compact:
+            dataset_script("make_pointmaze_stitch").compact_hdf5(folder / "data" / "main_data.hdf5")
+        data = load_transitions(folder, cache=False)
+        episodes = list(minari.MinariDataset(folder / "data").iterate_episodes())
+        assert [span.stop - span.start for span in episode_slices(data.episode_ends)] == [3, 2, 4]
+        for span, episode in zip(episode_slices(data.episode_ends), episodes):
+            obs = (episode.observations["observation"] if dict_obs else episode.observations).astype(np.float32)
+            assert np.array_equal(data.observations[span], obs[:-1])
+            assert np.array_equal(data.next_observations[span], obs[1:])
+            assert np.array_equal(data.actions[span], episode.actions)
+            assert np.array_equal(data.rewards[span], episode.rewards.astype(np.float32))
+            assert np.array_equal(data.terminals[span], episode.terminations)
+        assert data.timeouts.tolist() == [False] * 4 + [True] + [False] * 3 + [True]
 
 
 def test_normalizer_round_trip_and_statistics(embedded):
