@@ -66,7 +66,8 @@ PROTECT_HINT = ("as root, run `python -m autograder protect` in the kit (Gradesc
                 "results and the class's submissions in folders only root can read, or grade where bubblewrap can "
                 "start")
 NO_FILTER_REFUSAL = ("bubblewrap cannot start here and libseccomp is not installed, so nothing would keep a "
-                     "submission's code off the network: install libseccomp2 (apt), or grade where bubblewrap can start")
+                     "submission's code off the network: install libseccomp2 (apt), or grade where bubblewrap can "
+                     "start")
 NOT_ROOT_REFUSAL = ("bubblewrap cannot start here and the grader is not root, so a submission's code would run with "
                     "the grader's own permissions (it could read the hidden checks and rewrite the results); grade "
                     "as root, or where bubblewrap can start, or pass --unsandboxed to grade anyway with results "
