@@ -3,7 +3,8 @@
     python tools/iql_versus_corl.py [--hidden 128 256] [--steps 200] [--rounds 5]
 
 One torch thread, an idle machine, batch 256, the embedded maze (obs 4, act 2). The yardstick is a whole IQL
-update, the homework's answer: it lives here, outside the student package. Writes results/iql_versus_corl.json.
+update, the homework's answer: it lives here, outside the student package. Writes results/iql_versus_corl.json
+(one entry per network size, and the machine that measured it), a section of `make bench`'s docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from offrl import impl as impl_loader
-from offrl.bench import steps_per_second
+from offrl.bench import stamp, steps_per_second
 from offrl.data import DEFAULT_DATASET, Normalizer, load_transitions
 from offrl.train import ALGOS, make_config
 
@@ -121,7 +122,7 @@ def main(argv=None) -> int:
     module = getattr(impl_loader.load(args.impl), ALGOS["iql"][0])
     data = load_transitions(args.dataset)
     normalized = Normalizer.fit(data.observations).apply(data)
-    results = {}
+    results = stamp("python tools/iql_versus_corl.py", argv)
     for hidden in args.hidden:
         torch.manual_seed(0)
         agent = getattr(module, ALGOS["iql"][1])(data.observations.shape[1], data.actions.shape[1],

@@ -1,11 +1,13 @@
 """Throughput benchmark: gradient steps per second of each algorithm, and the cost of one evaluation.
 
-    python -m offrl.bench [--steps 1000] [--threads 1 2] [--hidden 128 256] [--load 0 2]    (`make bench`)
+    python -m offrl.bench [--steps 1000] [--threads 1 2] [--hidden 128 256] [--load 0 2] [--workers 1 2 3 4]
 
 Every algorithm at every network size and torch thread count, on an idle machine (`--load 0`) and while
 `--load N` other processes keep N cores busy (a laptop with a browser or a second notebook running):
-torch's threads wait on each other, so under load more threads can be much slower than one. Writes
-results/bench.json and prints the README's table of steps/s (`markdown_table`). Timing targets live here,
+torch's threads wait on each other, so under load more threads can be much slower than one. `--workers`:
+IQL in that many single-thread processes at once, their steps/s added up (what `offrl.train.train_many`'s
+choice of workers rests on). Writes results/bench.json, stamped with the machine (`machine`), and prints the
+table of steps/s (`markdown_table`); `make bench` puts it in docs/benchmarks.md. Timing targets live here,
 not in the tests (the kit's IQL update against a CORL-shaped one: tools/iql_versus_corl.py).
 """
 
@@ -14,7 +16,10 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import platform
+import shlex
+import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,9 +30,12 @@ from offrl import impl as impl_loader
 from offrl.data import DEFAULT_DATASET, Normalizer, load_metadata, load_transitions
 from offrl.evaluation import EVAL_ENVS, evaluate_policy
 from offrl.networks import GaussianPolicy
-from offrl.train import ALGOS, make_config, make_eval_envs
+from offrl.train import ALGOS, default_workers, make_config, make_eval_envs
 
 METHODS = (*ALGOS, "fqe")  # fqe: part 10's fit of one untrained policy, as `offrl.selection` runs it
+# MOPO's and COMBO's agents fit the dynamics ensemble before their first update, untimed: a short fit (the same
+# networks, so the same cost per step) keeps the benchmark short
+MODEL_STEPS = 100
 
 
 def make_agent(implementation, method: str, dataset: str, hidden: int, obs_dim: int, act_dim: int):
@@ -37,7 +45,8 @@ def make_agent(implementation, method: str, dataset: str, hidden: int, obs_dim: 
         module = implementation.fqe
         return module.FQE(obs_dim, act_dim, GaussianPolicy(obs_dim, act_dim, hidden), module.FQEConfig(hidden=hidden))
     module = getattr(implementation, ALGOS[method][0])
-    config = make_config(method, module, dataset, {"hidden": hidden})
+    overrides = {"hidden": hidden, **({"model_steps": MODEL_STEPS} if ALGOS[method][0] == "mopo" else {})}
+    config = make_config(method, module, dataset, overrides)
     return getattr(module, ALGOS[method][1])(obs_dim, act_dim, config)
 
 
@@ -56,10 +65,27 @@ def cpu() -> str:
     return f"{info.get('model name', platform.processor() or platform.machine())} ({vector})"
 
 
+def machine() -> dict:
+    """What a measurement depends on: when, the CPU, how many CPU threads this process may use, torch's
+    version, and the load average over the minute before (other jobs on the machine)."""
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return {"date": time.strftime("%Y-%m-%d %H:%M %Z"), "cpu": cpu(), "cpu_threads": default_workers(),
+            "torch": torch.__version__, "load_average": None if load is None else round(load, 2)}
+
+
+def stamp(program: str, argv: list[str] | None) -> dict:
+    """A result file's "machine" and "command" (the command line as typed, `argv` or this process's)."""
+    return {"machine": machine(), "command": shlex.join([*program.split(), *(sys.argv[1:] if argv is None else argv)])}
+
+
 def steps_per_second(agent, sampler, steps: int, warmup: int = 20, max_seconds: float = 10.0) -> float:
-    """Updates per second over `steps` updates, or fewer if they take longer than `max_seconds`."""
+    """Updates per second over `steps` updates, or fewer if they take longer than `max_seconds`, after `warmup`
+    untimed ones (fewer if they take longer than `max_seconds`: a machine that busy needs no more)."""
+    start = time.perf_counter()
     for _ in range(warmup):
         agent.update(sampler.sample())
+        if time.perf_counter() - start > max_seconds:
+            break
     start = time.perf_counter()
     done = 0
     while done < steps and (done == 0 or time.perf_counter() - start < max_seconds):
@@ -116,6 +142,33 @@ def competing_load(processes: int):
             w.join(10)
 
 
+def _timed_worker(impl: str, dataset: str, hidden: int, seconds: float, start, rates) -> None:
+    """One of `--workers`: IQL on one torch thread, warmed up, then timed for `seconds` from the common start."""
+    torch.set_num_threads(1)
+    data = load_transitions(dataset)
+    agent = make_agent(impl_loader.load(impl), "iql", dataset, hidden, data.observations.shape[1],
+                       data.actions.shape[1])
+    sampler = agent.sampler(Normalizer.fit(data.observations).apply(data), 0)
+    for _ in range(20):
+        agent.update(sampler.sample())
+    start.wait()
+    rates.put(steps_per_second(agent, sampler, 10**9, warmup=0, max_seconds=seconds))
+
+
+def workers_rate(workers: int, impl: str, dataset: str, hidden: int, seconds: float) -> float:
+    """IQL's steps/s summed over `workers` single-thread processes training at the same time."""
+    ctx = mp.get_context("spawn")
+    start, rates = ctx.Barrier(workers), ctx.Queue()
+    processes = [ctx.Process(target=_timed_worker, args=(impl, dataset, hidden, seconds, start, rates))
+                 for _ in range(workers)]
+    for p in processes:
+        p.start()
+    total = sum(rates.get(timeout=600) for _ in processes)
+    for p in processes:
+        p.join(60)
+    return total
+
+
 def markdown_table(rows: list[dict]) -> str:
     """Steps/s as a Markdown table: a column per algorithm, a row per network size, thread count and load."""
     algos = list(dict.fromkeys(r["algo"] for r in rows))
@@ -139,8 +192,12 @@ def main(argv=None) -> int:
     parser.add_argument("--hidden", type=int, nargs="+", default=[128, 256])
     parser.add_argument("--load", type=int, nargs="+", default=[0, 2], help="competing busy processes")
     parser.add_argument("--algos", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 3, 4],
+                        help="IQL in this many single-thread processes at once (none: `--workers` alone)")
+    parser.add_argument("--worker-seconds", type=float, default=10.0, help="how long each --workers setting runs")
     parser.add_argument("--out", type=Path, default=Path("results/bench.json"))
     args = parser.parse_args(argv)
+    stamped = stamp("python -m offrl.bench", argv)  # before the benchmark's own load
     implementation = impl_loader.load(args.impl)
     metadata, data = load_metadata(args.dataset), load_transitions(args.dataset)
     normalizer = Normalizer.fit(data.observations)
@@ -180,10 +237,17 @@ def main(argv=None) -> int:
         print(f"one evaluation of an untrained 2x{args.hidden[0]} policy (20 episodes, "
               f"{sum(len(p) - 1 for p in result.paths)} decisions) on {envs} env(s): "
               f"{evaluation[envs]:.2f} s", flush=True)
+    together = {}
+    for workers in args.workers:
+        together[workers] = round(workers_rate(workers, args.impl, args.dataset, args.hidden[0],
+                                               args.worker_seconds), 1)
+        print(f"IQL 2x{args.hidden[0]} in {workers} single-thread process(es) at once: {together[workers]:.0f} "
+              "steps/s in all", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"updates": rows, "iql_matmul_floor": floors,
                                     "evaluation_20_episodes_seconds": evaluation,
-                                    "torch": torch.__version__, "cpu": cpu()}, indent=2) + "\n")
+                                    "iql_workers": {"hidden": args.hidden[0], "steps_per_second": together},
+                                    "torch": torch.__version__, "cpu": cpu(), **stamped}, indent=2) + "\n")
     print("\n" + markdown_table(rows))
     return 0
 
