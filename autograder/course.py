@@ -107,46 +107,60 @@ def load(path: Path | None = None, known: list[str] | None = None) -> Course:
         raise CourseError(f"{path} is not valid TOML: {err}") from None
     if known is None:
         known = graded_entries()
-    parts, seen = [], set()
-    for i, entry in enumerate(raw.get("parts", [])):
-        where = f"{path}: parts[{i}]"
-        missing = [k for k in ("id", "file", "what", "grading") if k not in entry]
-        if missing:
-            raise CourseError(f"{where} lacks {', '.join(missing)}")
-        pid, grading = str(entry["id"]), entry["grading"]
-        if grading not in GRADINGS:
-            raise CourseError(f"{where}: grading must be one of {', '.join(GRADINGS)}, not {grading!r}")
-        if pid in seen:
-            raise CourseError(f"{where}: part {pid} appears twice")
-        seen.add(pid)
-        points = entry.get("points", {})
-        if grading in GRADED:
-            if not isinstance(points, dict) or not points:
-                raise CourseError(f"{where}: a part the autograder grades gives points to each graded entry, "
-                                  f"e.g. points = {{ \"{pid}a\" = 5 }}")
-            for name, value in points.items():
-                if name not in known:
-                    raise CourseError(f"{where}: the grader has no entry {name!r} (it grades {', '.join(known)})")
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
-                    raise CourseError(f"{where}: points for {name} must be a number >= 0, not {value!r}")
-        elif points:
-            raise CourseError(f"{where}: only the parts the autograder grades list points here "
-                              f"(grading = {grading!r})")
-        parts.append(CoursePart(pid, entry["file"], entry["what"], grading,
-                                {k: float(v) for k, v in points.items()}))
-    assign = [str(a) for a in raw.get("assign", [p.id for p in parts])]
-    unknown = sorted(set(assign) - seen)
+    parts: list[CoursePart] = []
+    for index, entry in enumerate(raw.get("parts", [])):
+        parts.append(_course_part(entry, f"{path}: parts[{index}]", known, {part.id for part in parts}))
+    assigned = [str(part_id) for part_id in raw.get("assign", [part.id for part in parts])]
+    _check_assignment(path, parts, assigned)
+    return Course(str(raw.get("name", "")), tuple(part for part in parts if part.id in assigned))
+
+
+def _course_part(entry: dict, where: str, known: list[str], defined: set[str]) -> CoursePart:
+    """One [[parts]] entry of course.toml, checked (`defined`: the ids of the entries before it); `where` names
+    it in the errors."""
+    missing = [key for key in ("id", "file", "what", "grading") if key not in entry]
+    if missing:
+        raise CourseError(f"{where} lacks {', '.join(missing)}")
+    part_id, grading = str(entry["id"]), entry["grading"]
+    if grading not in GRADINGS:
+        raise CourseError(f"{where}: grading must be one of {', '.join(GRADINGS)}, not {grading!r}")
+    if part_id in defined:
+        raise CourseError(f"{where}: part {part_id} appears twice")
+    points = entry.get("points", {})
+    if grading in GRADED:
+        _check_points(points, where, part_id, known)
+    elif points:
+        raise CourseError(f"{where}: only the parts the autograder grades list points here "
+                          f"(grading = {grading!r})")
+    return CoursePart(part_id, entry["file"], entry["what"], grading,
+                      {name: float(value) for name, value in points.items()})
+
+
+def _check_points(points, where: str, part_id: str, known: list[str]) -> None:
+    """The points table of a part the autograder grades: a number >= 0 for each entry the grader knows."""
+    if not isinstance(points, dict) or not points:
+        raise CourseError(f"{where}: a part the autograder grades gives points to each graded entry, "
+                          f"e.g. points = {{ \"{part_id}a\" = 5 }}")
+    for name, value in points.items():
+        if name not in known:
+            raise CourseError(f"{where}: the grader has no entry {name!r} (it grades {', '.join(known)})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+            raise CourseError(f"{where}: points for {name} must be a number >= 0, not {value!r}")
+
+
+def _check_assignment(path: Path, parts: list[CoursePart], assigned: list[str]) -> None:
+    """The assigned parts: each defined, each with the parts its code uses, no entry given points twice."""
+    unknown = sorted(set(assigned) - {part.id for part in parts})
     if unknown:
         raise CourseError(f"{path}: assign names part(s) {', '.join(unknown)} that no [[parts]] entry defines")
-    for pid in assign:
-        lacking = [need for need in REQUIRES.get(pid, ()) if need not in assign]
+    for part_id in assigned:
+        lacking = [need for need in REQUIRES.get(part_id, ()) if need not in assigned]
         if lacking:
-            raise CourseError(f"{path}: part {pid} needs part(s) {', '.join(lacking)} assigned too "
+            raise CourseError(f"{path}: part {part_id} needs part(s) {', '.join(lacking)} assigned too "
                               f"(its code uses theirs)")
-    graded = [name for p in parts if p.id in assign for name in p.points]
+    graded = [name for part in parts if part.id in assigned for name in part.points]
     if len(graded) != len(set(graded)):
         raise CourseError(f"{path}: an entry is given points in two parts")
-    return Course(str(raw.get("name", "")), tuple(p for p in parts if p.id in assign))
 
 
 def graded_entries() -> list[str]:

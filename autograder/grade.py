@@ -24,12 +24,16 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable, ClassVar, TypeVar
 
 from autograder import course as course_config
 from autograder import learning, notebooks, probes, sandbox
-from autograder.checks import Part, add_variants, unit_part, unit_parts
+from autograder.checks import Compare, Part, add_variants, unit_part, unit_parts
 from autograder.submission import GRADED_FILES, SubmissionError, read_submission
 from offrl.train import torch_threads
+
+if TYPE_CHECKING:
+    from offrl.impl import Implementation
 
 HERE = Path(__file__).resolve().parent
 MAX_OUTPUT = 500
@@ -64,7 +68,7 @@ class PartResult:
 
 # ------------------------------------------------------------------------------------ reference
 @lru_cache(maxsize=1)
-def reference():
+def reference() -> Implementation:
     from offrl import impl
     from offrl.data import kit_root
 
@@ -112,21 +116,24 @@ def function_lines(source: bytes, qualname: str) -> range | None:
         return None
     node = None
     for name in qualname.split("."):
-        node = next((n for n in reversed(body) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
-                     and n.name == name), None)
+        node = next((child for child in reversed(body) if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef,
+                                                                            ast.ClassDef)) and child.name == name),
+                    None)
         if node is None:
             return None
         body = node.body
+    if node is None or node.end_lineno is None:  # an empty qualname; a node without its last line
+        return None
     lines = range(node.lineno, node.end_lineno + 1)
     return lines if len(lines) <= LINE_SPAN_LIMIT else None
 
 
-def error_type(error) -> str:
+def error_type(error: object) -> str:
     """An exception's type in fixed words: its name when it is a common one, else "an exception"."""
     return error["type"] if isinstance(error, dict) and error.get("type") in EXCEPTION_TYPES else "an exception"
 
 
-def describe_error(error, files: dict[str, bytes], graded: tuple[str, ...] = ()) -> str:
+def describe_error(error: object, files: dict[str, bytes], graded: tuple[str, ...] = ()) -> str:
     """An exception the child reported, in fixed words: its type when it is a common one, the file, and the
     line it was raised at only where that line lies in one of the `graded` functions ("iql.py:IQL.update")."""
     kind = error_type(error)
@@ -144,9 +151,13 @@ def describe_error(error, files: dict[str, bytes], graded: tuple[str, ...] = ())
 
 
 # ----------------------------------------------------------------------------------------- grading
-def _child_failure(payload: dict | None, error: str | None, files: dict[str, bytes]) -> str | None:
+def _child_failure(payload: dict | None, error: str | None) -> str | None:
+    """Why a child's answer holds no results: its own failure (a crash, a timeout), a file that did not import,
+    or an answer of another form; None when it holds them."""
     if error:
         return error
+    if payload is None:
+        return "the answer had an unexpected form"
     status = payload.get("status")
     if status == "import_error":
         file = payload.get("file")
@@ -157,7 +168,10 @@ def _child_failure(payload: dict | None, error: str | None, files: dict[str, byt
     return None
 
 
-def _case_failure(result, reference_result, compare, files: dict[str, bytes], graded: tuple[str, ...]) -> str | None:
+def _case_failure(result: object, reference_result: dict, compare: Compare, files: dict[str, bytes],
+                  graded: tuple[str, ...]) -> str | None:
+    """Why one case's answer is wrong (an exception, not implemented, a difference from the reference's), in
+    fixed words; None when it matches."""
     if not isinstance(result, dict):
         return "an unexpected answer"
     if result.get("ok") is not True:
@@ -172,12 +186,12 @@ def _case_failure(result, reference_result, compare, files: dict[str, bytes], gr
 
 def _precondition(needed: list[str], files: dict[str, bytes], broken: dict[str, str]) -> str | None:
     """Why a part cannot run at all: a file it needs is missing or does not compile."""
-    missing = [f"{f}.py" for f in needed if f"{f}.py" not in files]
+    missing = [f"{module}.py" for module in needed if f"{module}.py" not in files]
     if missing:
         return f"{', '.join(missing)} {'is' if len(missing) == 1 else 'are'} missing from the submission"
-    for f in needed:
-        if f"{f}.py" in broken:
-            return broken[f"{f}.py"]
+    for module in needed:
+        if f"{module}.py" in broken:
+            return broken[f"{module}.py"]
     return None
 
 
@@ -194,48 +208,49 @@ def _unit_verdicts(part: Part, failure: str | None, answers: list, seconds: floa
         expected = reference_answers(part.id)
     results, offset = [], 0
     for check in part.checks:
-        n = len(check.cases)
+        count = len(check.cases)
         name = f"{label}: {check.name}"
         if failure:
             results.append(TestResult(part.id, name, 0, check.points, failure))
-            offset += n
+            offset += count
             continue
         graded = (f"{part.files[-1]}.py:{part.function}",)
         reasons = [_case_failure(answers[i] if i < len(answers) else None, expected[i], check.compare, files, graded)
-                   for i in range(offset, offset + n)]
-        offset += n
-        bad = [r for r in reasons if r]
-        plural = "s" if n > 1 else ""
-        if bad:
+                   for i in range(offset, offset + count)]
+        offset += count
+        failed = [reason for reason in reasons if reason]
+        plural = "s" if count > 1 else ""
+        if failed:
             results.append(TestResult(part.id, name, 0, check.points,
-                                      f"failed on {len(bad)} of {n} case{plural}: {bad[0]}"))
+                                      f"failed on {len(failed)} of {count} case{plural}: {failed[0]}"))
         else:
-            results.append(TestResult(part.id, name, check.points, check.points, f"passed ({n} case{plural})"))
+            results.append(TestResult(part.id, name, check.points, check.points, f"passed ({count} case{plural})"))
     return PartResult(results, seconds)
 
 
-def _probe_answers(child: sandbox.ChildResult, files: dict[str, bytes], probes: int) -> tuple[list, str | None]:
-    """The child's answers, one list per probe it was asked to run, or why there are none."""
-    failure = _child_failure(child.payload, child.error, files)
-    if failure:
+def _probe_answers(child: sandbox.ChildResult, count: int) -> tuple[list, str | None]:
+    """The child's answers, one list per probe it was asked to run (`count` of them), or why there are none."""
+    failure = _child_failure(child.payload, child.error)
+    if failure or child.payload is None:
         return [], failure
     answers = child.payload["results"]
-    if len(answers) != probes or not all(isinstance(a, list) for a in answers):
+    if len(answers) != count or not all(isinstance(answer, list) for answer in answers):
         return [], "the answer had an unexpected form"
     return answers, None
 
 
-def _unit_child(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str]):
+def _unit_child(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits,
+                broken: dict[str, str]) -> tuple[list, str | None, sandbox.ChildResult | None]:
     """One sandboxed child loading every file the parts need and running each part's probe on its cases:
     (one answer list per part, why there are none, the child or None when none could run)."""
-    needed = list(dict.fromkeys(f for part in parts for f in part.files))
+    needed = list(dict.fromkeys(module for part in parts for module in part.files))
     failure = _precondition(needed, files, broken)
     if failure:
         return [], failure, None
     request = {"files": needed, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
     wall = min(limits.wall_seconds, max(part.wall_seconds for part in parts))
     child = sandbox.run_child(request, code_files(files), [], replace(limits, wall_seconds=wall))
-    answers, failure = _probe_answers(child, files, len(parts))
+    answers, failure = _probe_answers(child, len(parts))
     return answers, failure, child
 
 
@@ -274,12 +289,12 @@ def grade_unit_groups(groups: list[list[Part]], files: dict[str, bytes], limits:
     if len(ready) > 1:
         parts = [part for group in ready for part in group]
         answers, failure, child = _unit_child(parts, files, limits, broken)
-        if not failure:
+        if not failure and child is not None:  # (a child ran: every file the groups need is there)
             seconds = child.wall_seconds / len(parts)  # the child's time, shared out evenly
             verdicts = {part.id: _unit_verdicts(part, None, answers[i], seconds, files)
                         for i, part in enumerate(parts)}
             for group in ready:
-                if all(t.score == t.max_score for part in group for t in verdicts[part.id].tests):
+                if all(test.score == test.max_score for part in group for test in verdicts[part.id].tests):
                     graded.update({part.id: verdicts[part.id] for part in group})
     return graded, [group for group in groups if group[0].id not in graded]
 
@@ -313,11 +328,8 @@ def _notebook_child(parts: list[Part], sources: dict[str, str],
     return answers, None, child.wall_seconds
 
 
-def grade_notebook_parts(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits) -> dict[str, PartResult]:
-    """The notebooks' exercises: each cell taken out of the submitted notebook here, all of them run in one
-    child; if that child fails as a whole (a crash, a timeout), or an exercise does not pass there (unless
-    it is not implemented at all), that exercise again in a child of its own, so that what another cell
-    does (a crash, a patched module, a forged answer) never costs it a point."""
+def _exercise_sources(parts: list[Part], files: dict[str, bytes]) -> tuple[dict[str, str], dict[str, str]]:
+    """Each exercise's cell taken out of the submitted notebook, and why not for the others, by part id."""
     sources, failures = {}, {}
     for part in parts:
         exercise = notebooks.BY_ID[part.id]
@@ -328,6 +340,15 @@ def grade_notebook_parts(parts: list[Part], files: dict[str, bytes], limits: san
             sources[part.id] = notebooks.exercise_source(exercise, files[exercise.notebook])
         except notebooks.NotebookError as err:  # the grader's own words, naming only its own names
             failures[part.id] = str(err)
+    return sources, failures
+
+
+def grade_notebook_parts(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limits) -> dict[str, PartResult]:
+    """The notebooks' exercises: each cell taken out of the submitted notebook here, all of them run in one
+    child; if that child fails as a whole (a crash, a timeout), or an exercise does not pass there (unless
+    it is not implemented at all), that exercise again in a child of its own, so that what another cell
+    does (a crash, a patched module, a forged answer) never costs it a point."""
+    sources, failures = _exercise_sources(parts, files)
     ready = [part for part in parts if part.id in sources]
     batches = [ready] if ready else []
     graded: dict[str, PartResult] = {}
@@ -342,8 +363,9 @@ def grade_notebook_parts(parts: list[Part], files: dict[str, bytes], limits: san
             results = [] if why else answers[i]["results"]
             verdict = _unit_verdicts(part, why, results, seconds / len(batch), files,
                                      notebooks.reference_answers(part.id))
-            stub = bool(results) and all(isinstance(r, dict) and r.get("not_implemented") is True for r in results)
-            if len(batch) > 1 and not stub and any(t.score < t.max_score for t in verdict.tests):
+            stub = bool(results) and all(isinstance(result, dict) and result.get("not_implemented") is True
+                                        for result in results)
+            if len(batch) > 1 and not stub and any(test.score < test.max_score for test in verdict.tests):
                 batches.append([part])
             else:
                 graded[part.id] = verdict
@@ -363,10 +385,11 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, 
     request = {"files": check.files, "probes": [{"probe": check.probe, "cases": [case]}]}
     server = learning.env_server(part_id, seed)
     child = sandbox.run_child(request, code_files(files), learning.input_folders(part_id), limits, serve=server)
-    answers, failure = _probe_answers(child, files, 1)
+    answers, failure = _probe_answers(child, 1)
+    result = None
     if failure is None:
         result = answers[0][0] if answers[0] else None
-        failure = _case_failure(result, {}, lambda s, r: None, files, check.functions)
+        failure = _case_failure(result, {}, lambda student, reference: None, files, check.functions)
     if server is not None and server.refused:  # the grader's own account of what the child asked for
         failure = f"the grader's environment refused it: {server.refused}"
     if failure:
@@ -379,10 +402,14 @@ def run_learning(part_id: str, files: dict[str, bytes], limits: sandbox.Limits, 
         return None, "the trained networks could not be read", child
 
 
+def _learning_name(part_id: str) -> str:
+    return f"Part {part_id} (learning check): {learning.CHECKS[part_id].what}"
+
+
 def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.Limits,
                         broken: dict[str, str], points: float) -> PartResult:
     check = learning.CHECKS[part_id]
-    name = f"Part {part_id} (learning check): {check.what}"
+    name = _learning_name(part_id)
     failure = _precondition(check.files, files, broken)
     if failure:
         return PartResult([TestResult(part_id, name, 0, points, failure)])
@@ -391,6 +418,7 @@ def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.L
     value, failure, child = run_learning(part_id, files, longer)
     if failure:
         return PartResult([TestResult(part_id, name, 0, points, failure)], child.wall_seconds)
+    assert value is not None  # run_learning gives the metric whenever it names no failure
     limit = learning.thresholds()[part_id]
     ok = learning.passes(part_id, value, limit)
     verdict = learning.verdict(part_id, value, limit)
@@ -400,78 +428,195 @@ def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.L
 def with_points(part: Part, points: float) -> Part:
     """The part with `points` split over its checks by their weights (the checks' own points)."""
     weights = part.points
-    shares = [round(points * c.points / weights, 4) if weights else 0.0 for c in part.checks]
+    shares = [round(points * check.points / weights, 4) if weights else 0.0 for check in part.checks]
     if shares:
         shares[-1] = round(points - sum(shares[:-1]), 4)  # the checks add up to the course's points exactly
-    return replace(part, checks=[replace(c, points=share) for c, share in zip(part.checks, shares)])
+    return replace(part, checks=[replace(check, points=share) for check, share in zip(part.checks, shares)])
 
 
-def _planned(parts: list[str] | None, course: course_config.Course) -> list[tuple[str, object, float]]:
-    """(kind, part, points) for each part to grade: the course's parts, or `parts` (an entry the course
-    does not assign keeps its checks' own weights as points)."""
-    wanted = course.graded if parts is None else parts
-    points = {entry: course.points(entry) for entry in course.graded}
-    groups: dict[tuple, list[Part]] = {}
-    for p in unit_parts():
-        if p.id in wanted:
-            groups.setdefault(tuple(p.files), []).append(with_points(p, points.get(p.id, p.points)))
-    learn = [("learning", p, points.get(p, learning.CHECKS[p].points)) for p in learning.CHECKS if p in wanted]
-    cells = [with_points(p, points.get(p.id, p.points)) for p in notebooks.notebook_parts() if p.id in wanted]
-    return learn + [("unit", group, None) for group in groups.values()] + \
-        ([("notebooks", cells, None)] if cells else [])  # the long ones first
+# ------------------------------------------------------------------------------------------- jobs
+# A grading is a list of jobs, each run in the grader's thread pool: a job starts its sandboxed children and
+# judges their answers. `run` gives the verdicts by part id and the jobs still to run (the unit groups that
+# did not pass in the shared child, each to be graded alone); `failed` the verdicts of a job the grader
+# itself could not run (zero, with GRADER_FAILED), so one job's failure costs no other job's parts a point.
+def _failed_learning(part_id: str, points: float) -> PartResult:
+    return PartResult([TestResult(part_id, _learning_name(part_id), 0, points, GRADER_FAILED)])
 
 
-def _failed_part(kind: str, part, points: float | None) -> PartResult:
+def _failed_unit(part: Part) -> PartResult:
     """A part the grader itself could not grade: zero, with a message, and the other parts keep theirs."""
-    if kind == "learning":
-        check = learning.CHECKS[part]
-        return PartResult([TestResult(part, f"Part {part} (learning check): {check.what}", 0, points,
-                                      GRADER_FAILED)])
-    return PartResult([TestResult(part.id, f"Part {part.id} ({part.function}): {c.name}", 0, c.points, GRADER_FAILED)
-                       for c in part.checks])
+    return PartResult([TestResult(part.id, f"Part {part.id} ({part.function}): {check.name}", 0, check.points,
+                                  GRADER_FAILED) for check in part.checks])
 
 
-def _failed_job(job) -> dict[str, PartResult]:
-    kind, parts, points = job
-    if kind == "learning":
-        return {parts: _failed_part(kind, parts, points)}
-    if kind == "units":
-        parts = [part for group in parts for part in group]
-    return {part.id: _failed_part(kind, part, None) for part in parts}
+Grader = TypeVar("Grader")
 
 
-def _notebook_answers(jobs) -> list:
-    return [notebooks.reference_answers(part.id) for _, parts, _ in jobs for part in parts]
-
-
-def _guarded(part_id: str, grade_part, *args) -> PartResult | None:
+def _guarded(what: str, grade_part: Callable[..., Grader], *args) -> Grader | None:
+    """`grade_part(*args)`, or None when the grader itself fails (logged for the instructor, `what` naming the
+    parts): that job's parts only."""
     try:
         return grade_part(*args)
     except Exception:  # noqa: BLE001 - the grader's own bug in one part: that part only
-        print(f"grading part {part_id} failed:\n{traceback.format_exc()}", file=sys.stderr)
+        print(f"grading part {what} failed:\n{traceback.format_exc()}", file=sys.stderr)
         return None
 
 
-def _run_job(job, files, limits, broken) -> dict[str, PartResult]:
-    kind, parts, points = job
-    if kind == "learning":
-        result = _guarded(parts, grade_learning_part, parts, files, limits, broken, points)
-        return {parts: result or _failed_part(kind, parts, points)}
-    if kind == "units":  # (verdicts, the groups still to grade, each alone)
+@dataclass(frozen=True)
+class LearningJob:
+    """One learning check (4a, 10d, ...), in a sandboxed child of its own."""
+    kind: ClassVar[str] = "learning"
+    part_id: str
+    points: float
+
+    @property
+    def part_ids(self) -> list[str]:
+        return [self.part_id]
+
+    @staticmethod
+    def prepare(part_ids: list[str]) -> None:
+        learning.prepare(part_ids)
+
+    def run(self, files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str]) -> JobOutcome:
+        result = _guarded(self.part_id, grade_learning_part, self.part_id, files, limits, broken, self.points)
+        return {self.part_id: result or _failed_learning(self.part_id, self.points)}, []
+
+    def failed(self) -> dict[str, PartResult]:
+        return {self.part_id: _failed_learning(self.part_id, self.points)}
+
+
+@dataclass(frozen=True)
+class _PartsJob:
+    """A job that grades a list of parts, each worth its checks' points."""
+    parts: list[Part]
+
+    @property
+    def part_ids(self) -> list[str]:
+        return [part.id for part in self.parts]
+
+    def failed(self) -> dict[str, PartResult]:
+        return {part.id: _failed_unit(part) for part in self.parts}
+
+
+@dataclass(frozen=True)
+class UnitGroupJob(_PartsJob):
+    """Unit parts that load the same student files: in one sandboxed child, or each alone when that child
+    fails as a whole (`grade_unit_group`)."""
+    kind: ClassVar[str] = "unit"
+
+    @staticmethod
+    def prepare(part_ids: list[str]) -> None:
+        for part_id in part_ids:
+            reference_answers(part_id)
+
+    def run(self, files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str]) -> JobOutcome:
+        if len(self.parts) > 1:
+            grouped = _guarded("/".join(part.id for part in self.parts), grade_unit_group, self.parts, files, limits,
+                               broken)
+            if grouped is not None:
+                return grouped, []
+        return {part.id: _guarded(part.id, grade_unit_part, part, files, limits, broken) or _failed_unit(part)
+                for part in self.parts}, []
+
+
+@dataclass(frozen=True)
+class SharedUnitJob:
+    """Every unit group of a grading in one sandboxed child first (`grade_unit_groups`); the groups that do not
+    keep those verdicts come back as UnitGroupJobs, to be graded each in a child of its own."""
+    groups: list[list[Part]]
+
+    def run(self, files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str]) -> JobOutcome:
         try:
-            return grade_unit_groups(parts, files, limits, broken)
+            graded, alone = grade_unit_groups(self.groups, files, limits, broken)
         except Exception:  # noqa: BLE001 - the grader's own bug: every group alone, as before
             print(f"grading the unit parts together failed:\n{traceback.format_exc()}", file=sys.stderr)
-            return {}, parts
-    if kind == "notebooks":
-        graded = _guarded("6", grade_notebook_parts, parts, files, limits) or {}
-        return {part.id: graded.get(part.id) or _failed_part(kind, part, None) for part in parts}
-    if len(parts) > 1:
-        grouped = _guarded("/".join(p.id for p in parts), grade_unit_group, parts, files, limits, broken)
-        if grouped is not None:
-            return grouped
-    return {part.id: _guarded(part.id, grade_unit_part, part, files, limits, broken) or _failed_part(kind, part, None)
-            for part in parts}
+            graded, alone = {}, self.groups
+        return graded, [UnitGroupJob(group) for group in alone]
+
+    def failed(self) -> dict[str, PartResult]:
+        return {part.id: _failed_unit(part) for group in self.groups for part in group}
+
+
+@dataclass(frozen=True)
+class NotebookJob(_PartsJob):
+    """The notebooks' exercises (part 6), in one sandboxed child or each alone (`grade_notebook_parts`)."""
+    kind: ClassVar[str] = "notebooks"
+
+    @staticmethod
+    def prepare(part_ids: list[str]) -> None:
+        for part_id in part_ids:
+            notebooks.reference_answers(part_id)
+
+    def run(self, files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str]) -> JobOutcome:
+        graded = _guarded("6", grade_notebook_parts, self.parts, files, limits) or {}
+        return {part.id: graded.get(part.id) or _failed_unit(part) for part in self.parts}, []
+
+
+Job = LearningJob | UnitGroupJob | SharedUnitJob | NotebookJob
+JobOutcome = tuple[dict[str, PartResult], list[UnitGroupJob]]  # the verdicts by part id, the jobs still to run
+
+
+def _planned(parts: list[str] | None, course: course_config.Course) -> list[Job]:
+    """The jobs that grade the course's parts, or `parts` (an entry the course does not assign keeps its
+    checks' own weights as points): one per learning check, one per group of unit parts on the same files,
+    one for the notebooks' exercises, the long ones first."""
+    wanted = course.graded if parts is None else parts
+    points = {entry: course.points(entry) for entry in course.graded}
+    groups: dict[tuple[str, ...], list[Part]] = {}
+    for part in unit_parts():
+        if part.id in wanted:
+            groups.setdefault(tuple(part.files), []).append(with_points(part, points.get(part.id, part.points)))
+    learning_jobs: list[Job] = [LearningJob(part_id, points.get(part_id, learning.CHECKS[part_id].points))
+                                for part_id in learning.CHECKS if part_id in wanted]
+    cells = [with_points(part, points.get(part.id, part.points)) for part in notebooks.notebook_parts()
+             if part.id in wanted]
+    return learning_jobs + [UnitGroupJob(group) for group in groups.values()] + ([NotebookJob(cells)] if cells else [])
+
+
+def _prepared(jobs: list[Job], graded: dict[str, PartResult]) -> list[Job]:
+    """The jobs whose trusted inputs are made (the learning checks' data, the reference's answers), kind by
+    kind; where a kind's preparation fails, its parts go into `graded` as the grader's failure."""
+    ready: list[Job] = []
+    for job_type in (LearningJob, UnitGroupJob, NotebookJob):
+        of_type = [job for job in jobs if isinstance(job, job_type)]
+        try:
+            if of_type:
+                job_type.prepare([part_id for job in of_type for part_id in job.part_ids])
+            ready += of_type
+        except Exception:  # noqa: BLE001 - the grader's own inputs failed: those parts only
+            print(f"preparing the {job_type.kind} parts failed:\n{traceback.format_exc()}", file=sys.stderr)
+            for job in of_type:
+                graded.update(job.failed())
+    return ready
+
+
+def _with_shared_child(jobs: list[Job]) -> list[Job]:
+    """With more than one unit group, one job for all of them (one child for every unit group first)."""
+    groups = [job.parts for job in jobs if isinstance(job, UnitGroupJob)]
+    if len(groups) <= 1:
+        return jobs
+    others: list[Job] = [job for job in jobs if not isinstance(job, UnitGroupJob)]
+    return others + [SharedUnitJob(groups)]
+
+
+def _run_jobs(jobs: list[Job], files: dict[str, bytes], limits: sandbox.Limits, broken: dict[str, str],
+              workers: int, graded: dict[str, PartResult]) -> None:
+    """Every job in a pool of `workers` threads, and the jobs they leave to run; each verdict goes into `graded`
+    as soon as it is made (so a later failure of the grader keeps it)."""
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        pending = {pool.submit(job.run, files, limits, broken): job for job in jobs}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                job = pending.pop(future)
+                try:
+                    results, still_to_run = future.result()
+                except Exception:  # noqa: BLE001 - as in the jobs' own run, their parts only
+                    graded.update(job.failed())
+                    continue
+                for next_job in still_to_run:  # the groups that did not pass together go back to the pool, alone
+                    pending[pool.submit(next_job.run, files, limits, broken)] = next_job
+                graded.update(results)
 
 
 def protected_folders(out: Path | None = None, private: tuple[Path, ...] = ()) -> list[Path]:
@@ -508,19 +653,11 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
         return _grade(submission, out, jobs, parts, limits, unsandboxed, private)
 
 
-def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | None,
+def _grade(submission: Path, out: Path | None, workers: int, parts: list[str] | None,
            limits: sandbox.Limits | None, unsandboxed: bool, private: tuple[Path, ...]) -> dict:
     start = time.monotonic()
     limits = limits or sandbox.Limits()
-    graded: dict[str, PartResult] = {}
-    notice = ""
-    try:
-        if out is not None and not Path(out).parent.exists():
-            Path(out).parent.mkdir(parents=True, mode=0o700)  # the results' folder: the grader's alone
-        reason = sandbox.refusal(protected_folders(out, private), unsandboxed)
-    except Exception:  # noqa: BLE001 - a proof that cannot be made is a refusal
-        print(traceback.format_exc(), file=sys.stderr)
-        reason = "the grader could not check its sandbox"
+    reason = _sandbox_refusal(out, private, unsandboxed)
     if reason:
         print(f"refused: {reason}", file=sys.stderr)
         return _finish(refused(reason), start, out)
@@ -530,60 +667,46 @@ def _grade(submission: Path, out: Path | None, jobs: int, parts: list[str] | Non
         print(f"course configuration: {err}", file=sys.stderr)
         return _finish({"score": 0, "tests": [], "output": "The autograder's course configuration is invalid; "
                         "please tell the course staff."}, start, out)
+    graded: dict[str, PartResult] = {}
+    notice = ""
     try:
         files = read_submission(submission)
         if not files:
             notice = "No student files found: submit filtered_bc.py, awr.py and iql.py at the top level. "
         broken = syntax_errors(files)
-        planned = []
-        for kind, prepare in (("learning", lambda jobs: learning.prepare([job[1] for job in jobs])),
-                              ("unit", lambda jobs: [reference_answers(p.id) for _, group, _ in jobs for p in group]),
-                              ("notebooks", _notebook_answers)):
-            jobs_of_kind = [job for job in _planned(parts, course) if job[0] == kind]
-            try:
-                if jobs_of_kind:
-                    prepare(jobs_of_kind)
-                planned += jobs_of_kind
-            except Exception:  # noqa: BLE001 - the grader's own inputs failed: those parts only
-                print(f"preparing the {kind} parts failed:\n{traceback.format_exc()}", file=sys.stderr)
-                for job in jobs_of_kind:
-                    graded.update(_failed_job(job))
-        units = [group for kind, group, _ in planned if kind == "unit"]
-        if len(units) > 1:  # one child for every unit group (grade_unit_groups)
-            planned = [job for job in planned if job[0] != "unit"] + [("units", units, None)]
-        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            pending = {pool.submit(_run_job, job, files, limits, broken): job for job in planned}
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    job = pending.pop(future)
-                    try:
-                        result = future.result()
-                    except Exception:  # noqa: BLE001 - as in _run_job, its parts only
-                        graded.update(_failed_job(job))
-                        continue
-                    if job[0] == "units":  # the groups that did not pass together go back to the pool, alone
-                        result, alone = result
-                        for group in alone:
-                            pending[pool.submit(_run_job, ("unit", group, None), files, limits, broken)] = \
-                                ("unit", group, None)
-                    graded.update(result)
+        jobs = _with_shared_child(_prepared(_planned(parts, course), graded))
+        _run_jobs(jobs, files, limits, broken, workers, graded)
     except SubmissionError as err:
         return _finish({"score": 0, "tests": [], "output": f"The submission could not be read: {err}"}, start, out)
     except Exception:  # noqa: BLE001 - the grader's own failure still writes what was graded
         print(traceback.format_exc(), file=sys.stderr)
         notice = "The autograder failed before every part was graded; please tell the course staff. " + notice
-    tests = [t for part_id in sorted(graded) for t in graded[part_id].tests]
+    return _finish(_results(graded, notice, course.name), start, out)
+
+
+def _sandbox_refusal(out: Path | None, private: tuple[Path, ...], unsandboxed: bool) -> str | None:
+    """Why the grader will not grade here (`sandbox.refusal`), after making the results' folder; None when it will."""
+    try:
+        if out is not None and not Path(out).parent.exists():
+            Path(out).parent.mkdir(parents=True, mode=0o700)  # the results' folder: the grader's alone
+        return sandbox.refusal(protected_folders(out, private), unsandboxed)
+    except Exception:  # noqa: BLE001 - a proof that cannot be made is a refusal
+        print(traceback.format_exc(), file=sys.stderr)
+        return "the grader could not check its sandbox"
+
+
+def _results(graded: dict[str, PartResult], notice: str, course_name: str) -> dict:
+    """The results (Gradescope format) of the parts graded, in the order of their ids."""
+    tests = [test for part_id in sorted(graded) for test in graded[part_id].tests]
     seconds = {part_id: round(graded[part_id].seconds, 2) for part_id in sorted(graded)}
     try:
         level = sandbox.sandbox_level()
     except Exception:  # noqa: BLE001 - the results are written all the same
         level = "unknown"
-    results = {"score": round(sum(t.score for t in tests), 4), "tests": [t.to_json() for t in tests],
-               "output": notice + f"Sandbox: {level}.", "visibility": "visible", "stdout_visibility": "hidden",
-               "extra_data": {"part_seconds": seconds, "sandbox": level, "course": course.name,
-                              "max_score": round(sum(t.max_score for t in tests), 4)}}
-    return _finish(results, start, out)
+    return {"score": round(sum(test.score for test in tests), 4), "tests": [test.to_json() for test in tests],
+            "output": notice + f"Sandbox: {level}.", "visibility": "visible", "stdout_visibility": "hidden",
+            "extra_data": {"part_seconds": seconds, "sandbox": level, "course": course_name,
+                           "max_score": round(sum(test.max_score for test in tests), 4)}}
 
 
 def _finish(results: dict, start: float, out: Path | None) -> dict:
@@ -603,12 +726,12 @@ def write_results(results: dict, out: Path) -> None:
 
 def summary_table(results: dict) -> str:
     lines = io.StringIO()
-    for t in results.get("tests", []):
-        mark = "ok " if t["score"] == t["max_score"] else "-- "
-        lines.write(f"{mark}{t['score']:>5.1f} / {t['max_score']:<4} {t['name']}\n")
-        if t["score"] < t["max_score"]:
-            lines.write(f"{'':>16}{t['output']}\n")
-    total = sum(t["max_score"] for t in results.get("tests", []))
+    for test in results.get("tests", []):
+        mark = "ok " if test["score"] == test["max_score"] else "-- "
+        lines.write(f"{mark}{test['score']:>5.1f} / {test['max_score']:<4} {test['name']}\n")
+        if test["score"] < test["max_score"]:
+            lines.write(f"{'':>16}{test['output']}\n")
+    total = sum(test["max_score"] for test in results.get("tests", []))
     lines.write(f"total: {results['score']:.1f} / {total}\n{results.get('output', '')}\n")
     return lines.getvalue()
 
@@ -616,7 +739,7 @@ def summary_table(results: dict) -> str:
 def part_scores(results: dict) -> dict[str, float]:
     """Points per part ("1" ... "10") from the tests' ids ("3f" and "10b" are parts 3 and 10)."""
     scores: dict[str, float] = {}
-    for t in results.get("tests", []):
-        part = course_config.part_of(t["number"])
-        scores[part] = scores.get(part, 0.0) + t["score"]
+    for test in results.get("tests", []):
+        part = course_config.part_of(test["number"])
+        scores[part] = scores.get(part, 0.0) + test["score"]
     return scores

@@ -153,9 +153,9 @@ def maze_split():
 CORRIDOR_STEP, CORRIDOR_GOAL, CORRIDOR_RADIUS = 0.5, np.array([0.5, 0.5]), 0.3
 
 
-def corridor_free(p: np.ndarray) -> np.ndarray:
+def corridor_free(points: np.ndarray) -> np.ndarray:
     """The U: [0, 3]^2 less the wall (1, 2) x [0, 2); the arms are x < 1 (the goal's) and x > 2."""
-    x, y = p[..., 0], p[..., 1]
+    x, y = points[..., 0], points[..., 1]
     return (x >= 0) & (x <= 3) & (y >= 0) & (y <= 3) & ~((x > 1) & (x < 2) & (y < 2))
 
 
@@ -165,25 +165,25 @@ def corridor_transitions(episodes: int = 2000, length: int = 10, seed: int = 5):
     from offrl.data import Transitions
 
     rng = np.random.default_rng(seed)
-    rows = {name: [] for name in TRANSITION_FIELDS}
+    rows: dict[str, list] = {name: [] for name in TRANSITION_FIELDS}
     for _ in range(episodes):
-        s = rng.uniform(0, 3, 2)
-        while not corridor_free(s) or np.linalg.norm(s - CORRIDOR_GOAL) <= CORRIDOR_RADIUS:
-            s = rng.uniform(0, 3, 2)
-        for t in range(length):
-            a = rng.uniform(-1, 1, 2)
-            s_next = s + CORRIDOR_STEP * a
-            if not corridor_free(s_next):
-                s_next = s
-            done = bool(np.linalg.norm(s_next - CORRIDOR_GOAL) <= CORRIDOR_RADIUS)
-            for name, value in zip(TRANSITION_FIELDS, (s, a, 0.0 if done else -1.0, s_next, done,
-                                                       t == length - 1 and not done)):
+        state = rng.uniform(0, 3, 2)
+        while not corridor_free(state) or np.linalg.norm(state - CORRIDOR_GOAL) <= CORRIDOR_RADIUS:
+            state = rng.uniform(0, 3, 2)
+        for step in range(length):
+            action = rng.uniform(-1, 1, 2)
+            next_state = state + CORRIDOR_STEP * action
+            if not corridor_free(next_state):
+                next_state = state
+            done = bool(np.linalg.norm(next_state - CORRIDOR_GOAL) <= CORRIDOR_RADIUS)
+            for name, value in zip(TRANSITION_FIELDS, (state, action, 0.0 if done else -1.0, next_state, done,
+                                                       step == length - 1 and not done)):
                 rows[name].append(value)
-            s = s_next
+            state = next_state
             if done:
                 break
-    kinds = {"terminals": bool, "timeouts": bool}
-    return Transitions(**{k: np.asarray(v, kinds.get(k, np.float32)) for k, v in rows.items()})
+    dtypes = {"terminals": bool, "timeouts": bool}
+    return Transitions(**{name: np.asarray(column, dtypes.get(name, np.float32)) for name, column in rows.items()})
 
 
 def corridor_probe() -> tuple[np.ndarray, np.ndarray, slice]:
@@ -231,9 +231,9 @@ def _make_candidate_inputs(folder: Path) -> tuple[dict, dict]:
     norm = Normalizer.from_json(listing["normalizer"])
     obs_dim, act_dim = training.observations.shape[1], training.actions.shape[1]
     path = folder / "candidates.npz"
-    np.savez(path, **{k: getattr(training, k) for k in TRANSITION_FIELDS})
+    np.savez(path, **{name: getattr(training, name) for name in TRANSITION_FIELDS})
     order = np.random.default_rng(CANDIDATE_ORDER_SEED).permutation(len(listing["candidates"]))
-    sizes = {(c["hidden"], c["layers"]) for c in listing["candidates"]}
+    sizes = {(candidate["hidden"], candidate["layers"]) for candidate in listing["candidates"]}
     assert len(sizes) == 1, "the hidden candidates share one network size"
     (size,) = sizes
     policies, files = [], []
@@ -274,13 +274,13 @@ def learning_inputs() -> tuple[Path, dict]:
     reference = impl.load(kit_root() / "solutions")
     train, held = maze_split()
     corridor = corridor_transitions()
-    probes = {}
+    tasks = {}
     for task, data in (("maze", train), ("corridor", corridor)):
         path = folder / f"{task}.npz"
-        np.savez(path, **{k: getattr(data, k) for k in TRANSITION_FIELDS})
+        np.savez(path, **{name: getattr(data, name) for name in TRANSITION_FIELDS})
         os.chmod(path, 0o644)
         norm = Normalizer.fit(data.observations)
-        probes[task] = {"data_file": str(path), "mean": norm.mean.tolist(), "std": norm.std.tolist(),
+        tasks[task] = {"data_file": str(path), "mean": norm.mean.tolist(), "std": norm.std.tolist(),
                         "obs_dim": data.observations.shape[1], "act_dim": data.actions.shape[1]}
     rng = np.random.default_rng(HOLDOUT_SEED + 1)
     cutoff = np.sort(reference.filtered_bc.trajectory_returns(train.rewards, train.episode_ends))[::-1]
@@ -295,7 +295,7 @@ def learning_inputs() -> tuple[Path, dict]:
     trusted = {"4a": {"states": top.observations[pick], "targets": top.actions[pick]},
                "4b": {"states": held.observations[pick_all], "targets": returns[pick_all]},
                "4c": {"states": points.astype(np.float32), "targets": -along, "far": far}}
-    return folder, {"tasks": probes, "trusted": trusted}
+    return folder, {"tasks": tasks, "trusted": trusted}
 
 
 def learning_case(part_id: str, seed: int = LEARNING_SEED) -> dict:
@@ -356,9 +356,9 @@ def load_network(name: str, plain, start: torch.nn.Module) -> torch.nn.Module:
 
 def moved(net: torch.nn.Module, start: torch.nn.Module) -> bool:
     """The parameters changed by more than a thousandth of their size since the start."""
-    a = torch.cat([p.detach().reshape(-1) for p in net.parameters()])
-    b = torch.cat([p.detach().reshape(-1) for p in start.parameters()])
-    return bool((a - b).norm() > 1e-3 * b.norm())
+    now = torch.cat([param.detach().reshape(-1) for param in net.parameters()])
+    before = torch.cat([param.detach().reshape(-1) for param in start.parameters()])
+    return bool((now - before).norm() > 1e-3 * before.norm())
 
 
 def measure(part_id: str, answer, seed: int = LEARNING_SEED, record: dict | None = None) -> float:
@@ -380,9 +380,9 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED, record: dict | None
         return online.success_rate(policy)
     hidden, layers = check.config.get("hidden", 256), check.config.get("layers", 2)
     start = initial_networks(seed, case["obs_dim"], case["act_dim"], hidden, layers, list(check.networks))
-    nets = {name: load_network(name, networks.get(name), start[name]) for name in check.networks}
+    trained = {name: load_network(name, networks.get(name), start[name]) for name in check.networks}
     for name in check.networks:
-        if not moved(nets[name], start[name]):
+        if not moved(trained[name], start[name]):
             raise AnswerError(f"the {NETWORK_LABELS[name]} never changed from its initial weights: "
                               "the algorithm did not update it")
     probe = learning_inputs()[1]["trusted"][part_id]
@@ -390,9 +390,9 @@ def measure(part_id: str, answer, seed: int = LEARNING_SEED, record: dict | None
     states = torch.as_tensor((np.asarray(probe["states"], np.float32) - mean) / std)
     with torch.no_grad():
         if part_id == "4a":
-            actions = nets["policy"].act(states, deterministic=True).double().numpy()
+            actions = trained["policy"].act(states, deterministic=True).double().numpy()
             return float(np.mean((actions - probe["targets"]) ** 2))
-        v = nets["value"](states).double().numpy()
+        v = trained["value"](states).double().numpy()
     if part_id == "4b":
         return float(np.mean((v - probe["targets"]) ** 2))
     far = probe["far"]
@@ -416,11 +416,12 @@ def agreement(q: np.ndarray, reference: np.ndarray) -> float:
     the same of `reference`'s; a row without spread, or values that are not finite, agree with nothing (0)."""
     if not np.all(np.isfinite(q)):
         return 0.0
-    own, ref = q - q.mean(0), reference - reference.mean(0)
+    own, theirs = q - q.mean(0), reference - reference.mean(0)
     scores = []
-    for a, b in zip(own, ref):
-        spread = a.std() * b.std()
-        scores.append(float(np.mean((a - a.mean()) * (b - b.mean())) / spread) if spread > 1e-9 else 0.0)
+    for row, reference_row in zip(own, theirs):
+        spread = row.std() * reference_row.std()
+        scores.append(float(np.mean((row - row.mean()) * (reference_row - reference_row.mean())) / spread)
+                      if spread > 1e-9 else 0.0)
     return float(np.mean(scores))
 
 

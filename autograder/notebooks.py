@@ -20,7 +20,7 @@ from functools import lru_cache
 import numpy as np
 
 from autograder import notebook_probes
-from autograder.checks import Check, Part, case_rng, one_digit
+from autograder.checks import Check, Compare, Part, case_rng, value_difference
 from autograder.course import NOTEBOOKS
 
 SOURCE = NOTEBOOKS / "offrl"
@@ -65,33 +65,25 @@ def _numbers(desc) -> np.ndarray | None:
         values = desc.get("values")
     elif desc.get("kind") in ("list", "tuple") and isinstance(desc.get("items"), list):
         items = desc["items"]
-        if not all(isinstance(i, dict) and i.get("kind") == "number" for i in items):
+        if not all(isinstance(item, dict) and item.get("kind") == "number" for item in items):
             return None
-        values = [v for i in items for v in i.get("values", [None])]
+        values = [value for item in items for value in item.get("values", [None])]
     else:
         return None
-    if not isinstance(values, list) or not all(type(v) in (int, float) for v in values):
+    if not isinstance(values, list) or not all(type(value) in (int, float) for value in values):
         return None
     return np.asarray(values, dtype=np.float64)
 
 
-def _differ(s: np.ndarray, r: np.ndarray, rtol: float, atol: float) -> str | None:
-    if np.allclose(s, r, rtol=rtol, atol=atol):
-        return None
-    if not np.all(np.isfinite(s)):
-        return "values are NaN or infinite where the reference's are finite"
-    return f"values differ (largest difference about {one_digit(float(np.max(np.abs(s - r))))})"
-
-
-def one_number(rtol=1e-6, atol=1e-6):
+def one_number(rtol=1e-6, atol=1e-6) -> Compare:
     """A single number (a float, an int, or an array or tensor holding one value)."""
     def compare(student: dict, reference: dict) -> str | None:
-        s, r = _numbers(student.get("out")), _numbers(reference["out"])
-        if s is None or student["out"].get("kind") in ("list", "tuple"):
+        student_values, reference_values = _numbers(student.get("out")), _numbers(reference["out"])
+        if student_values is None or student["out"].get("kind") in ("list", "tuple"):
             return "returned something that is not a number"
-        if s.size != 1:
+        if student_values.size != 1:
             return "returned several values, expected one number"
-        return _differ(s, r, rtol, atol)
+        return value_difference(student_values, reference_values, rtol, atol)
     return compare
 
 
@@ -101,13 +93,13 @@ def numpy_array(student: dict, reference: dict) -> str | None:
         return "returned something that is not a numpy array"
     if out.get("shape") != ref["shape"]:
         return "returned the wrong shape"
-    return _differ(_numbers(out), _numbers(ref), 1e-6, 1e-6)
+    return value_difference(_numbers(out), _numbers(ref), 1e-6, 1e-6)
 
 
 def slices(student: dict, reference: dict) -> str | None:
     out, ref = student.get("out"), reference["out"]
     if not isinstance(out, dict) or out.get("kind") not in ("list", "tuple") or not all(
-            isinstance(i, dict) and i.get("kind") == "slice" for i in out.get("items", [None])):
+            isinstance(item, dict) and item.get("kind") == "slice" for item in out.get("items", [None])):
         return "returned something that is not a list of slices"
     if len(out["items"]) != len(ref["items"]):
         return "returned a different number of episodes than the reference"
@@ -129,48 +121,48 @@ def scores_by_method(student: dict, reference: dict) -> str | None:
         pair = _numbers(mine.get(key))
         if pair is None or pair.size != 2:
             return "a method's value is not a pair (mean, std)"
-        why = _differ(pair, _numbers(theirs), 1e-6, 1e-6)
+        why = value_difference(pair, _numbers(theirs), 1e-6, 1e-6)
         if why:
             return why
     return None
 
 
 # ----------------------------------------------------------------------------------------- inputs
-def samples_case(rng, kind: str, n: int, tau: float, as_array: bool = True) -> dict:
-    x = {"exponential": rng.exponential, "normal": rng.normal}[kind](size=n)
-    if kind == "normal" and n > 4:
-        x[: n // 4] = x[0]  # ties
-    return {"args": [x.round(4).tolist(), tau], "arrays": [0] if as_array else []}
+def samples_case(rng, kind: str, size: int, tau: float, as_array: bool = True) -> dict:
+    samples = {"exponential": rng.exponential, "normal": rng.normal}[kind](size=size)
+    if kind == "normal" and size > 4:
+        samples[: size // 4] = samples[0]  # ties
+    return {"args": [samples.round(4).tolist(), tau], "arrays": [0] if as_array else []}
 
 
-def weights_case(rng, n: int, zeros: int = 0) -> dict:
-    w = rng.exponential(size=n)
-    w[rng.choice(n, zeros, replace=False)] = 0.0
-    return {"args": [w.tolist()], "arrays": [0]}
+def weights_case(rng, size: int, zeros: int = 0) -> dict:
+    weights = rng.exponential(size=size)
+    weights[rng.choice(size, zeros, replace=False)] = 0.0
+    return {"args": [weights.tolist()], "arrays": [0]}
 
 
 def episodes_case(rng, n_episodes: int, cells: list, cell) -> dict:
     """Episodes of 1 to 6 steps, each starting at a random point of one of `cells`."""
     task = notebook_probes.MazeCells()
     lengths = rng.integers(1, 7, n_episodes)
-    n = int(lengths.sum())
-    obs = rng.normal(scale=0.5, size=(n, 4))
+    n_steps = int(lengths.sum())
+    obs = rng.normal(scale=0.5, size=(n_steps, 4))
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
     for start in starts:
         row, col = cells[int(rng.integers(len(cells)))]
         obs[start, :2] = [col - task.columns / 2 + rng.uniform(0.05, 0.95),
                           task.rows / 2 - row - rng.uniform(0.05, 0.95)]
-    ends = np.zeros(n, bool)
+    ends = np.zeros(n_steps, bool)
     ends[np.cumsum(lengths) - 1] = True
-    return {"observations": obs.round(4).tolist(), "actions": rng.uniform(-1, 1, (n, 2)).round(3).tolist(),
-            "rewards": (-np.ones(n)).tolist(), "ends": ends.tolist(),
-            "terminals": (ends & (rng.random(n) < 0.3)).tolist(), "cell": list(cell)}
+    return {"observations": obs.round(4).tolist(), "actions": rng.uniform(-1, 1, (n_steps, 2)).round(3).tolist(),
+            "rewards": (-np.ones(n_steps)).tolist(), "ends": ends.tolist(),
+            "terminals": (ends & (rng.random(n_steps) < 0.3)).tolist(), "cell": list(cell)}
 
 
-def policies_case(rng, same: bool, n: int, obs_dim: int = 4, act_dim: int = 2) -> dict:
+def policies_case(rng, same: bool, n_states: int, obs_dim: int = 4, act_dim: int = 2) -> dict:
     seed = int(rng.integers(1 << 30))
     return {"seed_a": seed, "seed_b": seed if same else int(rng.integers(1 << 30)), "obs_dim": obs_dim,
-            "act_dim": act_dim, "states": rng.normal(size=(n, obs_dim)).round(4).tolist()}
+            "act_dim": act_dim, "states": rng.normal(size=(n_states, obs_dim)).round(4).tolist()}
 
 
 def curves_case(rng, methods: int, most_seeds: int = 5) -> dict:
@@ -187,9 +179,9 @@ def curve_case(rng, evaluations: int) -> dict:
                      "normalized_score": rng.uniform(0, 100, evaluations).round(2).tolist()}}
 
 
-def scores_case(rng, n: int, integer_scores: bool) -> dict:
-    scores = rng.integers(0, 4, n) if integer_scores else rng.normal(size=n).round(3)
-    return {"args": [scores.tolist(), rng.normal(-40, 10, n).round(3).tolist()], "arrays": [0, 1]}
+def scores_case(rng, size: int, integer_scores: bool) -> dict:
+    scores = rng.integers(0, 4, size) if integer_scores else rng.normal(size=size).round(3)
+    return {"args": [scores.tolist(), rng.normal(-40, 10, size).round(3).tolist()], "arrays": [0, 1]}
 
 
 def run_case(rng, evaluations: int, ties: bool) -> dict:
@@ -347,7 +339,8 @@ def exercise_source(exercise: Exercise, content: bytes) -> str:
     cells = code_cells(content, exercise.notebook)
     where = f"the {exercise.function} cell of {exercise.notebook}"
     tagged = [source for grade_id, source in cells if grade_id == exercise.cell]
-    found = tagged[-1] if tagged else next((s for _, s in reversed(cells) if _defines(s, exercise.function)), None)
+    found = tagged[-1] if tagged else next((source for _, source in reversed(cells)
+                                                  if _defines(source, exercise.function)), None)
     if found is None:
         raise NotebookError(f"{exercise.notebook} has no cell that defines {exercise.function}")
     if len(found) > MAX_CELL_CHARACTERS:

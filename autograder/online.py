@@ -53,17 +53,17 @@ class PlaneSymmetry:
     @property
     def plane(self) -> np.ndarray:
         """[2, 2], orthogonal: new = plane @ old."""
-        m = np.zeros((2, 2))
+        matrix = np.zeros((2, 2))
         for i, (j, sign) in enumerate(zip(self.perm, self.signs)):
-            m[i, j] = sign
-        return m
+            matrix[i, j] = sign
+        return matrix
 
     @property
     def state(self) -> np.ndarray:
         """[4, 4]: the plane's matrix on the position and on the velocity."""
-        m = np.zeros((4, 4))
-        m[:2, :2] = m[2:, 2:] = self.plane
-        return m
+        matrix = np.zeros((4, 4))
+        matrix[:2, :2] = matrix[2:, 2:] = self.plane
+        return matrix
 
     def observations(self, obs: np.ndarray) -> np.ndarray:
         return (np.asarray(obs, np.float64) @ self.state.T).astype(np.float32)
@@ -87,22 +87,22 @@ class PlaneSymmetry:
         """IQL's networks (policy, value, q, q_target) computing in the new coordinates exactly what they did in
         the kit's: each first layer takes the normalized inputs through the inverse matrix, the policy's last
         layer and log-std give the action in the new coordinates."""
-        s = torch.as_tensor(self.state, dtype=torch.float32)
-        a = torch.as_tensor(self.plane, dtype=torch.float32)
-        both = torch.block_diag(s, a)  # the critics' input [s, a]
+        on_state = torch.as_tensor(self.state, dtype=torch.float32)
+        on_action = torch.as_tensor(self.plane, dtype=torch.float32)
+        on_both = torch.block_diag(on_state, on_action)  # the critics' input [s, a]
         out = {}
         for name, net in state.items():
             net = {key: value.clone() for key, value in net.items()}
             if name == "policy":
                 last = max(int(key.split(".")[1]) for key in net if key.startswith("mean_net."))
-                net["mean_net.0.weight"] = net["mean_net.0.weight"] @ s.T        # nn.Linear: [out, in]
-                net[f"mean_net.{last}.weight"] = a @ net[f"mean_net.{last}.weight"]
-                net[f"mean_net.{last}.bias"] = a @ net[f"mean_net.{last}.bias"]
-                net["log_std"] = a.abs() @ net["log_std"]
+                net["mean_net.0.weight"] = net["mean_net.0.weight"] @ on_state.T        # nn.Linear: [out, in]
+                net[f"mean_net.{last}.weight"] = on_action @ net[f"mean_net.{last}.weight"]
+                net[f"mean_net.{last}.bias"] = on_action @ net[f"mean_net.{last}.bias"]
+                net["log_std"] = on_action.abs() @ net["log_std"]
             elif name == "value":
-                net["net.0.weight"] = net["net.0.weight"] @ s.T
+                net["net.0.weight"] = net["net.0.weight"] @ on_state.T
             elif name in ("q", "q_target"):
-                net["net.0.weight"] = both @ net["net.0.weight"]             # EnsembleLinear: [members, in, out]
+                net["net.0.weight"] = on_both @ net["net.0.weight"]             # EnsembleLinear: [members, in, out]
             else:
                 raise ValueError(f"no rule for the network {name!r}")
             out[name] = net
@@ -167,12 +167,12 @@ class EnvServer:
                 "terminated": bool(terminated), "truncated": bool(truncated)}
 
 
-def finite_number(x) -> bool:
+def finite_number(value) -> bool:
     """A JSON number a float holds: not a bool, not infinite or NaN, not an integer too large for a float."""
-    if isinstance(x, bool) or not isinstance(x, (int, float)):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
         return False
     try:
-        return math.isfinite(float(x))
+        return math.isfinite(float(value))
     except OverflowError:
         return False
 
@@ -201,14 +201,14 @@ def finetune_inputs() -> tuple[dict, dict]:
     norm = SYMMETRY.normalizer(Normalizer.from_json(saved["normalizer"]))
     nets = SYMMETRY.networks(torch.load(checkpoint_folder() / NETWORKS_FILE, weights_only=True))
     files = {"data_file": folder / "offline.npz", "networks_file": folder / NETWORKS_FILE}
-    np.savez(files["data_file"], **{k: getattr(data, k) for k in TRANSITION_FIELDS})
+    np.savez(files["data_file"], **{name: getattr(data, name) for name in TRANSITION_FIELDS})
     torch.save(nets, files["networks_file"])
     for file in files.values():
         os.chmod(file, 0o644)
     obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
     policy = GaussianPolicy(obs_dim, act_dim, saved["config"]["hidden"], saved["config"]["layers"])
     policy.load_state_dict(nets["policy"])
-    task = {**{k: str(v) for k, v in files.items()}, "mean": norm.mean.tolist(), "std": norm.std.tolist(),
+    task = {**{key: str(file) for key, file in files.items()}, "mean": norm.mean.tolist(), "std": norm.std.tolist(),
             "obs_dim": obs_dim, "act_dim": act_dim, "env_steps": ENV_STEPS, "online_fraction": ONLINE_FRACTION}
     trusted = {"normalizer": norm, "start_policy": policy.eval().requires_grad_(False),
                "metadata": load_metadata(saved["dataset"]), "folder": folder}
