@@ -4,12 +4,11 @@
 
 Times full gradings of the reference (its files and the source notebooks) and of the stubs (the files alone),
 how each splits between the parts' sandboxed children, and a class of `--batch N` submissions (reference and
-stubs, alternating) graded with `--jobs 2`. Where the zygote serves (root, bubblewrap), each grading is timed
-with it and with every child starting its own Python (OFFRL_NO_ZYGOTE=1). `--time CMD` times a shell command
-as typed (`make bench BENCH_COMMANDS="demo grade"`). Writes results/grading_bench.json; `--page` then
-renders the page from it and from what `make bench`'s first two steps wrote (results/bench.json,
-results/iql_versus_corl.json), each section stamped with the command, date, CPU and load that measured it;
-`--page-only` renders the page from those files without measuring anything.
+stubs, alternating) graded with `--jobs 2`. `--time CMD` times a shell command as typed (`make bench
+BENCH_COMMANDS="demo grade"`). Writes results/grading_bench.json; `--page` then renders the page from it and
+from what `make bench`'s first two steps wrote (results/bench.json, results/iql_versus_corl.json), each section
+stamped with the command, date, CPU and load that measured it; `--page-only` renders the page from those files
+without measuring anything.
 """
 
 from __future__ import annotations
@@ -17,7 +16,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import shutil
 import subprocess
 import tempfile
@@ -62,34 +60,23 @@ def time_batch(n: int, jobs: int) -> dict:
 
 
 def time_gradings() -> list[dict]:
-    """The reference and the stubs, each graded in every way of starting the children that this grader has."""
-    from autograder import sandbox
+    """A full grading of the reference and one of the stubs, each timed, with each part's seconds."""
     from autograder.grade import grade
 
-    grade(kit_root() / "solutions", None, parts=["1a"])  # warm-up: reference answers, dataset cache, zygote
-    zygote = getattr(sandbox, "zygote_usable", None)  # where the grader has a zygote and it serves
-    modes = ["zygote", "own Python"] if zygote and zygote() else ["own Python"]
-    asked = os.environ.get("OFFRL_NO_ZYGOTE")
-    scratch = Path(tempfile.mkdtemp(prefix="offrl-bench-"))
+    grade(kit_root() / "solutions", None, parts=["1a"])  # warm-up: the reference's answers, the dataset cache
     gradings = []
-    try:
+    with tempfile.TemporaryDirectory(prefix="offrl-bench-") as scratch:
         for name in ("solutions", "assignment"):
-            folder = submission(scratch / name, name)
-            for mode in modes:
-                os.environ["OFFRL_NO_ZYGOTE"] = "1" if mode == "own Python" else asked or "0"
-                start = time.monotonic()
-                results = grade(folder, None)
-                wall = time.monotonic() - start
-                gradings.append({"submission": name, "children": mode, "score": results["score"],
-                                 "max_score": sum(test["max_score"] for test in results["tests"]),
-                                 "wall_seconds": round(wall, 1), "part_seconds": results["extra_data"]["part_seconds"]})
-                print(f"{name:<11} {mode:<10} score {results['score']:>5.1f}  {wall:5.1f} s wall  "
-                      + " ".join(f"{k}:{v:.1f}" for k, v in results["extra_data"]["part_seconds"].items()))
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-        os.environ.pop("OFFRL_NO_ZYGOTE", None)
-        if asked is not None:  # the batch as asked
-            os.environ["OFFRL_NO_ZYGOTE"] = asked
+            folder = submission(Path(scratch) / name, name)
+            start = time.monotonic()
+            results = grade(folder, None)
+            wall = time.monotonic() - start
+            seconds = results["extra_data"]["part_seconds"]
+            gradings.append({"submission": name, "score": results["score"],
+                             "max_score": sum(test["max_score"] for test in results["tests"]),
+                             "wall_seconds": round(wall, 1), "part_seconds": seconds})
+            print(f"{name:<11} score {results['score']:>5.1f}  {wall:5.1f} s wall  "
+                  + " ".join(f"{k}:{v:.1f}" for k, v in seconds.items()))
     return gradings
 
 
@@ -189,16 +176,13 @@ def grading_section(grading: dict | None) -> list[str]:
     lines += [_stamp(grading, "python -m autograder.bench"), ""]
     gradings = grading.get("gradings", [])
     if gradings:
-        modes = {g["children"] for g in gradings}
-        legend = ("`zygote`: children forked by the zygote, `own Python`: each child starting its own interpreter"
-                  if "zygote" in modes else "each child starting its own interpreter")
-        lines += [f"Wall time of one full grading (`python -m autograder grade`), every child included; {legend}.",
-                  "", "| submission | children | score | wall (s) |", "|---|---|---|---|"]
-        lines += [f"| {LABELS.get(g['submission'], g['submission'])} | {g['children']} | {g['score']:g}"
+        lines += ["Wall time of one full grading (`python -m autograder grade`), every sandboxed child included:", "",
+                  "| submission | score | wall (s) |", "|---|---|---|"]
+        lines += [f"| {LABELS.get(g['submission'], g['submission'])} | {g['score']:g}"
                   + (f" of {g['max_score']:g}" if "max_score" in g else "") + f" | {g['wall_seconds']:.1f} |"
                   for g in gradings]
         lines += ["", "Seconds per part (parts graded in one child share its time):", "",
-                  "| parts | " + " | ".join(f"{g['submission']}, {g['children']}" for g in gradings) + " |",
+                  "| parts | " + " | ".join(g["submission"] for g in gradings) + " |",
                   "|---|" + "---|" * len(gradings)]
         lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in part_rows(gradings)]
         lines.append("")

@@ -75,7 +75,7 @@ def test_the_page_stamps_each_section_and_names_the_command_of_what_was_not_meas
                   "iql_workers": {"hidden": 128, "steps_per_second": {"1": 240.0, "2": 380.0}},
                   "machine": MACHINE, "command": "python -m offrl.bench --hidden 128"}
     grading = {"machine": MACHINE, "command": "python -m autograder.bench --time 'make demo'",
-               "gradings": [{"submission": "solutions", "children": "zygote", "score": 118.0, "max_score": 118.0,
+               "gradings": [{"submission": "solutions", "score": 118.0, "max_score": 118.0,
                              "wall_seconds": 9.4, "part_seconds": {"1a": 0.02, "1b": 0.02, "1c": 0.02, "4a": 1.4}}],
                "commands": [{"command": "make demo", "wall_seconds": 72.0, "exit_status": 0}]}
     monkeypatch.chdir(tmp_path)
@@ -91,7 +91,7 @@ def test_the_page_stamps_each_section_and_names_the_command_of_what_was_not_meas
     assert "at most 1066 steps/s; IQL reached 23% of it" in page
     assert "0.26 s on 10 envs, 0.50 s on 1 env" in page and "| 2 | 380 |" in page
     assert "Not in this run: the comparison (`python tools/iql_versus_corl.py` measures it)." in page
-    assert "| the reference (its files and the source notebooks) | zygote | 118 of 118 | 9.4 |" in page
+    assert "| the reference (its files and the source notebooks) | 118 of 118 | 9.4 |" in page
     assert "| 1a-1c | 0.02 |\n| 4a | 1.40 |" in page
     assert "Not in this run: a class (`python -m autograder.bench --batch 20` measures it)." in page
     assert "| `make demo` | 72.0 | 0 |" in page
