@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: help notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves finetune-checkpoint dynamics-study bench bench-quick throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
+.PHONY: test-quick help notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves finetune-checkpoint dynamics-study bench bench-quick throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 ## Create .venv and install the CPU torch and the kit, every package pinned by constraints.txt.
 setup: $(STAMP)
@@ -55,8 +55,13 @@ demo-all: setup
 # fixtures are built once. (A third worker on 2 cores, to use the cores while the fresh install's test waits
 # on the package indexes, made the whole run slower: `time make test TEST_JOBS=3` against `time make test`.)
 TEST_JOBS ?= auto
+TEST_WORKERS = $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
 test: setup
-	$(PY) -m pytest --durations=15 $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
+	$(PY) -m pytest --durations=15 $(TEST_WORKERS)
+
+## The edit loop: every test but those marked slow (training, whole gradings, installs, notebooks).
+test-quick: setup
+	$(PY) -m pytest -m "not slow" --durations=10 $(TEST_WORKERS)
 
 ## Regenerate the embedded datasets from datasets/make_*.py.
 datasets: setup

@@ -1,4 +1,8 @@
-import importlib.util
+"""The tests' fixtures and markers. `slow` (trains, grades whole submissions, installs, runs notebooks) is
+left out by `make test-quick`; `needs_root` and `needs_bwrap` skip, with the reason, where the machine lacks
+root or a bubblewrap that can start. Shared helpers live in tests/support."""
+
+import os
 import shutil
 import sys
 import tempfile
@@ -7,24 +11,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from offrl.data import DEFAULT_DATASET as DATASET
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/support, for every test folder
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import DATASET, ROOT  # noqa: E402 - after the path it is found on
+
 # one torch thread in the tests' own processes, as in the kit's entry points: pytest-xdist runs a worker per
 # core, and threads that wait on each other under load cost many times their work
 torch.set_num_threads(1)
-
-
-def dataset_script(name: str):
-    """datasets/<name>.py, a dataset generator (a script, not a package), loaded as a module; the folder goes
-    on sys.path, as when the script runs, for the generators that import each other."""
-    folder = str(ROOT / "datasets")
-    if folder not in sys.path:
-        sys.path.insert(0, folder)
-    spec = importlib.util.spec_from_file_location(name, ROOT / "datasets" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="session")
@@ -60,21 +53,23 @@ LONGEST_FIRST = ("test_install.py", "test_container.py", "test_notebooks.py", "t
                  "test_learning.py", "test_handout.py", "test_autograder.py", "test_grader_trust.py")
 
 
+def _missing(marker: str) -> str | None:
+    """Why a test with `marker` cannot run here, or None."""
+    if marker == "needs_root" and os.geteuid() != 0:
+        return "needs root (child uids, cgroups, setpriv)"
+    if marker == "needs_bwrap":
+        from autograder import sandbox
+
+        if not sandbox.bwrap_works():
+            return "needs bubblewrap that can start here"
+    return None
+
+
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))  # stable: the rest keep their order
-
-
-def _public_helpers():
-    """The public sanity tests' helpers (assignment/tests/conftest.py), shared rather than copied."""
-    spec = importlib.util.spec_from_file_location("public_test_helpers", ROOT / "assignment" / "tests" / "conftest.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-_helpers = _public_helpers()
-make_transitions = _helpers.transitions
-random_batch = _helpers.random_batch
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+    for item in items:
+        for marker in ("needs_root", "needs_bwrap"):
+            reason = item.get_closest_marker(marker) and _missing(marker)
+            if reason:
+                item.add_marker(pytest.mark.skip(reason=reason))

@@ -235,7 +235,7 @@ def _write_cache(target: Path, flat: Transitions) -> None:
 def _read_minari(source: Path) -> Transitions:
     """Minari's HDF5 layout, read through h5py's low-level API: groups `episode_<id>` in id order, each with
     observations (an array, or a group whose `observation` member is one), actions, rewards, terminations,
-    truncations. Minari's own reader (`MinariDataset.iterate_episodes`) gives the same arrays (tests/test_data.py
+    truncations. Minari's own reader (`MinariDataset.iterate_episodes`) gives the same arrays (tests/offrl/test_data.py
     compares them) through h5py's high-level objects, whose bookkeeping costs more than the data at thousands of
     small episodes, and the grader reads every dataset afresh (no file cache)."""
     import h5py

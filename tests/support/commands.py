@@ -1,0 +1,35 @@
+"""The instructors' tools loaded as modules, and the commands of a Markdown text as a person would type them."""
+
+import importlib.util
+import re
+import sys
+
+from support import ROOT
+
+SHORT_RUN = " --steps 200 --eval-every 100 --eval-episodes 2"
+COMMAND_START = re.compile(r"^(?:[A-Z_]+=\S+ )*(?:python3?|pip|jupyter|source) ")
+
+
+def tool(name: str):
+    """tools/<name>.py, the instructors' scripts (not a package)."""
+    spec = importlib.util.spec_from_file_location(f"{name}_tool", ROOT / "tools" / f"{name}.py")
+    module = sys.modules[f"{name}_tool"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def handout_commands(text: str) -> list[str]:
+    """Every command of a Markdown text, in order: lines of ```bash blocks and inline `python ...` spans."""
+    commands = []
+    in_block = False
+    for line in text.splitlines():
+        if line.strip().startswith("```"):
+            in_block = line.strip() == "```bash"
+            continue
+        if in_block:
+            command = re.sub(r"\s+#.*$", "", line).strip()
+            if command:
+                commands.append(command)
+            continue
+        commands += [span for span in re.findall(r"`([^`]+)`", line) if COMMAND_START.match(span)]
+    return list(dict.fromkeys(commands))
