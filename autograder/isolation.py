@@ -1,31 +1,17 @@
-"""Two pieces of isolation the sandbox puts around each child: a user id of its own, and cgroups of its own.
+"""Two pieces of isolation the sandbox puts around each child, as root: a user id of its own, and cgroups.
 
-`UidLease` / `lease_uid()`: a user id in [CHILD_UID_BASE, CHILD_UID_BASE + CHILD_UID_COUNT) that no other lease
-on this host holds at the same time, neither in another grader process nor in another thread of this one. Each
-uid has a lock file in a private directory (/run/offrl-grader/uids, or <tmp>/offrl-grader-uids where /run is not
-writable; a directory not owned by the grader's euid, or writable by others, is refused with RuntimeError). The
-lease holds flock(LOCK_EX) on that file for its lifetime, so the uid is freed when the lease is released or the
-grader dies, however it dies. Acquiring makes sure no process of the uid is alive (a crashed grader may have left
-some: they are killed, and a uid whose processes cannot be killed is skipped); releasing kills every process of
-the uid, including ones that left their session or sit in a frozen cgroup, before the lock is dropped. Without
-root the uids are still handed out uniquely, but nothing runs as them and nothing can be killed. `kill_uid(uid)`
-and `processes_of(uid)` are the same process scan on its own.
+`lease_uid()`: a user id in [CHILD_UID_BASE, CHILD_UID_BASE + CHILD_UID_COUNT) that no other lease on this host
+holds at the same time, in another grader process or another thread. The lease holds flock(LOCK_EX) on the uid's
+file in a private lock folder, so the uid is freed however the grader dies. Acquiring kills what a crashed grader
+left running as the uid (a uid whose processes cannot be killed is skipped); releasing kills every process of
+the uid, also those that left their session, before the lock is dropped.
 
-`ChildCgroup`: cgroups for one child, made per child and removed after it: a CPU quota (`cpus`=1.0 means the
-child and all its processes together get at most one CPU), a maximum number of processes (`pids`) and a memory
-maximum (`memory_bytes`, swap included), and `kill()`, which ends every process in them, also those that
-called setsid and double-forked. It uses what the machine has, per controller: cgroup v2 (cpu.max, pids.max,
-memory.max, killed through cgroup.kill or the v2 freezer) where the controller can be enabled for a group next
-to or below the grader's own, else the cgroup v1 hierarchies (cfs quota, pids.max, memory.limit_in_bytes and
-memsw, killed through the v1 freezer), each group made below the grader's own cgroup so that the grader's own
-limits still cover the child; and where only a controller-less cgroup2 mount is writable, a group there still
-gives an exact kill. `level` says what holds and `controllers` which limits hold. Without root (a child of the
-grader's own uid could rewrite its own limits), or where nothing is writable or mounted, it is a no-op whose
-`level` says so, and only the sandbox's rlimits apply.
-In a container whose own cgroup v2 holds processes and whose parent is hidden, controllers cannot be enabled
-without moving those processes into a leaf group; that is done only when OFFRL_CGROUP_V2_LEAF=1.
-The child joins before it runs anything: `join_self()` is the preexec_fn step (plain os.open/os.write).
-`cgroup_support()` says which level a child would get, creating nothing that stays.
+`ChildCgroup`: groups made for one child and removed after it: a CPU quota for all its processes together, a
+maximum number of processes and a memory maximum (swap included), and `kill()`. Per controller it takes cgroup
+v2 where the controller can be enabled beside or below the grader's own group, else the v1 hierarchy, always
+below the grader's own group so that the grader's limits still cover the child; a controller-less cgroup2 group
+still gives cgroup.kill. `level` says what holds. Without root (a child of the grader's uid could rewrite its own
+limits) it is a no-op whose `level` says so. The child joins in its preexec step (`join_self`).
 """
 
 from __future__ import annotations
@@ -141,35 +127,12 @@ def _kill_if(pid: int, check) -> None:
             os.close(fd)
 
 
-def _thaw_groups_of(pid: int) -> None:
-    """Thaw the freezer cgroups `pid` sits in (v1 freezer.state, v2 cgroup.freeze): a frozen task cannot die."""
-    text = _read(f"/proc/{pid}/cgroup")
-    if not text:
-        return
-    mounts = _mounts()
-    for line in text.splitlines():
-        parts = line.split(":", 2)
-        if len(parts) != 3:
-            continue
-        _, controllers, path = parts
-        if controllers == "":
-            folder = _folder_in(mounts.v2, path) if mounts.v2 else None
-            if folder and _read(folder / "cgroup.freeze") == "1":
-                _write(folder / "cgroup.freeze", "0")
-        elif "freezer" in controllers.split(","):
-            for mount in mounts.v1:
-                folder = _folder_in(mount, path) if "freezer" in mount.controllers else None
-                if folder and _read(folder / "freezer.state") not in (None, "THAWED"):
-                    _write(folder / "freezer.state", "THAWED")
-
-
 def kill_uid(uid: int, timeout: float = 5.0) -> bool:
     """SIGKILL every process of `uid` until none is left (True) or `timeout` seconds pass (False)."""
     if uid in (0, os.getuid(), os.geteuid()):
         raise ValueError(f"refusing to kill every process of uid {uid}: root's or the caller's own")
     deadline = time.monotonic() + timeout
     pause = 0.005
-    rounds = 0
     while True:
         left = processes_of(uid)
         if not left:
@@ -177,10 +140,7 @@ def kill_uid(uid: int, timeout: float = 5.0) -> bool:
         if time.monotonic() > deadline:
             return False
         for pid in left:
-            if rounds >= 2:  # still there after being killed: maybe frozen
-                _thaw_groups_of(pid)
             _kill_if(pid, lambda p: _alive_of(p, uid))
-        rounds += 1
         time.sleep(pause)
         pause = min(pause * 2, 0.1)
 
@@ -365,52 +325,39 @@ def _words(path) -> set[str]:
     return set((_read(path) or "").split())
 
 
-def _v2_bases(mount: _Mount, own: Path, wanted: set[str], dry: bool) -> list[tuple[Path, set[str]]]:
-    """Where a v2 child group could go, best first, with the wanted controllers it would get there.
-
-    cgroup v2 lets a group enable controllers for its children only while it holds no processes (the root
-    excepted), and the grader's own group holds the grader. So: its own group if the controllers are enabled
-    there already or it is the root; else a sibling under its parent (whose subtree_control already enables
-    whatever the grader's group has); else, when allowed, the grader's group after moving its processes into
-    a leaf; and at the least a controller-less group below its own, for cgroup.kill.
-    """
+def _v2_bases(mount: _Mount, own: Path, wanted: set[str]) -> list[tuple[Path, set[str]]]:
+    """Where a v2 child group could go, best first, with the wanted controllers it gets there. cgroup v2 lets a
+    group enable controllers for its children only while it holds no processes (the root excepted), and the
+    grader's group holds the grader: so its own group where they are enabled already or it is the root, else a
+    sibling under its parent, and at the least a controller-less group below its own, for cgroup.kill."""
     available = wanted & _words(own / "cgroup.controllers")
+    if not (own / "cgroup.type").exists():  # the real root: it may enable them
+        for name in available - _words(own / "cgroup.subtree_control"):
+            _write(own / "cgroup.subtree_control", f"+{name}")
     enabled = available & _words(own / "cgroup.subtree_control")
-    if enabled != available and not (own / "cgroup.type").exists():  # the real root: it may enable them
-        if dry:
-            enabled = available
-        else:
-            for name in available - enabled:
-                _write(own / "cgroup.subtree_control", f"+{name}")
-            enabled = available & _words(own / "cgroup.subtree_control")
-    if enabled == available:
-        return [(own, available)]
-    bases = []
-    if own != mount.path:  # a sibling of the grader's group
-        bases.append((own.parent, available & _words(own.parent / "cgroup.subtree_control")))
-    elif os.environ.get("OFFRL_CGROUP_V2_LEAF") == "1":
-        if dry:
-            bases.append((own, available))
-        elif _move_into_leaf(own, available - enabled):
-            bases.append((own, available & _words(own / "cgroup.subtree_control")))
-    bases.append((own, enabled))
-    return bases
+    if enabled == available or own == mount.path:
+        return [(own, enabled)]
+    return [(own.parent, available & _words(own.parent / "cgroup.subtree_control")), (own, enabled)]
 
 
-def _move_into_leaf(own: Path, controllers: set[str]) -> bool:
-    """Move every process of `own` into own/offrl-grader, then enable `controllers` for own's children."""
-    leaf = own / "offrl-grader"
-    try:
-        leaf.mkdir(exist_ok=True)
-    except OSError:
-        return False
-    for _ in range(20):
-        for pid in (_read(own / "cgroup.procs") or "").split():
-            _write(leaf / "cgroup.procs", pid)
-        if all(_write(own / "cgroup.subtree_control", f"+{name}") for name in controllers):
-            return True
-        time.sleep(0.01)
-    return False
+def _limit_files(v2: bool, cpus, pids, memory_bytes) -> dict[str, list[tuple[str, str, bool]]]:
+    """controller -> the (file, value, required) that set its limit in a group of that cgroup version."""
+    files = {}
+    if cpus is not None:
+        quota = max(1000, int(cpus * CPU_PERIOD_US))
+        files["cpu"] = ([("cpu.max", f"{quota} {CPU_PERIOD_US}", True)] if v2 else
+                        [("cpu.cfs_period_us", str(CPU_PERIOD_US), True), ("cpu.cfs_quota_us", str(quota), True)])
+    if pids is not None:
+        files["pids"] = [("pids.max", str(int(pids)), True)]
+    if memory_bytes is not None:  # swap counted in, where the kernel counts it: no escape into swap
+        memory = str(int(memory_bytes))
+        files["memory"] = ([("memory.max", memory, True), ("memory.swap.max", "0", False)] if v2 else
+                           [("memory.limit_in_bytes", memory, True), ("memory.memsw.limit_in_bytes", memory, False)])
+    return files
+
+
+def _set_limit(folder: Path, files: list[tuple[str, str, bool]]) -> bool:
+    return all(_write(folder / name, value) for name, value, required in files if required or (folder / name).exists())
 
 
 # ---------------------------------------------------------------- child cgroups
@@ -419,56 +366,48 @@ class ChildCgroup:
     """cgroups for one child: CPU quota, process and memory maximum, and a kill that ends all its processes."""
 
     def __init__(self, cpus: float | None = 1.0, pids: int | None = 64, memory_bytes: int | None = None,
-                 uid: int | None = None, _dry: bool = False):
+                 uid: int | None = None):
         self.name = f"{GROUP_PREFIX}{'' if uid is None else f'{uid}-'}{secrets.token_hex(4)}"
         self.controllers: frozenset[str] = frozenset()  # the limits that hold: cpu, memory, pids
         self._dirs: list[Path] = []      # groups made, in creation order
-        self._v1: dict[str, Path] = {}   # controller -> v1 group
+        self._v1: dict[str, Path] = {}   # controller -> its v1 group
         self._v2: Path | None = None
-        self._procs: list[str] = []
         try:
-            reason = self._create(cpus, pids, memory_bytes, _dry)
+            reason = self._create(cpus, pids, memory_bytes)
         except Exception as error:  # never let an odd mount table stop grading: no cgroups then
             log.debug("cgroup setup failed: %r", error)
             self.close()
             reason = "not writable"
+        self._procs = [str(folder / "cgroup.procs") for folder in self._dirs]
         self.level = self._describe() if self._dirs else f"no cgroups ({reason})"
 
-    # -- setup
-
-    def _create(self, cpus, pids, memory_bytes, dry) -> str:
+    def _create(self, cpus, pids, memory_bytes) -> str:
         if os.geteuid() != 0:  # a child of the grader's own uid could rewrite limits in groups it made
             return "not root"
         mounts = _mounts()
         if not mounts.v1 and mounts.v2 is None:
             return "none mounted"
-        wanted = {name for name, value in (("cpu", cpus), ("pids", pids), ("memory", memory_bytes))
-                  if value is not None}
         v1_own, v2_own = _own_groups(mounts)
         held: set[str] = set()
         if v2_own is not None:
-            for base, controllers in _v2_bases(mounts.v2, v2_own, wanted, dry):
-                folder = self._mkdir(base)
-                if folder is not None:
-                    self._v2 = folder
-                    held |= {c for c in controllers if dry or self._limit_v2(folder, c, cpus, pids, memory_bytes)}
+            files = _limit_files(True, cpus, pids, memory_bytes)
+            for base, enabled in _v2_bases(mounts.v2, v2_own, set(files)):
+                self._v2 = self._mkdir(base)
+                if self._v2 is not None:
+                    held = {c for c in enabled if _set_limit(self._v2, files[c])}
                     break
+        files = _limit_files(False, cpus, pids, memory_bytes)
         for mount, own in v1_own:
-            useful = mount.controllers & ((wanted - held) | {"freezer", "cpuacct"})
-            if not useful:
-                continue
-            folder = self._mkdir(own)
+            useful = mount.controllers & (set(files) - held)
+            folder = self._mkdir(own) if useful else None
             if folder is None:
                 continue
-            got = {c for c in useful if self._limit_v1(folder, c, cpus, pids, memory_bytes)}
+            got = {c for c in useful if _set_limit(folder, files[c])}
             if not got:
                 self._rmdir(folder)
-                continue
-            for controller in got:
-                self._v1[controller] = folder
-            held |= got & wanted
+            self._v1.update(dict.fromkeys(got, folder))
+            held |= got
         self.controllers = frozenset(held)
-        self._procs = [str(folder / "cgroup.procs") for folder in self._dirs]
         return "not writable"
 
     def _mkdir(self, base: Path) -> Path | None:
@@ -480,61 +419,13 @@ class ChildCgroup:
         self._dirs.append(folder)
         return folder
 
-    @staticmethod
-    def _limit_v2(folder: Path, controller: str, cpus, pids, memory_bytes) -> bool:
-        if controller == "cpu":
-            return _write(folder / "cpu.max", f"{max(1000, int(cpus * CPU_PERIOD_US))} {CPU_PERIOD_US}")
-        if controller == "pids":
-            return _write(folder / "pids.max", str(int(pids)))
-        if controller == "memory":
-            ok = _write(folder / "memory.max", str(int(memory_bytes)))
-            if (folder / "memory.swap.max").exists():
-                ok = _write(folder / "memory.swap.max", "0") and ok
-            return ok
-        return False
-
-    @staticmethod
-    def _limit_v1(folder: Path, controller: str, cpus, pids, memory_bytes) -> bool:
-        if controller == "cpu":
-            return (_write(folder / "cpu.cfs_period_us", str(CPU_PERIOD_US))
-                    and _write(folder / "cpu.cfs_quota_us", str(max(1000, int(cpus * CPU_PERIOD_US)))))
-        if controller == "pids":
-            return _write(folder / "pids.max", str(int(pids)))
-        if controller == "memory":
-            ok = _write(folder / "memory.limit_in_bytes", str(int(memory_bytes)))
-            if (folder / "memory.memsw.limit_in_bytes").exists():  # swap counted in: no escape into swap
-                ok = _write(folder / "memory.memsw.limit_in_bytes", str(int(memory_bytes))) and ok
-            return ok
-        if controller == "freezer":
-            return (folder / "freezer.state").exists()
-        if controller == "cpuacct":
-            return (folder / "cpuacct.usage").exists()
-        return False
-
     def _describe(self) -> str:
         order = ("cpu", "memory", "pids")
-        v1 = [c for c in (*order, "freezer") if c in self._v1 and (c == "freezer" or c in self.controllers)]
+        v1 = [c for c in order if c in self._v1]
         v2 = [c for c in order if c in self.controllers and c not in self._v1]
-        parts = []
-        if v1:
-            parts.append("cgroup v1 " + "+".join(v1))
-        if v2:
-            parts.append("cgroup v2 " + "+".join(v2))
-        if not parts:
-            parts.append("cgroups without limits")
-        kill = self._kill_method()
-        if not v2 or kill != "cgroup2":
-            parts.append(f"kill via {kill}")
-        return ", ".join(parts)
-
-    def _kill_method(self) -> str:
-        if self._v2 is not None and (self._v2 / "cgroup.kill").exists():
-            return "cgroup2"
-        if "freezer" in self._v1 or (self._v2 is not None and (self._v2 / "cgroup.freeze").exists()):
-            return "freezer"
-        return "signals"
-
-    # -- joining
+        parts = [f"cgroup v{n} " + "+".join(names) for n, names in ((1, v1), (2, v2)) if names]
+        kill = "cgroup2" if self._v2 is not None and (self._v2 / "cgroup.kill").exists() else "signals"
+        return ", ".join([*(parts or ["cgroups without limits"]), f"kill via {kill}"])
 
     def join_self(self) -> None:
         """Move the calling process into every group: only os calls, safe in a preexec_fn after fork."""
@@ -545,8 +436,6 @@ class ChildCgroup:
                 os.write(fd, pid)
             finally:
                 os.close(fd)
-
-    # -- what is inside
 
     def pids(self) -> list[int]:
         """Pids (and thread ids, in v1) of every task in the groups."""
@@ -559,69 +448,40 @@ class ChildCgroup:
     def oom_killed(self) -> bool:
         """The memory maximum made the kernel kill a process of the group."""
         if "memory" in self._v1:
-            text, key = _read(self._v1["memory"] / "memory.oom_control"), "oom_kill"
+            text = _read(self._v1["memory"] / "memory.oom_control")
         elif self._v2 is not None and "memory" in self.controllers:
-            text, key = _read(self._v2 / "memory.events"), "oom_kill"
+            text = _read(self._v2 / "memory.events")
         else:
             return False
-        for line in (text or "").splitlines():
-            name, _, value = line.partition(" ")
-            if name == key and value.strip().isdigit() and int(value) > 0:
-                return True
-        return False
-
-    # -- ending it
+        counts = dict(line.partition(" ")[::2] for line in (text or "").splitlines())
+        return counts.get("oom_kill", "0").strip() not in ("", "0")
 
     def _member(self, pid: int) -> bool:
         text = _read(f"/proc/{pid}/cgroup") or ""
         return any(line.endswith("/" + self.name) for line in text.splitlines())
 
     def kill(self, timeout: float = 5.0) -> bool:
-        """SIGKILL every process in the groups until they are empty (True) or `timeout` passes (False)."""
-        if not self._dirs:
-            return True
+        """SIGKILL every process in the groups (cgroup.kill where cgroup2 has it, and each one it lists, pinned by
+        a pidfd) until they are empty (True) or `timeout` passes (False)."""
         deadline = time.monotonic() + timeout
-        method = self._kill_method()
-        freezer = self._v1.get("freezer")
-        while True:
-            if not self.pids():
-                return True
+        while left := self.pids():
             if time.monotonic() > deadline:
                 return False
-            if method == "cgroup2":
+            if self._v2 is not None:
                 _write(self._v2 / "cgroup.kill", "1")
-            elif freezer is not None:  # frozen, nothing forks or exits between reading the pids and the kill
-                _write(freezer / "freezer.state", "FROZEN")
-                until = min(deadline, time.monotonic() + 1.0)
-                while _read(freezer / "freezer.state") != "FROZEN" and time.monotonic() < until:
-                    time.sleep(0.002)
-                self._kill_members()
-                _write(freezer / "freezer.state", "THAWED")
-            elif method == "freezer":
-                _write(self._v2 / "cgroup.freeze", "1")
-                self._kill_members()
-                _write(self._v2 / "cgroup.freeze", "0")
-            self._kill_members()  # what a controller-less or failed method left
-            until = min(deadline, time.monotonic() + 0.5)
-            while self.pids() and time.monotonic() < until:
-                time.sleep(0.005)
-
-    def _kill_members(self) -> None:
-        for pid in self.pids():
-            _kill_if(pid, self._member)
+            for pid in left:
+                _kill_if(pid, self._member)
+            time.sleep(0.005)
+        return True
 
     def close(self) -> None:
         """Kill what is left, then remove every group. Never raises."""
         try:
-            if self._dirs:
-                self.kill()
+            self.kill()
         except Exception as error:
             log.debug("cgroup kill failed: %r", error)
         for folder in reversed(self._dirs):
-            try:
-                self._rmdir(folder)
-            except Exception as error:
-                log.debug("cgroup rmdir %s failed: %r", folder, error)
+            self._rmdir(folder)
         self._dirs, self._v1, self._v2, self._procs = [], {}, None, []
 
     def _rmdir(self, folder: Path, timeout: float = 2.0) -> None:
@@ -654,8 +514,5 @@ class ChildCgroup:
 @lru_cache(maxsize=1)
 def cgroup_support() -> str:
     """The `level` a ChildCgroup gets here (a probe group is made and removed; nothing stays)."""
-    probe = ChildCgroup(cpus=1.0, pids=64, memory_bytes=1024**3, _dry=True)
-    try:
+    with ChildCgroup(cpus=1.0, pids=64, memory_bytes=1024**3) as probe:
         return probe.level
-    finally:
-        probe.close()

@@ -10,8 +10,7 @@ share how a child is staged, started, collected and cleaned up (`run_child`):
   of the system's read-only folders, the Python environment, the kit's package, the harness files and the
   student's files; the hidden tests, the reference solutions and the results are not there at all. bwrap
   loads the seccomp filter (`seccomp.py`: no keyrings, namespaces, mounts, ptrace). The writable folders
-  are tmpfs; as root, the working folder is one with a size and an inode limit in a mount namespace of the
-  child's own.
+  are tmpfs with a size limit.
 - `Container`, where it cannot (Docker's default seccomp profile forbids its namespaces, so Gradescope and
   most containers come here; OFFRL_NO_BWRAP=1 forces it): the same limits and filter, which here also
   denies every socket but AF_UNIX, in a session of its own, with copies of the kit's package and the harness
@@ -85,7 +84,6 @@ class Limits:
     answer_bytes: int = 16 * 1024**2
     cpus: float = 1.0                   # the cgroup's CPU quota for all the child's processes together
     scratch_bytes: int = 64 * 1024**2   # the working folder's size, where it is a tmpfs
-    scratch_inodes: int = 4096          # and its number of files and folders, where the tmpfs is mounted as root
 
 
 @dataclass
@@ -110,17 +108,6 @@ def bwrap_works() -> bool:
     return probe.returncode == 0
 
 
-@lru_cache(maxsize=1)
-def private_tmpfs_works() -> bool:
-    """As root: a tmpfs with size and inode limits can be mounted in a mount namespace of the child's own."""
-    if not (is_root() and bwrap_works() and shutil.which("unshare") and shutil.which("mount")):
-        return False
-    with tempfile.TemporaryDirectory() as folder:
-        probe = subprocess.run(_private_tmpfs_prefix(Path(folder), Limits()) + ["true"], capture_output=True,
-                               timeout=30)
-    return probe.returncode == 0
-
-
 def sandbox_level() -> str:
     parts = []
     if bwrap_works():
@@ -135,12 +122,7 @@ def sandbox_level() -> str:
     else:
         parts.append("UNSANDBOXED: the grader's own uid (not root), by --unsandboxed" if not bwrap_works()
                      else "grader's own uid (not root)")
-    if private_tmpfs_works():
-        parts.append("working folder: private tmpfs with size and inode limits")
-    elif bwrap_works():
-        parts.append("working folder: tmpfs with a size limit")
-    else:
-        parts.append("working folder: plain folder")
+    parts.append("working folder: " + ("tmpfs with a size limit" if bwrap_works() else "plain folder"))
     return ", ".join(parts)
 
 
@@ -192,15 +174,6 @@ def python_roots() -> list[Path]:
     return sorted(r for r in roots if not any(r != o and o in r.parents for o in roots))
 
 
-def _private_tmpfs_prefix(mount_point: Path, limits: Limits, uid: int = 0) -> list[str]:
-    """A new mount namespace in which a limited tmpfs, owned by `uid`, is mounted on `mount_point`; then
-    the command runs there. The mount dies with the namespace: nothing to clean up."""
-    options = f"size={limits.scratch_bytes},nr_inodes={limits.scratch_inodes},mode=0700,uid={uid},gid={uid}"
-    script = 'mount -t tmpfs -o "$1" offrl-work "$2" && shift 2 && exec "$@"'
-    return ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c", script, "sh", options,
-            str(mount_point)]
-
-
 def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: int | None, limits: Limits,
                   seccomp_fd: int | None, hidden: tuple[Path, ...] = ()) -> list[str]:
     """The child's sandbox: the system's folders and `readonly` bound read-only, `hidden` and the simulator's
@@ -226,11 +199,7 @@ def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: in
     for name in HARNESS_FILES:
         cmd += ["--ro-bind", str(HERE / name), f"{HARNESS_DIR}/{name}"]
     cmd += _dirs_for(Path(SUBMISSION_DIR), made) + ["--ro-bind", str(staging / "submission"), SUBMISSION_DIR]
-    if uid is not None and private_tmpfs_works():  # the limited tmpfs of the child's own mount namespace
-        cmd += ["--bind", str(staging / "work"), WORK_DIR]
-    else:
-        cmd += ["--perms", "0777", "--size", str(limits.scratch_bytes), "--tmpfs", WORK_DIR]
-    cmd += ["--chdir", WORK_DIR]
+    cmd += ["--perms", "0777", "--size", str(limits.scratch_bytes), "--tmpfs", WORK_DIR, "--chdir", WORK_DIR]
     if uid is not None:  # as root, become a real unprivileged user inside the namespaces
         setpriv = shutil.which("setpriv") or "/usr/bin/setpriv"
         inner = [setpriv, f"--reuid={uid}", f"--regid={uid}", "--clear-groups", "--no-new-privs",
@@ -493,8 +462,6 @@ class Bubblewrap(Launcher):
         command = bwrap_command([sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"], staging,
                                 [*python_roots(), *([package] if with_kit else []), *readonly], uid, limits,
                                 seccomp_fd, hidden=() if with_kit else (package, *installed_kit_folders()))
-        if uid is not None and private_tmpfs_works():
-            command = _private_tmpfs_prefix(work, limits, uid) + command
         request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
         return Launch(command, request, WORK_DIR, () if seccomp_fd is None else (seccomp_fd,))
 

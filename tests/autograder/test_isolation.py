@@ -1,5 +1,6 @@
 """autograder.isolation: host-unique child uids, and per-child cgroups that limit and kill."""
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -133,28 +134,6 @@ def test_release_kills_processes_that_left_their_session():
     assert kill_uid(uid)  # nothing left to kill
 
 
-def test_release_kills_a_frozen_process():
-    lease = lease_uid()
-    group = cgroup(uid=lease.uid)
-    freezer = group._v1.get("freezer")
-    if freezer is None:
-        group.close()
-        lease.release()
-        pytest.skip(f"no cgroup v1 freezer here ({group.level})")
-    sleeper = subprocess.Popen(as_uid(lease.uid, "sleep", "60"), preexec_fn=group.join_self)
-    try:
-        assert wait_for(lambda: sleeper.pid in processes_of(lease.uid))
-        (freezer / "freezer.state").write_text("FROZEN")
-        assert wait_for(lambda: (freezer / "freezer.state").read_text().strip() == "FROZEN")
-        lease.release()
-        assert sleeper.wait(timeout=5) == -9
-    finally:
-        sleeper.kill()
-        sleeper.wait()
-        group.close()
-        lease.release()
-
-
 def test_process_scan_survives_vanishing_and_garbled_processes(monkeypatch):
     fake = {1: None, 2: {b"Uid": b"garbled"}, 3: {b"State": b"S"}, 4: {b"Uid": b"61999 61999 61999 61999",
                                                                    b"State": b"Z (zombie)", b"Threads": b"1"}}
@@ -179,11 +158,12 @@ def test_lock_dir_is_private(tmp_path, monkeypatch):
 # ---------------------------------------------------------------- cgroups
 
 def cpu_seconds(group: ChildCgroup) -> float:
-    """CPU time used by every process that was in the group, as its cpuacct (v1) or cpu.stat (v2) says."""
-    if "cpuacct" in group._v1:
-        return int((group._v1["cpuacct"] / "cpuacct.usage").read_text()) / 1e9
-    stat = dict(line.split() for line in (group._v2 / "cpu.stat").read_text().splitlines())
-    return int(stat["usage_usec"]) / 1e6
+    """CPU time used so far by the processes in the group, as /proc/PID/stat counts it (utime + stime)."""
+    ticks = 0
+    for pid in group.pids():
+        with contextlib.suppress(OSError):
+            ticks += sum(int(f) for f in Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[11:13])
+    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 def test_cpu_quota_holds_for_all_processes_together():
@@ -234,17 +214,12 @@ def test_memory_hog_is_killed_by_the_cgroup():
         group.close()
 
 
-@pytest.mark.parametrize("method", ["best", "freezer", "signals"])
+@pytest.mark.parametrize("method", ["best", "signals"])
 def test_kill_ends_every_process_also_setsid_and_double_forked(method):
     lease = lease_uid()
     group = cgroup(cpus=1.0, pids=64, uid=lease.uid)
-    if method != "best":  # the ways used where cgroup.kill (kernel 5.14+, cgroup2) is missing
-        if method == "freezer" and "freezer" not in group._v1:
-            group.close()
-            pytest.skip(f"no cgroup v1 freezer here ({group.level})")
-        group._kill_method = lambda: method
-        if method == "signals":
-            group._v1.pop("freezer", None)
+    if method == "signals":  # the way used where cgroup.kill (kernel 5.14+, cgroup2) is missing
+        group._v2 = None
 
     def child():
         group.join_self()
@@ -304,26 +279,23 @@ def fake_v2(tmp_path, own_rel, controllers, subtree, root_subtree="", real_root=
     return isolation._Mount(mount, "/", frozenset()), own
 
 
-def test_v2_placement_respects_no_internal_processes(tmp_path, monkeypatch):
+def test_v2_placement_respects_no_internal_processes(tmp_path):
     wanted = {"cpu", "memory", "pids"}
-    mount, own = fake_v2(tmp_path / "a", "", "cpu memory pids io", "", real_root=True)
-    assert isolation._v2_bases(mount, own, wanted, dry=True) == [(own, wanted)]  # the root may enable them
+    mount, own = fake_v2(tmp_path / "a", "", "cpu memory pids io", "cpu memory pids", real_root=True)
+    assert isolation._v2_bases(mount, own, wanted) == [(own, wanted)]  # the root enables them
     mount, own = fake_v2(tmp_path / "b", "grader.scope", "cpu memory pids", "", "cpu memory pids")
-    assert isolation._v2_bases(mount, own, wanted, dry=False) == [(own.parent, wanted), (own, set())]  # sibling
+    assert isolation._v2_bases(mount, own, wanted) == [(own.parent, wanted), (own, set())]  # a sibling
     mount, own = fake_v2(tmp_path / "c", "", "cpu memory", "")  # a container's namespace root, holding processes
-    assert isolation._v2_bases(mount, own, wanted, dry=False) == [(own, set())]  # kill only
-    monkeypatch.setenv("OFFRL_CGROUP_V2_LEAF", "1")
-    assert isolation._v2_bases(mount, own, wanted, dry=True) == [(own, {"cpu", "memory"}), (own, set())]
+    assert isolation._v2_bases(mount, own, wanted) == [(own, set())]  # kill only
     mount, own = fake_v2(tmp_path / "d", "", "hugetlb", "", real_root=True)  # this kind of machine's unified mount
-    assert isolation._v2_bases(mount, own, wanted, dry=False) == [(own, set())]
+    assert isolation._v2_bases(mount, own, wanted) == [(own, set())]
 
 
 @pytest.mark.parametrize("v1, v2, files, level", [
-    (set(), {"cpu", "memory", "pids"}, ["cgroup.kill"], "cgroup v2 cpu+memory+pids"),
-    (set(), {"cpu", "pids"}, ["cgroup.freeze"], "cgroup v2 cpu+pids, kill via freezer"),
-    ({"cpu", "memory", "pids", "freezer"}, set(), ["cgroup.kill"],
-     "cgroup v1 cpu+memory+pids+freezer, kill via cgroup2"),
-    ({"cpu", "freezer"}, {"memory"}, [], "cgroup v1 cpu+freezer, cgroup v2 memory, kill via freezer"),
+    (set(), {"cpu", "memory", "pids"}, ["cgroup.kill"], "cgroup v2 cpu+memory+pids, kill via cgroup2"),
+    (set(), {"cpu", "pids"}, [], "cgroup v2 cpu+pids, kill via signals"),
+    ({"cpu", "memory", "pids"}, set(), ["cgroup.kill"], "cgroup v1 cpu+memory+pids, kill via cgroup2"),
+    ({"cpu"}, {"memory"}, [], "cgroup v1 cpu, cgroup v2 memory, kill via signals"),
     (set(), set(), ["cgroup.kill"], "cgroups without limits, kill via cgroup2"),
 ])
 def test_level_says_which_limits_hold(tmp_path, v1, v2, files, level):
@@ -333,7 +305,7 @@ def test_level_says_which_limits_hold(tmp_path, v1, v2, files, level):
     group._v2.mkdir()
     for name in files:
         (group._v2 / name).write_text("")
-    group.controllers = frozenset((v1 - {"freezer"}) | v2)
+    group.controllers = frozenset(v1 | v2)
     assert group._describe() == level
 
 
@@ -343,7 +315,7 @@ def test_level_names_what_holds():
         MADE.append(group.name)
         assert group.level == level
     if Path("/sys/fs/cgroup/memory").is_dir() and os.access("/sys/fs/cgroup/memory", os.W_OK):
-        assert level.startswith("cgroup v1 cpu+memory+pids+freezer")
+        assert level.startswith("cgroup v1 cpu+memory+pids")
 
 
 def test_no_group_is_left_behind():
