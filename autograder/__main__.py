@@ -29,6 +29,8 @@ def main(argv=None) -> int:
     unsandboxed = "grade even where no sandbox can keep the grader's files from the submission (not root, no " \
         "bubblewrap): the results say so"
     g.add_argument("--unsandboxed", action="store_true", help=unsandboxed)
+    time_limit = "seconds one grading may take in all (default: course.toml's time_limit)"
+    g.add_argument("--time-limit", type=float, default=None, help=time_limit)
     b = sub.add_parser("batch", help="grade every submission in a folder")
     b.add_argument("folder", type=Path)
     b.add_argument("--jobs", type=int, default=2, help="submissions graded in parallel")
@@ -53,7 +55,8 @@ def main(argv=None) -> int:
     if args.command == "grade":
         from autograder.grade import grade, summary_table
 
-        results = grade(args.submission, args.out, jobs=args.jobs, parts=args.parts, unsandboxed=args.unsandboxed)
+        results = grade(args.submission, args.out, jobs=args.jobs, parts=args.parts, unsandboxed=args.unsandboxed,
+                        time_limit=args.time_limit)
         print(summary_table(results), end="")
         print(f"wrote {args.out}")
         return 2 if "refused" in results.get("extra_data", {}) else 0

@@ -3,7 +3,8 @@
     python -m autograder.bench [--batch 20] [--jobs 2] [--time "make demo" ...] [--page docs/benchmarks.md]
 
 Times full gradings of the reference (its files and the source notebooks) and of the stubs (the files alone),
-how each splits between the parts' sandboxed children, and a class of `--batch N` submissions (reference and
+how each splits between the parts' sandboxed children, of the stubs with an iql.py whose import never ends
+(HANGING_IMPORTS), and a class of `--batch N` submissions (reference and
 stubs, alternating) graded with `--jobs 2`. `--time CMD` times a shell command as typed (`make bench
 BENCH_COMMANDS="demo grade"`). Writes results/grading_bench.json; `--page` then renders the page from it and
 from what `make bench`'s first two steps wrote (results/bench.json, results/iql_versus_corl.json), each section
@@ -30,6 +31,15 @@ RESULTS = Path("results")
 THROUGHPUT, VERSUS, GRADING = RESULTS / "bench.json", RESULTS / "iql_versus_corl.json", RESULTS / "grading_bench.json"
 LABELS = {"solutions": "the reference (its files and the source notebooks)",
           "assignment": "the stubs (the files alone)"}
+# Code at the end of iql.py that keeps its import from ending: the submissions whose grading time is bounded by
+# the import limit and the course's time_limit (the autograder's tests grade them too).
+HANGING_IMPORTS = {
+    "loops forever": "while True:\n    pass",
+    "globs the file system for the hidden tests": "import glob\n"
+    "while not glob.glob('/**/thresholds.json', recursive=True):\n    pass",
+    "globs for the reference solutions": "import glob\n"
+    "while not glob.glob('/**/solutions/iql.py', recursive=True):\n    pass",
+}
 
 
 def submission(folder: Path, name: str) -> Path:
@@ -42,6 +52,34 @@ def submission(folder: Path, name: str) -> Path:
     for notebook in NOTEBOOK_FILES if name == "solutions" else ():
         shutil.copy(SOURCE / notebook, folder / notebook)
     return folder
+
+
+def hanging_submission(folder: Path, name: str, code: str) -> Path:
+    """The files of `name` ("solutions" or "assignment") with `code` run at the end of iql.py's import."""
+    folder.mkdir(parents=True)
+    for file in STUDENT_FILES:
+        text = (kit_root() / name / file).read_text()
+        (folder / file).write_text(text + "\n\n" + code + "\n" if file == "iql.py" else text)
+    return folder
+
+
+def time_hanging() -> list[dict]:
+    """A full grading of the stubs with each of HANGING_IMPORTS in iql.py, timed against its bound."""
+    from autograder.course import load
+    from autograder.grade import grade
+    from autograder.sandbox import Limits
+
+    gradings = []
+    with tempfile.TemporaryDirectory(prefix="offrl-bench-") as scratch:
+        for what, code in HANGING_IMPORTS.items():
+            folder = hanging_submission(Path(scratch) / str(len(gradings)), "assignment", code)
+            start = time.monotonic()
+            results = grade(folder, None)
+            wall = time.monotonic() - start
+            gradings.append({"iql_py": what, "score": results["score"], "wall_seconds": round(wall, 1),
+                             "import_seconds": Limits().import_seconds, "time_limit_seconds": load().time_limit})
+            print(f"iql.py {what}: score {results['score']:g}, {wall:.1f} s wall")
+    return gradings
 
 
 def time_batch(n: int, jobs: int) -> dict:
@@ -186,6 +224,15 @@ def grading_section(grading: dict | None) -> list[str]:
                   "|---|" + "---|" * len(gradings)]
         lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in part_rows(gradings)]
         lines.append("")
+    hanging = grading.get("hanging", [])
+    if hanging:
+        lines += ["A full grading of the stubs whose iql.py does not finish importing (each part that needs iql.py "
+                  "fails once one child's import limit passes; course.toml's time_limit bounds the whole grading):",
+                  "", "| iql.py at import | score | wall (s) | import limit (s) | time_limit (s) |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {h['iql_py']} | {h['score']:g} | {h['wall_seconds']:.1f} | {h['import_seconds']:g} | "
+                  f"{h['time_limit_seconds']:g} |" for h in hanging]
+        lines.append("")
     if not grading.get("batch"):
         return lines + _missing("a class", "python -m autograder.bench --batch 20")
     b = grading["batch"]
@@ -238,6 +285,7 @@ def main(argv=None) -> int:
         return 0
     out = stamp("python -m autograder.bench", argv)
     out["gradings"] = time_gradings()
+    out["hanging"] = time_hanging()
     if args.batch:
         out["batch"] = time_batch(args.batch, args.jobs)
         print(f"batch of {args.batch} with --jobs {args.jobs}: {out['batch']['wall_seconds']} s "

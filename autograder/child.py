@@ -12,6 +12,8 @@ student's code, so the grader trusts none of it: it compares the numbers with th
 every message itself.
 """
 
+import importlib.abc
+import importlib.machinery
 import json
 import os
 import site
@@ -49,8 +51,11 @@ def serve(channel_fd: int) -> None:
     if request.get("served"):  # the grader answers requests (probes.ServedEnv) on standard input
         probes.GRADER_LINK = (channel, sys.stdin)
 
+    sys.meta_path.insert(0, _AnnouncedImports(impl.ALL_MODULES, channel))
     try:
         modules = impl.load_modules(request["submission"], request["files"])
+        channel.write("LOADED\n")
+        channel.flush()
     except impl.ImplementationError as err:  # the grader compiled the files: this is the student's exception
         payload = {"status": "import_error", "file": os.path.basename(err.path or ""),
                    "error": probes.describe_exception(err.__cause__ or err)}
@@ -88,6 +93,35 @@ def access_report(probe: dict) -> dict:
     return {"status": "access", "readable": [p for p in probe["files"] if works(read, p)],
             "listable": [d for d in probe["folders"] if works(os.listdir, d)],
             "connected": any(works(connect, host, port) for host, port in probe["listeners"])}
+
+
+class _AnnouncedImports(importlib.abc.MetaPathFinder):
+    """Says on the answer channel when a student module starts and ends running ("IMPORTING iql.py", "IMPORTED
+    iql.py"), so that the grader can tell which file an import that does not end is stuck in."""
+
+    def __init__(self, names, channel):
+        self.names, self.channel = set(names), channel
+
+    def find_spec(self, name, path=None, target=None):
+        spec = importlib.machinery.PathFinder.find_spec(name, path) if name in self.names else None
+        if spec is None or type(spec.loader) is not importlib.machinery.SourceFileLoader:
+            return spec
+        say = self.say
+
+        class Loader(importlib.machinery.SourceFileLoader):
+            def exec_module(self, module):
+                say(f"IMPORTING {name}.py")
+                try:
+                    super().exec_module(module)
+                finally:
+                    say(f"IMPORTED {name}.py")
+
+        spec.loader = Loader(spec.loader.name, spec.loader.path)
+        return spec
+
+    def say(self, line: str) -> None:
+        self.channel.write(line + "\n")
+        self.channel.flush()
 
 
 class _Namespace:

@@ -27,6 +27,9 @@ OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py",
                   "13": "mopo.py"}
 
 
+DEFAULT_TIME_LIMIT = 480.0  # under Gradescope's default of 10 minutes for a whole run, with its setup
+
+
 class CourseError(ValueError):
     """course.toml is missing or wrong; the message names the file and the entry."""
 
@@ -48,6 +51,7 @@ class CoursePart:
 class Course:
     name: str
     parts: tuple[CoursePart, ...]  # the assigned ones, in the file's order
+    time_limit: float = DEFAULT_TIME_LIMIT  # seconds one grading may take in all (`time_limit` in course.toml)
 
     def points(self, entry: str) -> float:
         """The points of one automatically graded entry ("1a", "4c")."""
@@ -112,7 +116,10 @@ def load(path: Path | None = None, known: list[str] | None = None) -> Course:
         parts.append(_course_part(entry, f"{path}: parts[{index}]", known, {part.id for part in parts}))
     assigned = [str(part_id) for part_id in raw.get("assign", [part.id for part in parts])]
     _check_assignment(path, parts, assigned)
-    return Course(str(raw.get("name", "")), tuple(part for part in parts if part.id in assigned))
+    time_limit = raw.get("time_limit", DEFAULT_TIME_LIMIT)
+    if isinstance(time_limit, bool) or not isinstance(time_limit, int | float) or not 60 <= time_limit <= 86400:
+        raise CourseError(f"{path}: time_limit must be a number of seconds from 60 to 86400, not {time_limit!r}")
+    return Course(str(raw.get("name", "")), tuple(part for part in parts if part.id in assigned), float(time_limit))
 
 
 def _course_part(entry: dict, where: str, known: list[str], defined: set[str]) -> CoursePart:

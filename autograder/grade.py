@@ -184,6 +184,13 @@ def _case_failure(result: object, reference_result: dict, compare: Compare, file
         return "the answer could not be read"
 
 
+def _remember_stall(child: sandbox.ChildResult, broken: dict[str, str]) -> None:
+    """A student file whose import did not end in a child fails every later part that needs it, with the same
+    reason, and starts no more children for it (`_precondition`)."""
+    if child.stalled_import in GRADED_FILES:
+        broken.setdefault(child.stalled_import, child.error or "")
+
+
 def _precondition(needed: list[str], files: dict[str, bytes], broken: dict[str, str]) -> str | None:
     """Why a part cannot run at all: a file it needs is missing or does not compile."""
     missing = [f"{module}.py" for module in needed if f"{module}.py" not in files]
@@ -250,6 +257,7 @@ def _unit_child(parts: list[Part], files: dict[str, bytes], limits: sandbox.Limi
     request = {"files": needed, "probes": [{"probe": part.probe, "cases": _cases(part)} for part in parts]}
     wall = min(limits.wall_seconds, max(part.wall_seconds for part in parts))
     child = sandbox.run_child(request, code_files(files), [], replace(limits, wall_seconds=wall))
+    _remember_stall(child, broken)
     answers, failure = _probe_answers(child, len(parts))
     return answers, failure, child
 
@@ -416,6 +424,7 @@ def grade_learning_part(part_id: str, files: dict[str, bytes], limits: sandbox.L
     longer = replace(limits, wall_seconds=max(limits.wall_seconds, check.seconds),
                      cpu_seconds=max(limits.cpu_seconds, check.seconds))
     value, failure, child = run_learning(part_id, files, longer)
+    _remember_stall(child, broken)
     if failure:
         return PartResult([TestResult(part_id, name, 0, points, failure)], child.wall_seconds)
     assert value is not None  # run_learning gives the metric whenever it names no failure
@@ -642,19 +651,23 @@ def refused(reason: str) -> dict:
 
 
 def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[str] | None = None,
-          limits: sandbox.Limits | None = None, unsandboxed: bool = False, private: tuple[Path, ...] = ()) -> dict:
+          limits: sandbox.Limits | None = None, unsandboxed: bool = False, private: tuple[Path, ...] = (),
+          time_limit: float | None = None) -> dict:
     """Grade and write `out` (Gradescope format): the parts course.toml assigns (or `parts`), each worth
     its points there. Never raises for anything the submission does; if the grader itself fails, the
-    results still hold every part graded before. Refuses (`sandbox.refusal`) where the sandbox cannot keep
-    the grader's files, `out`'s folder and `private` from the children. The grader's own torch work (the
+    results still hold every part graded before. No child runs past `time_limit` seconds from the start
+    (course.toml's `time_limit` by default): the parts not graded by then fail, and the results are written.
+    Refuses (`sandbox.refusal`) where the sandbox cannot keep the grader's files, `out`'s folder and `private`
+    from the children. The grader's own torch work (the
     reference's answers, the measurements) runs on one thread, as its children do: `jobs` of them already
     share the cores."""
     with torch_threads(1):
-        return _grade(submission, out, jobs, parts, limits, unsandboxed, private)
+        return _grade(submission, out, jobs, parts, limits, unsandboxed, private, time_limit)
 
 
 def _grade(submission: Path, out: Path | None, workers: int, parts: list[str] | None,
-           limits: sandbox.Limits | None, unsandboxed: bool, private: tuple[Path, ...]) -> dict:
+           limits: sandbox.Limits | None, unsandboxed: bool, private: tuple[Path, ...],
+           time_limit: float | None) -> dict:
     start = time.monotonic()
     limits = limits or sandbox.Limits()
     reason = _sandbox_refusal(out, private, unsandboxed)
@@ -667,6 +680,8 @@ def _grade(submission: Path, out: Path | None, workers: int, parts: list[str] | 
         print(f"course configuration: {err}", file=sys.stderr)
         return _finish({"score": 0, "tests": [], "output": "The autograder's course configuration is invalid; "
                         "please tell the course staff."}, start, out)
+    time_limit = time_limit or course.time_limit
+    limits = replace(limits, deadline=start + time_limit)
     graded: dict[str, PartResult] = {}
     notice = ""
     try:
@@ -681,7 +696,11 @@ def _grade(submission: Path, out: Path | None, workers: int, parts: list[str] | 
     except Exception:  # noqa: BLE001 - the grader's own failure still writes what was graded
         print(traceback.format_exc(), file=sys.stderr)
         notice = "The autograder failed before every part was graded; please tell the course staff. " + notice
-    return _finish(_results(graded, notice, course.name), start, out)
+    if any(test.output == sandbox.DEADLINE_PASSED for part in graded.values() for test in part.tests):
+        notice += (f"The grading's time limit of {time_limit:.0f} s ran out: the parts not graded by then score 0. ")
+    results = _results(graded, notice, course.name)
+    results["extra_data"]["time_limit_seconds"] = time_limit
+    return _finish(results, start, out)
 
 
 def _sandbox_refusal(out: Path | None, private: tuple[Path, ...], unsandboxed: bool) -> str | None:

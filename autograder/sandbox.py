@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import resource
 import secrets
 import shutil
@@ -67,6 +68,7 @@ PROTECT_HINT = ("as root, run `python -m autograder protect` in the kit (Gradesc
 NO_FILTER_REFUSAL = ("bubblewrap cannot start here and libseccomp is not installed, so nothing would keep a "
                      "submission's code off the network: install libseccomp2 (apt), or grade where bubblewrap can "
                      "start")
+DEADLINE_PASSED = "not graded: the time limit for grading the whole submission ran out"
 NOT_ROOT_REFUSAL = ("bubblewrap cannot start here and the grader is not root, so a submission's code would run with "
                     "the grader's own permissions (it could read the hidden checks and rewrite the results); grade "
                     "as root, or where bubblewrap can start, or pass --unsandboxed to grade anyway with results "
@@ -84,6 +86,8 @@ class Limits:
     answer_bytes: int = 16 * 1024**2
     cpus: float = 1.0                   # the cgroup's CPU quota for all the child's processes together
     scratch_bytes: int = 64 * 1024**2   # the working folder's size, where it is a tmpfs
+    import_seconds: float = 45.0        # until the kit and the student's files are imported, where it loads them
+    deadline: float | None = None       # time.monotonic() by which the whole grading ends: no child runs past it
 
 
 @dataclass
@@ -92,6 +96,7 @@ class ChildResult:
     error: str | None     # why there is no answer, in one line for the student
     wall_seconds: float
     log_tail: str         # the child's last output, for the instructor's log only (never in feedback)
+    stalled_import: str | None = None  # the student file its import was stuck in when import_seconds passed
 
 
 def is_root() -> bool:
@@ -500,6 +505,9 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
     back to the child as one line of JSON on its standard input (`probes.ServedEnv`: the simulator stays in
     the grader, which counts every step)."""
     start = time.monotonic()
+    wall = limits.wall_seconds if limits.deadline is None else min(limits.wall_seconds, limits.deadline - start)
+    if wall <= 0:
+        return ChildResult(None, DEADLINE_PASSED, 0.0, "")
     chosen = launcher()
     with contextlib.ExitStack() as stack:
         lease = stack.enter_context(isolation.lease_uid()) if is_root() else None
@@ -524,31 +532,35 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
             os.close(write_end)
         answer = bytearray()
         replies: list = []  # with `serve`: where the reader writes its replies (the child's standard input)
-        reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes, serve, replies),
-                                  daemon=True)
+        imports = ImportWatch()
+        reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes, serve, replies,
+                                                       imports), daemon=True)
         reader.start()
         _send_request(proc.stdin, (json.dumps({**launch.request, "served": serve is not None}) + "\n").encode(),
                       serve, replies)
-        try:
-            proc.wait(timeout=limits.wall_seconds)
-            timed_out = False
-        except subprocess.TimeoutExpired:
-            timed_out = True
+        import_limit = min(limits.import_seconds, wall) if request.get("files") else None
+        timed_out = _wait(proc, imports, wall, import_limit)
         _end_child(proc, cgroup, lease)
         reader.join(timeout=5)
-        wall = time.monotonic() - start
         log_file.seek(0, os.SEEK_END)
         log_file.seek(max(0, log_file.tell() - 4000))
         tail = log_file.read().decode(errors="replace")
+        took = time.monotonic() - start
+        cut_by_deadline = wall < limits.wall_seconds
+        if timed_out == "import" and not (cut_by_deadline and import_limit >= wall):
+            stalled = imports.stalled()
+            return ChildResult(None, f"{stalled or 'the kit'} did not finish importing within {import_limit:.0f} s "
+                               "(an endless loop or a long computation at import time?)", took, tail, stalled)
         if timed_out:
-            return ChildResult(None, f"timed out after {limits.wall_seconds:.0f} s (wall clock)", wall, tail)
+            reason = DEADLINE_PASSED if cut_by_deadline else f"timed out after {limits.wall_seconds:.0f} s (wall clock)"
+            return ChildResult(None, reason, took, tail)
         if len(answer) > limits.answer_bytes:
-            return ChildResult(None, "its answer was larger than the grader accepts", wall, tail)
+            return ChildResult(None, "its answer was larger than the grader accepts", took, tail)
         if not answer:
             reason = ("killed: memory limit" if cgroup.oom_killed()
                       else _exit_reason(proc.returncode, chosen.signal_in_status))
-            return ChildResult(None, reason, wall, tail)
-        return _parse(bytes(answer), wall, tail)
+            return ChildResult(None, reason, took, tail)
+        return _parse(bytes(answer), took, tail)
 
 
 def _stage(submission_files: dict[str, bytes], uid: int | None, stack: contextlib.ExitStack) -> Path:
@@ -608,38 +620,70 @@ SERVED_PREFIX = b"ENV "
 SERVED_REQUEST_BYTES = 64 * 1024  # a longer request line is refused unread
 
 
-def _drain(fd: int, into: bytearray, cap: int, serve=None, replies: list | None = None) -> None:
-    """The child's answer channel into `into` (up to a little over `cap`). With `serve`, the lines before the
-    answer that start with SERVED_PREFIX are requests: each is parsed as JSON here and `serve`'s reply written
-    back on `replies[0]`; the first byte of anything else starts the answer, and no request is served after it."""
-    serving = serve is not None
-    pending = b""
-    with os.fdopen(fd, "rb") as f:
-        while True:
-            chunk = f.read1(65536) if serving else f.read(65536)
-            if not chunk:
-                break
-            if not serving:
+class ImportWatch:
+    """What the child says on its answer channel, before its answer, about importing the student's files
+    (child.py: "IMPORTING iql.py", "IMPORTED iql.py", "LOADED"). The child is the student's, so these lines only
+    tell the grader which file to blame for an import that does not end: a false one costs that student alone."""
+    WORDS = (b"IMPORTING", b"IMPORTED", b"LOADED")
+
+    def __init__(self):
+        self.settled = threading.Event()  # every file imported, or the channel closed
+        self.running: list[str] = []      # the files whose import began and did not end, innermost last
+
+    def note(self, line: bytes) -> bool:
+        """Take one line (True) if it is one of these."""
+        word, _, name = line.rstrip(b"\n").partition(b" ")
+        if word not in self.WORDS:
+            return False
+        if word == b"LOADED":
+            self.settled.set()
+        elif re.fullmatch(rb"[a-z_]{1,40}\.py", name):
+            if word == b"IMPORTING":
+                self.running.append(name.decode())
+            elif name.decode() in self.running:  # the innermost import of that name ended
+                del self.running[len(self.running) - 1 - self.running[::-1].index(name.decode())]
+        return True
+
+    def stalled(self) -> str | None:
+        return self.running[-1] if self.running else None
+
+
+def _wait(proc: subprocess.Popen, imports: ImportWatch, wall: float, import_seconds: float | None) -> str | None:
+    """Wait for the child to end: "import" when its imports did not settle within `import_seconds`, "wall" when
+    `wall` seconds passed, None when it ended."""
+    start = time.monotonic()
+    if import_seconds is not None and not imports.settled.wait(import_seconds):
+        return "import"
+    try:
+        proc.wait(timeout=max(0.0, wall - (time.monotonic() - start)))
+    except subprocess.TimeoutExpired:
+        return "wall"
+    return None
+
+
+def _drain(fd: int, into: bytearray, cap: int, serve=None, replies: list | None = None,
+           imports: ImportWatch | None = None) -> None:
+    """The child's answer channel into `into` (up to a little over `cap`). The whole lines before the answer
+    that `imports` takes are its, and with `serve`, each that starts with SERVED_PREFIX (at most
+    SERVED_REQUEST_BYTES long) is a request, parsed as JSON here, whose reply goes back on `replies[0]`; anything
+    else starts the answer, after which no line is taken."""
+    imports = imports or ImportWatch()
+    try:
+        with os.fdopen(fd, "rb") as f:
+            while (line := f.readline(SERVED_REQUEST_BYTES)).endswith(b"\n"):
+                if serve is not None and line.startswith(SERVED_PREFIX):
+                    _reply(serve, line[len(SERVED_PREFIX):-1], replies)
+                elif not imports.note(line):
+                    break
+            into.extend(line[:cap + 1])
+            while chunk := f.read(65536):
                 if len(into) <= cap:
                     into.extend(chunk)
-                continue
-            pending += chunk
-            while serving and pending:
-                if not (pending.startswith(SERVED_PREFIX) or SERVED_PREFIX.startswith(pending)):
-                    serving = False  # the answer begins
-                elif b"\n" in pending:
-                    line, pending = pending.split(b"\n", 1)
-                    _reply(serve, line[len(SERVED_PREFIX):], replies)
-                elif len(pending) > SERVED_REQUEST_BYTES:  # no request is this long: the rest is the answer
-                    serving = False
-                else:
-                    break
-            if not serving:
-                into.extend(pending[:cap + 1])
-                pending = b""
-    for pipe in replies or ():
-        with contextlib.suppress(OSError):
-            pipe.close()
+    finally:
+        imports.settled.set()
+        for pipe in replies or ():
+            with contextlib.suppress(OSError):
+                pipe.close()
 
 
 def _reply(serve, text: bytes, replies: list) -> None:

@@ -14,13 +14,14 @@ from pathlib import Path
 
 import pytest
 
-from autograder import checks, learning, sandbox
+from autograder import checks, learning
 from autograder import grade as grading
 from autograder.grade import grade, summary_table
 from support import ROOT
 from support.graded import (
     UNIT_PARTS,
     by_part,
+    counting_children,
     hang_limits,
     leftover_children,
     valid_gradescope,
@@ -340,19 +341,8 @@ def test_a_part_that_ends_the_shared_child_costs_that_part_only(tmp_path):
     assert leftover_children() == []
 
 
-def _counting_children(monkeypatch) -> list[list[str]]:
-    """The files of each sandboxed child a grading starts, in order."""
-    started, run_child = [], sandbox.run_child
-
-    def counted(request, *args, **kwargs):
-        started.append(list(request["files"]))
-        return run_child(request, *args, **kwargs)
-    monkeypatch.setattr(sandbox, "run_child", counted)
-    return started
-
-
 def test_the_unit_parts_of_a_grading_share_one_child_when_they_pass(tmp_path, monkeypatch):
-    started = _counting_children(monkeypatch)
+    started = counting_children(monkeypatch)
     results = grade(ROOT / "solutions", None, parts=["1a", "1c", "2c", "3a", "3f"])
     assert results["score"] == sum(t["max_score"] for t in results["tests"]), summary_table(results)
     assert started == [["filtered_bc", "awr", "iql"]]
@@ -362,7 +352,7 @@ def test_another_files_import_time_code_costs_a_correct_file_nothing(tmp_path, m
     """filtered_bc.py breaks torch.exp when it is imported: in the shared child, AWR's weights and IQL's
     update (which use it) fail; those groups are graded again each in a child of its own, where only the
     files they need load, and keep every point. The shared child's failures are never the verdict."""
-    started = _counting_children(monkeypatch)
+    started = counting_children(monkeypatch)
     sabotage = "import torch\ntorch.exp = lambda x: torch.zeros_like(x)"
     results = grade(with_module_code(tmp_path / "sub", "filtered_bc.py", sabotage), None, parts=["1a", "2c", "3f"])
     scores = by_part(results)
@@ -373,7 +363,7 @@ def test_another_files_import_time_code_costs_a_correct_file_nothing(tmp_path, m
 def test_the_shared_child_lends_no_file_another_files_numbers(tmp_path, monkeypatch):
     """awr.py is the stub; filtered_bc.py answers for every part of the shared child with part 1a's numbers.
     Part 2a gets nothing (its own child: not implemented), 3a keeps its points, 1a's answer is its own."""
-    started = _counting_children(monkeypatch)
+    started = counting_children(monkeypatch)
     forged = """
         import json
         _dumps = json.dumps

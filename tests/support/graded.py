@@ -26,6 +26,17 @@ def hang_limits(seconds: float) -> sandbox.Limits:
     return sandbox.Limits(wall_seconds=seconds, cpu_seconds=seconds)
 
 
+def counting_children(monkeypatch) -> list[list[str]]:
+    """The files of each sandboxed child a grading starts, in order (filled in as the grading runs)."""
+    started, run_child = [], sandbox.run_child
+
+    def counted(request, *args, **kwargs):
+        started.append(list(request.get("files", [])))
+        return run_child(request, *args, **kwargs)
+    monkeypatch.setattr(sandbox, "run_child", counted)
+    return started
+
+
 def by_part(results) -> dict[str, tuple[float, float]]:
     scores = {}
     for t in results["tests"]:

@@ -1,0 +1,101 @@
+"""A grading's time is bounded whatever the submission does: a student file whose import does not end fails the
+parts that need it after one child's import limit, and course.toml's time_limit ends the whole grading."""
+
+import io
+import json
+import os
+import threading
+
+import pytest
+
+from autograder import course, sandbox
+from autograder.bench import HANGING_IMPORTS, hanging_submission
+from autograder.grade import grade, summary_table
+from support.graded import by_part, counting_children, leftover_children, valid_gradescope
+from support.submissions import with_module_code
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("code", HANGING_IMPORTS.values(), ids=list(HANGING_IMPORTS))
+def test_a_file_whose_import_never_ends_costs_its_own_parts_once(tmp_path, monkeypatch, code):
+    """The reference's files with iql.py's import kept from ending: its unit parts and IQL's learning check fail
+    with the reason, no more children start for iql.py once one child's import limit passed (at most one per
+    worker), and the other files' parts keep every point."""
+    started = counting_children(monkeypatch)
+    submission = hanging_submission(tmp_path / "sub", "solutions", code)
+    results = grade(submission, tmp_path / "results.json", parts=["1a", "2a", "3a", "3f", "4c"],
+                    limits=sandbox.Limits(import_seconds=15))
+    valid_gradescope(results)
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["2a"][0] == scores["2a"][1], summary_table(results)
+    for part in ("3a", "3f", "4c"):
+        assert scores[part][0] == 0
+    reason = "iql.py did not finish importing within 15 s (an endless loop or a long computation at import time?)"
+    assert {t["output"] for t in results["tests"] if t["number"] in ("3a", "3f", "4c")} == {reason}
+    assert len([files for files in started if "iql" in files]) <= 2  # the two workers' first children
+    assert json.loads((tmp_path / "results.json").read_text()) == results
+    assert leftover_children() == []
+
+
+@pytest.mark.slow
+def test_the_time_limit_fails_what_it_cuts_and_writes_the_results(tmp_path):
+    """AWR's learning check hangs in training (its wall limit is longer than the grading's time limit): its
+    child is ended at the time limit, its part fails with the reason, the part already graded keeps its
+    points, the results say which limit ran out, and results.json is written."""
+    hang = "def awr_weights(*args, **kwargs):\n    while True:\n        pass"
+    results = grade(with_module_code(tmp_path / "sub", "awr.py", hang), tmp_path / "results.json",
+                    parts=["1a", "4b"], time_limit=25)
+    valid_gradescope(results)
+    outputs = {t["number"]: t["output"] for t in results["tests"]}
+    assert outputs["4b"] == sandbox.DEADLINE_PASSED and by_part(results)["1a"][0] == by_part(results)["1a"][1]
+    assert "The grading's time limit of 25 s ran out" in results["output"]
+    assert results["extra_data"]["time_limit_seconds"] == 25
+    assert json.loads((tmp_path / "results.json").read_text()) == results
+    assert leftover_children() == []
+
+
+# ------------------------------------------------------------------ what the child says while it imports
+def drained(lines: bytes, serve=None) -> tuple[bytes, sandbox.ImportWatch]:
+    """What the grader makes of `lines` on a child's answer channel: (the answer, what it heard of imports)."""
+    read_end, write_end = os.pipe()
+    answer, watch = bytearray(), sandbox.ImportWatch()
+    reader = threading.Thread(target=sandbox._drain, args=(read_end, answer, 1 << 20, serve, [io.BytesIO()], watch))
+    reader.start()
+    os.write(write_end, lines)
+    os.close(write_end)
+    reader.join(timeout=10)
+    return bytes(answer), watch
+
+
+@pytest.mark.parametrize("lines, stalled", [
+    (b"IMPORTING iql.py\n", "iql.py"),
+    (b"IMPORTING iql.py\nIMPORTING awr.py\n", "awr.py"),  # iql.py imports awr.py, which never ends
+    (b"IMPORTING iql.py\nIMPORTING awr.py\nIMPORTED awr.py\n", "iql.py"),  # awr.py ended: iql.py goes on
+    (b"IMPORTING filtered_bc.py\nIMPORTED filtered_bc.py\n", None),
+    (b"IMPORTING ../../etc/passwd\nIMPORTING " + b"x" * 100 + b".py\n", None),  # no student file's name
+])
+def test_the_file_blamed_is_the_innermost_import_that_did_not_end(lines, stalled):
+    answer, watch = drained(lines + b'{"status": "ok"}')
+    assert answer == b'{"status": "ok"}' and watch.stalled() == stalled and watch.settled.is_set()
+
+
+def test_the_answer_starts_at_the_first_line_that_is_no_progress():
+    answer, watch = drained(b'IMPORTING iql.py\nLOADED\nnoise\nIMPORTING awr.py\n{"a": 1}')
+    assert answer == b'noise\nIMPORTING awr.py\n{"a": 1}' and watch.stalled() == "iql.py"
+    served = []
+    answer, _ = drained(b'ENV {"reset": 1}\nIMPORTED iql.py\n{"a": 2}', serve=lambda m: served.append(m) or {})
+    assert answer == b'{"a": 2}' and served == [{"reset": 1}]
+
+
+def test_the_handout_and_the_readme_state_the_import_limit():
+    limit = f"importing within {sandbox.Limits().import_seconds:.0f} s"
+    for doc in (course.ROOT / "assignment" / "HOMEWORK.md", course.ROOT / "README.md"):
+        assert limit in " ".join(doc.read_text().split()), doc
+
+
+@pytest.mark.parametrize("value", [0, 30, "long", True, 10**6])
+def test_a_wrong_time_limit_in_the_course_file_is_named(tmp_path, value):
+    text = course.COURSE_FILE.read_text().replace("time_limit = 480", f"time_limit = {json.dumps(value)}")
+    (tmp_path / "course.toml").write_text(text)
+    with pytest.raises(course.CourseError, match="time_limit must be a number of seconds from 60 to 86400"):
+        course.load(tmp_path / "course.toml")
