@@ -5,8 +5,9 @@ in one bash session: the set-up (a new virtual environment, the pinned install),
 on the stubs, passing once the reference files stand in for a finished homework), every experiment and the
 notebooks' Jupyter server. Training commands get a short step budget appended (`--steps`, later flags win
 in argparse, so the command as typed is still the one parsed), a placeholder such as `<your run folder>` is
-filled in, and the Jupyter server is stopped once it serves. A file of its own, handed out first: most of
-its time is pip waiting on the package indexes, while the other worker runs the rest.
+filled in, the Jupyter server is stopped once it serves, and the benchmark runs short (`BENCH_SHORT`). A file
+of its own, handed out first: most of its time is pip waiting on the package indexes, while the other worker
+runs the rest.
 """
 
 import json
@@ -25,6 +26,8 @@ from support import ROOT
 from support.commands import SHORT_RUN, handout_commands, tool
 
 pytestmark = pytest.mark.slow
+
+BENCH_SHORT = " --steps 20 --workers 2 --worker-seconds 1"
 
 
 def _session(folder: Path, env: dict):
@@ -133,8 +136,11 @@ def test_every_handout_command_works_as_typed_from_the_unzipped_release(tmp_path
             assert re.search(r"http://(127\.0\.0\.1|localhost):\d+/lab", served), served[-3000:]
         benches = [c for c in commands if c.startswith("python -m offrl.bench")]
         for command in benches:
-            code, out = run(command + " --steps 20")
-            assert code == 0 and "steps/s" in out, f"{command!r} failed ({code}):\n{out[-3000:]}"
+            # short: 20 updates a method, and the part that trains IQL in several processes at once for 1 s in
+            # 2 processes (the typed 1 to 4 run the same code, each setting a fresh torch import per process)
+            code, out = run(command + BENCH_SHORT)
+            assert code == 0 and "steps/s" in out and "2 single-thread process(es) at once" in out, \
+                f"{command!r} failed ({code}):\n{out[-3000:]}"
         left = [c for c in commands if c not in setup + tests + runs + benches and "offrl.compare" not in c
                 and "jupyter lab" not in c]
         assert not left, f"handout commands this test does not run: {left}"
