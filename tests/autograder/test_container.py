@@ -313,6 +313,20 @@ def layout_hostile_cells(layout: Path):
                          layout / "source" / "notebooks" / "source" / "offrl" / "01_expectiles_and_weights.ipynb")
 
 
+def test_a_file_that_searches_the_whole_file_system_at_import_costs_its_own_parts_one_limit(layout):
+    """Without bubblewrap the child sees the whole file system: an iql.py that searches it at import time for
+    the hidden tests is ended at the import limit, its parts fail with the reason, filtered_bc.py's keep theirs."""
+    from autograder.bench import HANGING_IMPORTS
+
+    code = HANGING_IMPORTS["globs the file system for the hidden tests"]
+    results = autograde(layout, plus(reference_sources(), "iql.py", code), "1a 3a")
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
+    limit = f"iql.py did not finish importing within {sandbox.Limits().import_seconds:.0f} s"
+    assert all(t["output"].startswith(limit) for t in results["tests"] if t["number"] == "3a"), summary_table(results)
+    assert leftover_children() == []
+
+
 def test_keyrings_namespaces_mounts_and_ptrace_are_denied_in_the_container(layout):
     results = autograde(layout, plus(reference_sources(), "filtered_bc.py", ESCAPES), "1a")
     assert results["score"] == 0 and results["tests"], summary_table(results)
