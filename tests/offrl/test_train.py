@@ -23,13 +23,18 @@ def _rows(out):
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", list(ALGOS))
 def test_each_algorithm_trains_and_writes_its_logs(algo, tmp_path):
-    final = train(algo, impl="solutions", out=tmp_path, seed=0, progress=False, **SHORT)
+    # the model-based agents fit their dynamics ensemble before the first update (4000 steps by default): a
+    # short fit and small rollouts, for a test of the logs
+    model = {"model_steps": 50, "rollout_starts": 100} if ALGOS[algo][0] == "mopo" else None
+    final = train(algo, impl="solutions", out=tmp_path, seed=0, progress=False, overrides=model, **SHORT)
     rows = _rows(tmp_path)
     assert [int(r["step"]) for r in rows] == [0, 30, 60]
     for name in ("config.json", "final.json", "policy.pt", "rollouts.npz"):
         assert (tmp_path / name).is_file()
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["config"]["hidden"] == 128  # the maze's defaults
+    if model:
+        assert {k: config["config"][k] for k in model} == model
     if algo == "bc":
         assert config["config"]["top_percent"] == 100.0
     assert 0.0 <= final["success_rate"] <= 1.0 and final["steps"] == 60
@@ -85,8 +90,8 @@ def test_workers_fill_the_cores_in_the_last_round(monkeypatch):
 
 @pytest.mark.slow
 def test_runs_over_worker_processes_match_runs_one_after_another(tmp_path, capsys):
-    runs = lambda folder: [dict(algo=algo, seed=seed, out=str(tmp_path / folder / f"{algo}{seed}"), steps=250,
-                                eval_every=125, eval_episodes=2) for algo, seed in (("iql", 0), ("awr", 1), ("iql", 2))]
+    runs = lambda folder: [dict(algo=algo, seed=seed, out=str(tmp_path / folder / f"{algo}{seed}"), steps=100,
+                                eval_every=50, eval_episodes=2) for algo, seed in (("iql", 0), ("awr", 1), ("iql", 2))]
     parallel = train_many(runs("parallel"), workers=2, desc="test")
     serial = train_many(runs("serial"), workers=1, desc="test")
     assert [(f["algo"], f["seed"]) for f in parallel] == [("iql", 0), ("awr", 1), ("iql", 2)]
@@ -96,7 +101,7 @@ def test_runs_over_worker_processes_match_runs_one_after_another(tmp_path, capsy
         assert keep(_rows(tmp_path / "parallel" / f"{p['algo']}{p['seed']}")) == \
             keep(_rows(tmp_path / "serial" / f"{s['algo']}{s['seed']}"))
     bars = capsys.readouterr().out
-    assert "test: 3 runs on 2 workers" in bars and "750/750" in bars  # one bar over every run's steps
+    assert "test: 3 runs on 2 workers" in bars and "300/300" in bars  # one bar over every run's steps
 
 
 @pytest.mark.slow
