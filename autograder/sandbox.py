@@ -625,16 +625,19 @@ class ImportWatch:
     (child.py: "IMPORTING iql.py", "IMPORTED iql.py", "LOADED"). The child is the student's, so these lines only
     tell the grader which file to blame for an import that does not end: a false one costs that student alone."""
     WORDS = (b"IMPORTING", b"IMPORTED", b"LOADED")
+    MAX_LINES = 1000  # a child's imports say far fewer: past these, the next line starts the answer
 
     def __init__(self):
         self.settled = threading.Event()  # every file imported, or the channel closed
         self.running: list[str] = []      # the files whose import began and did not end, innermost last
+        self.lines = 0
 
     def note(self, line: bytes) -> bool:
         """Take one line (True) if it is one of these."""
         word, _, name = line.rstrip(b"\n").partition(b" ")
-        if word not in self.WORDS:
+        if word not in self.WORDS or self.lines >= self.MAX_LINES:
             return False
+        self.lines += 1
         if word == b"LOADED":
             self.settled.set()
         elif re.fullmatch(rb"[a-z_]{1,40}\.py", name):

@@ -79,6 +79,13 @@ def test_the_file_blamed_is_the_innermost_import_that_did_not_end(lines, stalled
     assert answer == b'{"status": "ok"}' and watch.stalled() == stalled and watch.settled.is_set()
 
 
+def test_a_flood_of_progress_lines_holds_no_more_than_a_thousand():
+    flood = b"IMPORTING iql.py\n" * 5000
+    answer, watch = drained(flood + b'{"a": 1}')
+    assert len(watch.running) == sandbox.ImportWatch.MAX_LINES and answer.startswith(b"IMPORTING iql.py\n")
+    assert answer.endswith(b'{"a": 1}') and answer.count(b"\n") == 4000
+
+
 def test_the_answer_starts_at_the_first_line_that_is_no_progress():
     answer, watch = drained(b'IMPORTING iql.py\nLOADED\nnoise\nIMPORTING awr.py\n{"a": 1}')
     assert answer == b'noise\nIMPORTING awr.py\n{"a": 1}' and watch.stalled() == "iql.py"
