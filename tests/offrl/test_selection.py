@@ -85,19 +85,44 @@ def test_the_standin_is_the_graders_recipe_on_another_seed_with_10ds_marks():
     assert learning.CHECKS["10d"].steps == RANKING_FQE_STEPS and learning.CHECKS["10d"].config == RANKING_FQE_CONFIG
 
 
+STANDIN_CASES = {  # id: (fqe.py's edit of the reference's or None, the exit code, the verdict)
+    "correct": (None, 0, "PASS"),
+    "no bootstrap": (("return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q",
+                      "return rewards + 0.0 * next_q"), 1, "FAIL"),
+}
+
+
+@pytest.fixture(scope="module")
+def standin_runs(tmp_path_factory):
+    """`python -m offrl.selection --standin` with each case's fqe.py, the runs side by side, each in one process
+    (`--workers 1`: the same numbers as over worker processes, test_scoring_with_and_without_fqe_and_over_workers)
+    -> {id: (exit code, stdout, stderr)}."""
+    started = {}
+    try:
+        for case, (fqe, _, _) in STANDIN_CASES.items():
+            folder = ROOT / "solutions" if fqe is None else with_text(tmp_path_factory.mktemp("sub"), "fqe.py", *fqe)
+            logs = tmp_path_factory.mktemp("standin")
+            with open(logs / "out", "w") as out, open(logs / "err", "w") as err:
+                started[case] = logs, subprocess.Popen(
+                    [sys.executable, "-m", "offrl.selection", "--standin", "--impl", str(folder), "--workers", "1"],
+                    stdout=out, stderr=err, text=True)
+        return {case: (run.wait(600), (logs / "out").read_text(), (logs / "err").read_text())
+                for case, (logs, run) in started.items()}
+    finally:
+        for _, run in started.values():
+            if run.poll() is None:
+                run.kill()
+                run.wait()
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("fqe, code, verdict", [
-    (None, 0, "PASS"),
-    (("return rewards + gamma * (1.0 - terminals.to(rewards.dtype)) * next_q", "return rewards + 0.0 * next_q"), 1,
-     "FAIL"),
-], ids=["correct", "no bootstrap"])
-def test_the_standin_passes_a_correct_fqe_and_fails_one_that_does_not_bootstrap(tmp_path, fqe, code, verdict):
-    folder = ROOT / "solutions" if fqe is None else with_text(tmp_path / "sub", "fqe.py", *fqe)
-    run = subprocess.run([sys.executable, "-m", "offrl.selection", "--standin", "--impl", str(folder)],
-                         capture_output=True, text=True, timeout=600)
-    last = run.stdout.strip().splitlines()[-1]
-    assert run.returncode == code and last.startswith("part 10d stand-in") and last.endswith(verdict), \
-        run.stdout[-2000:] + run.stderr[-2000:]
+@pytest.mark.parametrize("case", list(STANDIN_CASES))
+def test_the_standin_passes_a_correct_fqe_and_fails_one_that_does_not_bootstrap(standin_runs, case):
+    _, code, verdict = STANDIN_CASES[case]
+    returncode, stdout, stderr = standin_runs[case]
+    last = stdout.strip().splitlines()[-1] if stdout.strip() else ""
+    assert returncode == code and last.startswith("part 10d stand-in") and last.endswith(verdict), \
+        stdout[-2000:] + stderr[-2000:]
 
 
 @pytest.mark.slow
