@@ -18,7 +18,7 @@ import pytest
 
 from offrl.impl import ALL_FILES, STUDENT_FILES
 from support import ROOT
-from support.commands import SHORT_RUN, handout_commands, tool
+from support.commands import SHORT_RUN, handout_commands, side_by_side, tool
 
 pytestmark = pytest.mark.slow
 
@@ -102,7 +102,9 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
     folder.mkdir()
     for name in ALL_FILES:
         shutil.copy(ROOT / "solutions" / name, folder / name)
-    for i, command in enumerate(commands):
+
+    def run(item: tuple[int, str]) -> None:
+        i, command = item
         words = command.split()
         argv = words if python.is_file() else [sys.executable] + words[1:]  # another interpreter runs the suite
         argv = [str(folder) if a == "path/to/folder" else a for a in argv]
@@ -118,7 +120,7 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
         if "assignment" in argv:  # the checkout's student files are the stubs: one clear line, no traceback
             assert done.returncode == 2 and "is not implemented yet" in done.stderr, done.stderr[-3000:]
             assert "Traceback" not in done.stderr
-            continue
+            return
         assert done.returncode == 0, f"{command!r}:\n{done.stderr[-3000:]}"
         if "--help" in argv:
             assert "--expectile" in done.stdout
@@ -130,6 +132,20 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
             assert len(json.loads((out / "dynamics.json").read_text())["metrics"]["error_map"]["cells"]) == 26
         else:
             assert done.stdout.strip().splitlines()[-1].endswith("PASS"), done.stdout[-2000:]
+
+    # every command in its own folder, side by side, but a command reading an `--out` folder (`--from`) after
+    # the one that writes it; the stand-in's FQE fits, the longest, first
+    groups, writers = [], {}
+    for item in enumerate(commands):
+        words = item[1].split()
+        group = writers.get(words[words.index("--from") + 1]) if "--from" in words else None
+        if group is None:
+            groups.append(group := [])
+        group.append(item)
+        if "--out" in words:
+            writers[words[words.index("--out") + 1]] = group
+    assert any(len(group) == 2 for group in groups), "the fine-tuning from a run of the README's"
+    side_by_side(sorted(groups, key=lambda group: "offrl.selection" not in group[0][1]), run)
 
 
 def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_them(tmp_path, monkeypatch):
@@ -149,19 +165,24 @@ def test_the_optional_parts_commands_work_as_typed_for_a_course_that_assigns_the
         shutil.copy(ROOT / "solutions" / name, folder / name)
     env = {**os.environ, "PYTHONPATH": str(folder), "MPLBACKEND": "Agg",
            "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    ran = []
-    for part, body in sections:
-        for command in handout_commands(body):
-            model = " --model-steps 50 --rollout-starts 100" if "--algo mopo" in command else ""
-            typed = command + model + (SHORT_RUN if command.startswith("python -m offrl.train") else
-                               " --steps 200" if command.startswith("python -m offrl.offline_eval") else
-                               " --fqe-steps 100" if command.startswith("python -m offrl.selection") else
-                               SHORT_FINETUNE if command.startswith("python -m offrl.finetune") else
-                               SHORT_DYNAMICS if command.startswith("python -m offrl.dynamics") else "")
-            run = subprocess.run(["bash", "-c", typed], cwd=folder, env=env, capture_output=True, text=True,
-                                 timeout=600)
-            assert run.returncode == 0, f"part {part}: {command!r} failed:\n{(run.stdout + run.stderr)[-3000:]}"
-            ran.append(command)
+
+    def run(item: tuple[str, str]) -> str:
+        part, command = item
+        model = " --model-steps 50 --rollout-starts 100" if "--algo mopo" in command else ""
+        typed = command + model + (SHORT_RUN if command.startswith("python -m offrl.train") else
+                           " --steps 200" if command.startswith("python -m offrl.offline_eval") else
+                           " --fqe-steps 20" if command.startswith("python -m offrl.selection") else
+                           SHORT_FINETUNE if command.startswith("python -m offrl.finetune") else
+                           SHORT_DYNAMICS if command.startswith("python -m offrl.dynamics") else "")
+        done = subprocess.run(["bash", "-c", typed], cwd=folder, env=env, capture_output=True, text=True,
+                              timeout=600)
+        assert done.returncode == 0, f"part {part}: {command!r} failed:\n{(done.stdout + done.stderr)[-3000:]}"
+        return command
+
+    # each part's commands in order (part 10's evaluation reads the run its training command wrote), the parts
+    # side by side: each writes its own runs under results/ (part 10, the stand-in's FQE fits, the longest first)
+    parts = [[(part, command) for command in handout_commands(body)] for part, body in sections]
+    ran = side_by_side(sorted(parts, key=lambda commands: commands[0][0] != "10"), run)
     assert {f"python -m pytest tests -k part{p}" for p in ("7", "8", "9", "10", "11", "12", "13")} <= set(ran)
     assert sum(c.startswith("python -m offrl.finetune") for c in ran) == 2
     assert all(any(f"--algo {algo}" in c for c in ran) for algo in ("cql", "rcbc", "bcq", "mopo"))

@@ -1,8 +1,10 @@
-"""The instructors' tools loaded as modules, and the commands of a Markdown text as a person would type them."""
+"""The instructors' tools loaded as modules, the commands of a Markdown text as a person would type them, and
+independent commands run side by side."""
 
 import importlib.util
 import re
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 from support import ROOT
 
@@ -33,3 +35,18 @@ def handout_commands(text: str) -> list[str]:
             continue
         commands += [span for span in re.findall(r"`([^`]+)`", line) if COMMAND_START.match(span)]
     return list(dict.fromkeys(commands))
+
+
+def side_by_side(groups: list[list], run, workers: int = 2) -> list:
+    """run(item) for every item of `groups`: each group's items one after another, in order, the groups over
+    `workers` threads (for commands that share no state but within a group; longest group first keeps the
+    threads even). The results in the groups' order; the first failure is raised once the groups under way
+    have ended, and no group starts after it."""
+    with ThreadPoolExecutor(workers) as pool:
+        futures = [pool.submit(lambda group=group: [run(item) for item in group]) for group in groups]
+        try:
+            return [result for future in futures for result in future.result()]
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
