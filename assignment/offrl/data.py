@@ -137,18 +137,44 @@ def datasets_root() -> Path:
     return Path(os.environ.get("OFFRL_DATASETS", kit_root() / "datasets"))
 
 
+def minari_root() -> Path:
+    """Minari's local folder, as Minari finds it: $MINARI_DATASETS_PATH, else ~/.minari/datasets."""
+    return Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets"))
+
+
 def dataset_path(dataset: str | os.PathLike) -> Path:
-    """A dataset id (under datasets_root()) or a path to a Minari dataset folder."""
+    """A path to a Minari dataset folder, or a dataset id under datasets_root() or, for any other Minari id
+    ("mujoco/hopper/medium-v0"), in Minari's local folder (`minari download` fills it; the kit never downloads)."""
     path = Path(dataset)
     if path.is_dir():
         return path
-    candidate = datasets_root() / str(dataset)
-    if candidate.is_dir():
-        return candidate
-    known = sorted(str(p.parent.relative_to(datasets_root())) for p in datasets_root().glob("**/data")
-                   if (p / "metadata.json").is_file())
-    raise DatasetError(f"no dataset {str(dataset)!r} in {datasets_root()} (known: {', '.join(known) or 'none'}); "
-                       f"`make datasets` regenerates the kit's datasets")
+    for root in (datasets_root(), minari_root()):
+        if (root / str(dataset)).is_dir():
+            return root / str(dataset)
+    known = sorted(str(p.parent.relative_to(root)) for root in (datasets_root(), minari_root()) if root.is_dir()
+                   for p in root.glob("**/data") if (p / "metadata.json").is_file())
+    raise DatasetError(f"no dataset {str(dataset)!r} in {datasets_root()} or Minari's folder {minari_root()} "
+                       f"(known: {', '.join(known) or 'none'}); `make datasets` regenerates the kit's datasets, and "
+                       f"`minari download {dataset}` on a machine with internet fetches a Minari one (copy its "
+                       "~/.minari/datasets here, or set MINARI_DATASETS_PATH)")
+
+
+def run_name(dataset: str | os.PathLike) -> str:
+    """The folder name of a dataset's runs: "pointmaze-medium-stitch-v0" for offrl/pointmaze-medium-stitch-v0,
+    "hopper-medium-v0" for mujoco/hopper/medium-v0 (a folder path: its name)."""
+    parts = Path(dataset).parts
+    return Path(dataset).name if Path(dataset).is_dir() or len(parts) < 3 else "-".join(parts[1:])
+
+
+def reference_scores(metadata: dict) -> tuple[float, float] | None:
+    """The dataset's (ref_min_score, ref_max_score), D4RL's normalization (a score of 0 at the min, 100 at the
+    max), or None where the dataset has none (Minari writes them only when its author gave them)."""
+    low, high = metadata.get("ref_min_score"), metadata.get("ref_max_score")
+    try:
+        low, high = float(low), float(high)
+    except (TypeError, ValueError):
+        return None
+    return (low, high) if np.isfinite(low) and np.isfinite(high) and high != low else None
 
 
 def load_metadata(dataset: str | os.PathLike) -> dict:

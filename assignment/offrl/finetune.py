@@ -37,7 +37,17 @@ import torch
 from tqdm import tqdm
 
 from offrl import impl as impl_loader
-from offrl.data import DEFAULT_DATASET, Batch, DatasetError, Normalizer, Transitions, load_metadata, load_split
+from offrl.data import (
+    DEFAULT_DATASET,
+    Batch,
+    DatasetError,
+    Normalizer,
+    Transitions,
+    load_metadata,
+    load_split,
+    reference_scores,
+    run_name,
+)
 from offrl.evaluation import evaluate_policy, normalized_score
 from offrl.train import (
     ALGOS,
@@ -53,6 +63,7 @@ from offrl.train import (
     make_eval_envs,
     parse_with_config_flags,
     pick_device,
+    postfix,
     seed_everything,
     torch_threads,
     train,
@@ -228,7 +239,7 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
     if not 0.0 <= settings.online_fraction <= 1.0:
         raise ValueError(f"--online-fraction must lie in [0, 1], got {settings.online_fraction}")
     kind = "scratch" if scratch else "finetune"
-    out = Path(out or Path("results") / "runs" / Path(dataset).name / f"{algo}-{kind}" / f"seed{seed}")
+    out = Path(out or Path("results") / "runs" / run_name(dataset) / f"{algo}-{kind}" / f"seed{seed}")
     with torch_threads(threads):
         dev = pick_device(device)
         if pretrain_steps:
@@ -257,12 +268,14 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
         rows: list[dict] = []
         run = OnlineRun(ReplayBuffer(settings.env_steps, obs_dim, act_dim))
 
+        reference = reference_scores(metadata)
+
         def evaluate(env_step: int):
             result = evaluate_policy(agent.policy, eval_envs, normalizer, settings.eval_episodes, EVAL_SEED, dev)
             recent = run.episodes[-20:]
             rows.append({"env_step": env_step, "step": run.updates,
-                         "normalized_score": normalized_score(result.mean_return, metadata["ref_min_score"],
-                                                              metadata["ref_max_score"]),
+                         "normalized_score": None if reference is None else normalized_score(result.mean_return,
+                                                                                              *reference),
                          "return": result.mean_return, "success_rate": result.success_rate,
                          "discounted_return": round(float(result.discounted_returns(gamma).mean()), 6),
                          **initial_q(agent, normalizer, result, dev),
@@ -283,7 +296,7 @@ def finetune(algo: str = "iql", dataset: str = DEFAULT_DATASET, impl: str | None
             nonlocal result, reported
             if env_step % settings.eval_every == 0 or env_step == settings.env_steps:
                 result = evaluate(env_step)
-                bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
+                bar.set_postfix(postfix(rows[-1]))
             bar.update(1)
             if on_progress and (env_step % PROGRESS_EVERY == 0 or env_step == settings.env_steps):
                 on_progress(env_step - reported)

@@ -40,6 +40,8 @@ from offrl.data import (
     load_metadata,
     load_preset,
     load_split,
+    reference_scores,
+    run_name,
 )
 from offrl.evaluation import EVAL_ENVS, evaluate_policy, normalized_score
 
@@ -79,12 +81,22 @@ def make_config(algo: str, module, dataset: str | Path = DEFAULT_DATASET, overri
 
 
 def make_eval_env(metadata: dict):
+    """The dataset's evaluation environment, as Minari's `recover_environment(eval_env=True)` makes it: its
+    eval_env_spec, else its env_spec."""
     import gymnasium as gym
 
     import offrl.maze  # noqa: F401  (registers the task env)
 
-    spec = gym.envs.registration.EnvSpec.from_json(metadata["eval_env_spec"] or metadata["env_spec"])
-    return gym.make(spec, disable_env_checker=True)
+    text = metadata.get("eval_env_spec") or metadata.get("env_spec")
+    name = metadata.get("dataset_id", "the dataset")
+    if not text:
+        raise DatasetError(f"{name} records no environment (no env_spec in its metadata), so its policies cannot "
+                           "be evaluated")
+    try:
+        return gym.make(gym.envs.registration.EnvSpec.from_json(text), disable_env_checker=True)
+    except Exception as err:  # noqa: BLE001 - a missing simulator package, an unknown entry point
+        raise DatasetError(f"{name}'s environment could not be made ({type(err).__name__}: {err}); its metadata "
+                           f"lists what it needs: {metadata.get('requirements') or 'nothing'}") from None
 
 
 def make_eval_envs(metadata: dict, episodes: int) -> list:
@@ -138,16 +150,17 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         config = make_config(algo, module, dataset, overrides)  # a wrong override fails before anything is written
         data = load_split(dataset, split)
         normalizer = Normalizer.fit(data.observations)
-        out = Path(out or Path("results") / "runs" / Path(dataset).name / algo / f"seed{seed}")
+        out = Path(out or Path("results") / "runs" / run_name(dataset) / algo / f"seed{seed}")
         out.mkdir(parents=True, exist_ok=True)
 
         seed_everything(seed)
         agent = getattr(module, ALGOS[algo][1])(data.observations.shape[1], data.actions.shape[1], config, dev)
         sampler = agent.sampler(normalizer.apply(data), seed)
         envs = make_eval_envs(metadata, eval_episodes)
-        ref_min, ref_max = metadata["ref_min_score"], metadata["ref_max_score"]
+        reference = reference_scores(metadata)
         (out / "config.json").write_text(json.dumps(
             {"algo": algo, "dataset": str(dataset), "impl": impl_loader.portable_name(impl), "steps": steps,
+             "ref_min_score": reference and reference[0], "ref_max_score": reference and reference[1],
              "seed": seed, "eval_every": eval_every, "eval_episodes": eval_episodes, "split": split, "device": str(dev),
              "torch_threads": torch.get_num_threads(), "config": dataclasses.asdict(config),
              "normalizer": normalizer.to_json()}, indent=2) + "\n")
@@ -158,7 +171,8 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
         def evaluate(step: int, metrics: dict):
             result = evaluate_policy(agent.policy, envs, normalizer, eval_episodes, EVAL_SEED, dev,
                                      getattr(agent, "policy_input", None))
-            rows.append({"step": step, "normalized_score": normalized_score(result.mean_return, ref_min, ref_max),
+            score = None if reference is None else normalized_score(result.mean_return, *reference)
+            rows.append({"step": step, "normalized_score": score,
                          "return": result.mean_return, "success_rate": result.success_rate,
                          "discounted_return": round(float(result.discounted_returns(gamma).mean()), 6),
                          **initial_q(agent, normalizer, result, dev),
@@ -179,7 +193,7 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
             train_seconds += time.perf_counter() - tick
             if step % eval_every == 0 or step == steps:
                 result = evaluate(step, metrics)
-                bar.set_postfix(score=f"{rows[-1]['normalized_score']:.1f}", success=f"{rows[-1]['success_rate']:.2f}")
+                bar.set_postfix(postfix(rows[-1]))
             bar.update(1)
             if on_progress and (step % PROGRESS_EVERY == 0 or step == steps):
                 on_progress(step - reported)
@@ -194,6 +208,14 @@ def train(algo: str, dataset: str = DEFAULT_DATASET, impl: str = "solutions", st
                  "out": str(out)}
         (out / "final.json").write_text(json.dumps(final, indent=2) + "\n")
         return final
+
+
+def postfix(row: dict) -> dict[str, str]:
+    """An evaluation row for the progress bar: the normalized score, or the return where the dataset has no
+    reference scores, and the success rate."""
+    score = row["normalized_score"]
+    shown = {"score": f"{score:.1f}"} if score is not None else {"return": f"{row['return']:.1f}"}
+    return {**shown, "success": f"{row['success_rate']:.2f}"}
 
 
 def load_run_policy(run_dir: str | Path) -> tuple:
@@ -374,8 +396,9 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
                         if future.exception() is not None:
                             pool.shutdown(wait=False, cancel_futures=True)
                         final = future.result()
-                        bar.set_postfix_str(f"last: {final['algo']} seed {final['seed']} "
-                                            f"score {final['normalized_score']:.0f}")
+                        score = final["normalized_score"]
+                        bar.set_postfix_str(f"last: {final['algo']} seed {final['seed']} " + (
+                            f"score {score:.0f}" if score is not None else f"return {final['return']:.0f}"))
                 while not queue.empty():
                     bar.update(queue.get())
                 return [future.result() for future in futures]
@@ -428,7 +451,9 @@ def main(argv: list[str] | None = None) -> int:
     base = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                    add_help=False)
     base.add_argument("--algo", choices=list(ALGOS), default="iql")
-    base.add_argument("--dataset", default=DEFAULT_DATASET, help="a dataset id under datasets/ or a Minari folder")
+    base.add_argument("--dataset", default=DEFAULT_DATASET,
+                      help="a dataset id under datasets/ or in Minari's local folder (mujoco/hopper/medium-v0), or "
+                           "a Minari dataset folder")
     base.add_argument("--impl", default="solutions", help="solutions | assignment | PATH to a folder")
     known, _ = base.parse_known_args(argv)
 
