@@ -70,10 +70,26 @@ def unzipped(tmp_path_factory):
         path.write_text(json.dumps(notebook))
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("OFFRL_")}, "OFFRL_QUICK": "1",
            "PYTHONPATH": str(kit), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    run = subprocess.run([sys.executable, "-m", "jupyter", "nbconvert", "--execute", "--to", "notebook", "--inplace",
-                          "--ExecutePreprocessor.timeout=1800", *NOTEBOOKS], cwd=kit / "notebooks" / "offrl",
-                         env=env, capture_output=True, text=True, timeout=1800)
-    assert run.returncode == 0, run.stderr[-3000:]
+    # two nbconvert processes side by side, each running its notebooks in order: notebooks 2 to 4 read back
+    # each other's runs from runs/ (one lane), 5 trains none there, 6 and 7 runs of their own (runs/finetune,
+    # runs/bcq_phi*); the figures have a file each
+    lanes = [NOTEBOOKS[:4], NOTEBOOKS[4:]]
+    assert sorted(lanes[0] + lanes[1]) == sorted(NOTEBOOKS) and "02_stitching.ipynb" in lanes[0]
+    started = []
+    try:
+        for i, lane in enumerate(lanes):
+            with open(folder / f"nbconvert{i}.log", "w") as log:
+                started.append(subprocess.Popen(
+                    [sys.executable, "-m", "jupyter", "nbconvert", "--execute", "--to", "notebook", "--inplace",
+                     "--ExecutePreprocessor.timeout=1800", *lane], cwd=kit / "notebooks" / "offrl", env=env,
+                    stdout=log, stderr=subprocess.STDOUT))
+        for i, (lane, run) in enumerate(zip(lanes, started)):
+            assert run.wait(1800) == 0, f"{lane}:\n{(folder / f'nbconvert{i}.log').read_text()[-3000:]}"
+    finally:
+        for run in started:
+            if run.poll() is None:
+                run.kill()
+                run.wait()
     return kit
 
 
