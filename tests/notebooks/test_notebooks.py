@@ -1,7 +1,8 @@
 """The nbgrader notebooks: each runs top to bottom (quick mode, `make notebooks`) and saves its figures;
 nbgrader releases them and records the written answers without running any student code, so no notebook
 reaches the course's files, the gradebook or the instructor's environment. The exercise functions are graded
-by the autograder: tests/autograder/test_notebook_grading.py. The released notebooks: tests/notebooks/test_notebooks_released.py."""
+by the autograder: tests/autograder/test_notebook_grading.py. The released notebooks:
+tests/notebooks/test_notebooks_released.py."""
 
 import json
 import os
