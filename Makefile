@@ -25,7 +25,7 @@ TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet -c constraints.txt --no-deps torch==2.13.0 --extra-index-url $(TORCH_INDEX)
-	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev,notebooks]"
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev,notebooks,cluster]"
 	touch $(STAMP)
 
 ## Rewrite constraints.txt from the installed set (after a dependency changes in pyproject.toml).

@@ -360,6 +360,12 @@ def _train_in_worker(function: Callable, run: dict) -> dict:
     return function(**run, progress=False, threads=1, on_progress=_progress_queue.put)
 
 
+def _last_run(final: dict) -> str:
+    score = final["normalized_score"]
+    return f"last: {final['algo']} seed {final['seed']} " + (
+        f"score {score:.0f}" if score is not None else f"return {final['return']:.0f}")
+
+
 def train_many(runs: list[dict], workers: int | None = None, desc: str = "training", function: Callable = train,
                total: int | None = None, unit: str = "step") -> list[dict]:
     """Several `train` runs (each a dict of its keyword arguments) spread over worker processes, one torch
@@ -368,16 +374,25 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
     arguments (`offrl.finetune.finetune`), `total` then the sum of what its runs report.
 
     A run's results do not depend on where it ran: `workers=1` trains them one after another in this
-    process, with the same numbers. The first run that fails raises here, with its own traceback."""
+    process, with the same numbers, and OFFRL_ENGINE=slurm runs each as a Slurm job (`offrl.cluster`). The
+    first run that fails raises here, with its own traceback."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from multiprocessing.managers import SyncManager
 
+    from offrl import cluster
+
+    engine = cluster.engine()
     workers = max(1, min(workers or _workers_for(len(runs)), len(runs)))
-    total = total or sum(run.get("steps", DEFAULT_STEPS) for run in runs)
-    with tqdm(total=total, desc=f"{desc}: {len(runs)} run{'s' * (len(runs) != 1)} on {workers} "
-              f"worker{'s' * (workers != 1)}", unit=unit, dynamic_ncols=True, file=sys.stdout,
-              mininterval=1.0) as bar:
+    shares = [total / len(runs)] * len(runs) if total else [run.get("steps", DEFAULT_STEPS) for run in runs]
+    where = f"as {engine} jobs" if engine != "local" else f"on {workers} worker{'s' * (workers != 1)}"
+    with tqdm(total=sum(shares), desc=f"{desc}: {len(runs)} run{'s' * (len(runs) != 1)} {where}", unit=unit,
+              dynamic_ncols=True, file=sys.stdout, mininterval=1.0) as bar:
+        if engine != "local":
+            def done(index: int, final: dict) -> None:
+                bar.update(shares[index])
+                bar.set_postfix_str(_last_run(final))
+            return cluster.run_jobs(runs, function, engine, done)
         if workers == 1:
             return [function(**run, progress=False, threads=1, on_progress=bar.update) for run in runs]
         ctx = mp.get_context("spawn")
@@ -395,10 +410,7 @@ def train_many(runs: list[dict], workers: int | None = None, desc: str = "traini
                     for future in done:
                         if future.exception() is not None:
                             pool.shutdown(wait=False, cancel_futures=True)
-                        final = future.result()
-                        score = final["normalized_score"]
-                        bar.set_postfix_str(f"last: {final['algo']} seed {final['seed']} " + (
-                            f"score {score:.0f}" if score is not None else f"return {final['return']:.0f}"))
+                        bar.set_postfix_str(_last_run(future.result()))
                 while not queue.empty():
                     bar.update(queue.get())
                 return [future.result() for future in futures]
