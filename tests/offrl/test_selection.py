@@ -179,23 +179,23 @@ def test_scoring_with_and_without_fqe_and_over_workers(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_cli_prints_the_table_and_writes_it(tmp_path):
+def test_the_cli_prints_the_table_and_writes_it(tmp_path, capsys):
+    """offrl.selection's main, in this process (`python -m offrl.selection` runs it: the stand-in tests run the
+    command): an error is one line and exit code 2, never an exception."""
     folder = subset(PUBLIC, ["cql_step2500", "bc_step1000", "filtered_bc_top_percent50_step1000"], tmp_path / "three")
     out = tmp_path / "criteria.json"
-    run = subprocess.run([sys.executable, "-m", "offrl.selection", "--candidates", str(folder), "--fqe-steps", "20",
-                          "--workers", "1", "--out", str(out)], capture_output=True, text=True, timeout=600)
-    assert run.returncode == 0, run.stderr[-2000:]
+    code = selection.main(["--candidates", str(folder), "--fqe-steps", "20", "--workers", "1", "--out", str(out)])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err[-2000:]
     written = json.loads(out.read_text())
     assert [r["name"] for r in written["rows"]] == ["cql_step2500", "bc_step1000", "filtered_bc_top_percent50_step1000"]
-    assert written["table"]["q_data"]["candidates"] == 1 and "fqe " in run.stdout and "regret" in run.stdout
-    missing = subprocess.run([sys.executable, "-m", "offrl.selection", "--candidates", str(tmp_path / "none")],
-                             capture_output=True, text=True, timeout=300)
-    assert missing.returncode == 2 and "holds no candidate set" in missing.stderr and "Traceback" not in missing.stderr
+    assert written["table"]["q_data"]["candidates"] == 1 and "fqe " in printed.out and "regret" in printed.out
+    assert selection.main(["--candidates", str(tmp_path / "none")]) == 2
+    assert "holds no candidate set" in capsys.readouterr().err
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "candidates.json").write_text('{"candidates": [{"name": "x"}]')
-    broken = subprocess.run([sys.executable, "-m", "offrl.selection", "--candidates", str(tmp_path / "broken")],
-                            capture_output=True, text=True, timeout=300)
-    assert broken.returncode == 2 and "is not a candidate listing" in broken.stderr, broken.stderr[-2000:]
+    assert selection.main(["--candidates", str(tmp_path / "broken")]) == 2
+    assert "is not a candidate listing" in capsys.readouterr().err
 
 
 def test_the_shipped_criteria_are_those_of_the_shipped_candidates():
