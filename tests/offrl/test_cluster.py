@@ -2,6 +2,12 @@
 
 import csv
 import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+import time
 
 import pytest
 
@@ -54,3 +60,88 @@ def test_an_unknown_engine_or_slurm_without_sbatch_is_named(monkeypatch):
     monkeypatch.setenv("PATH", "/nonexistent")
     with pytest.raises(RuntimeError, match="sbatch is not on the PATH"):
         cluster.run_jobs([{}], dict, "slurm", lambda index, final: None)
+
+
+SLURM_CONF = """ClusterName=offrl-test
+SlurmctldHost={host}
+SlurmUser=root
+AuthType=auth/munge
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+JobAcctGatherType=jobacct_gather/none
+SelectType=select/cons_tres
+SelectTypeParameters=CR_Core
+StateSaveLocation={folder}/state
+SlurmdSpoolDir={folder}/spool
+SlurmctldPidFile={folder}/slurmctld.pid
+SlurmdPidFile={folder}/slurmd.pid
+SlurmctldLogFile={folder}/slurmctld.log
+SlurmdLogFile={folder}/slurmd.log
+SlurmctldPort=46817
+SlurmdPort=46818
+ReturnToService=2
+NodeName={host} NodeAddr=127.0.0.1 CPUs={cpus} State=UNKNOWN
+PartitionName=offrl Nodes=ALL Default=YES MaxTime=INFINITE State=UP
+"""
+
+
+@pytest.fixture
+def single_node_slurm(tmp_path, monkeypatch):
+    """A Slurm cluster of this machine alone, from Debian's packages (installed here as root when missing):
+    munged, slurmctld and slurmd on a configuration of its own, stopped after the test."""
+    if shutil.which("slurmctld") is None:
+        apt = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        install = subprocess.run(["apt-get", "install", "-y", "-qq", "slurm-wlm"], capture_output=True, env=apt,
+                                 timeout=600)
+        if install.returncode != 0:  # package lists not fetched yet on this machine
+            subprocess.run(["apt-get", "update", "-qq"], capture_output=True, env=apt, timeout=600)
+            install = subprocess.run(["apt-get", "install", "-y", "-qq", "slurm-wlm"], capture_output=True,
+                                     text=True, env=apt, timeout=600)
+        assert install.returncode == 0, install.stdout[-2000:] + install.stderr[-2000:]
+    if subprocess.run(["pgrep", "-x", "munged"], capture_output=True).returncode != 0:
+        os.makedirs("/run/munge", exist_ok=True)
+        shutil.chown("/run/munge", "munge", "munge")
+        subprocess.run(["su", "-s", "/bin/sh", "munge", "-c", "/usr/sbin/munged"], check=True, timeout=30)
+    folder = tmp_path / "slurm"
+    for name in ("state", "spool"):
+        (folder / name).mkdir(parents=True)
+    conf = folder / "slurm.conf"
+    conf.write_text(SLURM_CONF.format(host=socket.gethostname(), folder=folder, cpus=os.cpu_count()))
+    monkeypatch.setenv("SLURM_CONF", str(conf))
+    daemons = [subprocess.Popen([daemon, "-D", "-f", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+               for daemon in ("slurmctld", "slurmd")]
+    try:
+        deadline = time.monotonic() + 60
+        while "idle" not in subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True).stdout:
+            assert time.monotonic() < deadline and all(d.poll() is None for d in daemons), \
+                (folder / "slurmctld.log").read_text()[-2000:]
+            time.sleep(0.5)
+        yield
+    finally:
+        subprocess.run(["scancel", "--full", "--partition", "offrl"], capture_output=True, timeout=30)
+        deadline = time.monotonic() + 30  # each job's slurmstepd ends after the job
+        while subprocess.run(["pgrep", "-x", "slurmstepd"], capture_output=True).returncode == 0 and \
+                time.monotonic() < deadline:
+            time.sleep(0.2)
+        for daemon in daemons:
+            daemon.terminate()
+        for daemon in daemons:
+            daemon.wait(timeout=30)
+
+
+@pytest.mark.slow
+@pytest.mark.needs_root
+def test_a_single_node_slurm_runs_them_as_one_job_array(tmp_path, monkeypatch, single_node_slurm):
+    """OFFRL_ENGINE=slurm on a real Slurm: the runs are the tasks of one job array, and their folders hold the
+    local pool's numbers."""
+    local = tmp_path / "local"
+    train_many(short_runs(local), workers=1)
+    monkeypatch.setenv("OFFRL_ENGINE", "slurm")
+    monkeypatch.setenv("OFFRL_SUBMITIT_FOLDER", str(tmp_path / "jobs"))
+    monkeypatch.setenv("OFFRL_SLURM_MINUTES", "10")
+    train_many(short_runs(tmp_path / "slurm-runs"))
+    for name in ("bc0", "iql1"):
+        assert numbers(tmp_path / "slurm-runs" / name) == numbers(local / name)
+    tasks = sorted(path.name for path in (tmp_path / "jobs").iterdir() if re.fullmatch(r"\d+_\d+", path.name))
+    array = tasks[0].split("_")[0]
+    assert tasks == [f"{array}_0", f"{array}_1"], tasks  # one array, one task per run
