@@ -85,7 +85,7 @@ def run_episodes(envs: list, act, episodes: int, seed: int) -> Evaluation:
                 trace[i].append(obs[i][:2].copy())
                 received[i].append(reward)
                 returns[i] += reward
-                successes[i] |= bool(info.get("success", terminated))
+                successes[i] |= bool(info.get("success", False))  # an env without a goal never succeeds
                 if terminated or truncated:
                     del obs[i]
         paths += [np.asarray(trace[i]) for i in wave]

@@ -65,6 +65,7 @@ def test_a_minari_id_trains_and_evaluates_in_its_own_environment(tmp_path, refs)
     # the dataset's own environment ran: Hopper's reward for staying up (the maze's rewards are negative), its
     # episodes cut at the dataset's 40 steps
     assert final["steps"] == 20 and 0 < final["return"] <= 40 * 1.5
+    assert final["success_rate"] == 0  # Hopper has no goal: an episode that ends (it fell) is no success
     rollouts = np.load(tmp_path / "run" / "rollouts.npz")
     assert 1 < len(rollouts["arr_0"]) <= 41
     if refs:
