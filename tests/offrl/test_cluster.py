@@ -63,7 +63,7 @@ def test_an_unknown_engine_or_slurm_without_sbatch_is_named(monkeypatch):
 
 
 SLURM_CONF = """ClusterName=offrl-test
-SlurmctldHost={host}
+SlurmctldHost={host}(127.0.0.1)
 SlurmUser=root
 AuthType=auth/munge
 ProctrackType=proctrack/linuxproc
