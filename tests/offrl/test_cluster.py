@@ -77,12 +77,23 @@ SlurmctldPidFile={folder}/slurmctld.pid
 SlurmdPidFile={folder}/slurmd.pid
 SlurmctldLogFile={folder}/slurmctld.log
 SlurmdLogFile={folder}/slurmd.log
-SlurmctldPort=46817
-SlurmdPort=46818
+SlurmctldPort={ports[0]}
+SlurmdPort={ports[1]}
 ReturnToService=2
 NodeName={host} NodeAddr=127.0.0.1 CPUs={cpus} State=UNKNOWN
 PartitionName=offrl Nodes=ALL Default=YES MaxTime=INFINITE State=UP
 """
+
+
+def free_ports(count: int) -> list[int]:
+    """Ports nothing listens on now (another test session may run its own cluster beside this one)."""
+    sockets = [socket.socket() for _ in range(count)]
+    for s in sockets:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in sockets]
+    for s in sockets:
+        s.close()
+    return ports
 
 
 @pytest.fixture
@@ -106,7 +117,8 @@ def single_node_slurm(tmp_path, monkeypatch):
     for name in ("state", "spool"):
         (folder / name).mkdir(parents=True)
     conf = folder / "slurm.conf"
-    conf.write_text(SLURM_CONF.format(host=socket.gethostname(), folder=folder, cpus=os.cpu_count()))
+    conf.write_text(SLURM_CONF.format(host=socket.gethostname(), folder=folder, cpus=os.cpu_count(),
+                                      ports=free_ports(2)))
     monkeypatch.setenv("SLURM_CONF", str(conf))
     daemons = [subprocess.Popen([daemon, "-D", "-f", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
                for daemon in ("slurmctld", "slurmd")]
