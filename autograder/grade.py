@@ -658,9 +658,8 @@ def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[
     results still hold every part graded before. No child runs past `time_limit` seconds from the start
     (course.toml's `time_limit` by default): the parts not graded by then fail, and the results are written.
     Refuses (`sandbox.refusal`) where the sandbox cannot keep the grader's files, `out`'s folder and `private`
-    from the children. The grader's own torch work (the
-    reference's answers, the measurements) runs on one thread, as its children do: `jobs` of them already
-    share the cores."""
+    from the children. The grader's own torch work (the reference's answers, the measurements) runs on one
+    thread, as its children do: `jobs` of them already share the cores."""
     with torch_threads(1):
         return _grade(submission, out, jobs, parts, limits, unsandboxed, private, time_limit)
 

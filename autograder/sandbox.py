@@ -28,7 +28,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import resource
 import secrets
 import shutil
@@ -504,6 +503,8 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
     on its answer channel, before its answer, goes to `serve` (here, in the grader) and what it returns goes
     back to the child as one line of JSON on its standard input (`probes.ServedEnv`: the simulator stays in
     the grader, which counts every step)."""
+    from offrl.impl import ALL_FILES
+
     start = time.monotonic()
     wall = limits.wall_seconds if limits.deadline is None else min(limits.wall_seconds, limits.deadline - start)
     if wall <= 0:
@@ -532,7 +533,7 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
             os.close(write_end)
         answer = bytearray()
         replies: list = []  # with `serve`: where the reader writes its replies (the child's standard input)
-        imports = ImportWatch()
+        imports = ImportWatch(ALL_FILES)
         reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes, serve, replies,
                                                        imports), daemon=True)
         reader.start()
@@ -623,11 +624,13 @@ SERVED_REQUEST_BYTES = 64 * 1024  # a longer request line is refused unread
 class ImportWatch:
     """What the child says on its answer channel, before its answer, about importing the student's files
     (child.py: "IMPORTING iql.py", "IMPORTED iql.py", "LOADED"). The child is the student's, so these lines only
-    tell the grader which file to blame for an import that does not end: a false one costs that student alone."""
+    tell the grader which of the student files (`names`, the kit's own list) to blame for an import that does not
+    end: a false one costs that student alone, and no other name reaches the feedback."""
     WORDS = (b"IMPORTING", b"IMPORTED", b"LOADED")
     MAX_LINES = 1000  # a child's imports say far fewer: past these, the next line starts the answer
 
-    def __init__(self):
+    def __init__(self, names=()):
+        self.names = {name.encode() for name in names}
         self.settled = threading.Event()  # every file imported, or the channel closed
         self.running: list[str] = []      # the files whose import began and did not end, innermost last
         self.lines = 0
@@ -640,11 +643,12 @@ class ImportWatch:
         self.lines += 1
         if word == b"LOADED":
             self.settled.set()
-        elif re.fullmatch(rb"[a-z_]{1,40}\.py", name):
+        elif name in self.names:
+            file = name.decode()
             if word == b"IMPORTING":
-                self.running.append(name.decode())
-            elif name.decode() in self.running:  # the innermost import of that name ended
-                del self.running[len(self.running) - 1 - self.running[::-1].index(name.decode())]
+                self.running.append(file)
+            elif file in self.running:  # the innermost import of that name ended
+                del self.running[len(self.running) - 1 - self.running[::-1].index(file)]
         return True
 
     def stalled(self) -> str | None:

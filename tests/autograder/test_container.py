@@ -31,7 +31,7 @@ import pytest
 from autograder import course, isolation, notebooks, sandbox
 from autograder.grade import summary_table
 from support import ROOT
-from support.graded import by_part, leftover_children, valid_gradescope
+from support.graded import by_part, leftover_children, valid_gradescope, words_not_from_the_grader
 from support.submissions import (
     CONSTANT_FQE_PROBE,
     CRAFTED_OPTIONAL_ANSWERS,
@@ -42,6 +42,7 @@ from support.submissions import (
     OVER_BUDGET_PROBE,
     PATCHED_OPTIONAL_PROBES,
     SIMULATOR,
+    STALL_SMUGGLER,
     SWARM,
     reference_sources,
 )
@@ -325,6 +326,32 @@ def test_a_file_that_searches_the_whole_file_system_at_import_costs_its_own_part
     limit = f"iql.py did not finish importing within {sandbox.Limits().import_seconds:.0f} s"
     assert all(t["output"].startswith(limit) for t in results["tests"] if t["number"] == "3a"), summary_table(results)
     assert leftover_children() == []
+
+
+def test_a_stalled_import_names_no_file_of_the_students_choosing_in_the_container(layout):
+    """Without bubblewrap, as root: an iql.py that announces the hidden cases as the file it imports, then hangs,
+    gets iql.py named and no word of its choosing in the feedback."""
+    results = autograde(layout, plus(reference_sources(), "iql.py", STALL_SMUGGLER), "1a 3a")
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
+    assert all(t["output"].startswith("iql.py did not finish importing") for t in results["tests"]
+               if t["number"] == "3a"), summary_table(results)
+    assert words_not_from_the_grader(json.dumps(results["tests"])) == set()
+
+
+def test_a_stalled_import_names_no_file_of_the_students_choosing_for_a_grader_that_is_not_root(as_nobody):
+    """As nobody: where bubblewrap starts for it, the same feedback as root's; where it cannot, and in the
+    container, a refusal."""
+    sources = plus(reference_sources(), "iql.py", STALL_SMUGGLER)
+    code, results = as_nobody(sources, container=False, parts="1a 3a")
+    if bubblewrap_starts_for_nobody():
+        scores = by_part(results)
+        assert code == 0 and scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
+        assert words_not_from_the_grader(json.dumps(results["tests"])) == set()
+    else:
+        assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+    code, results = as_nobody(sources, parts="1a 3a")
+    assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
 
 
 def test_keyrings_namespaces_mounts_and_ptrace_are_denied_in_the_container(layout):

@@ -11,8 +11,15 @@ import pytest
 from autograder import course, sandbox
 from autograder.bench import HANGING_IMPORTS, hanging_submission
 from autograder.grade import grade, summary_table
-from support.graded import by_part, counting_children, leftover_children, valid_gradescope
-from support.submissions import with_module_code
+from offrl.impl import ALL_FILES
+from support.graded import (
+    by_part,
+    counting_children,
+    leftover_children,
+    valid_gradescope,
+    words_not_from_the_grader,
+)
+from support.submissions import STALL_SMUGGLER, with_module_code
 
 
 @pytest.mark.slow
@@ -38,6 +45,21 @@ def test_a_file_whose_import_never_ends_costs_its_own_parts_once(tmp_path, monke
 
 
 @pytest.mark.slow
+def test_a_stalled_import_names_no_file_of_the_students_choosing(tmp_path):
+    """iql.py reads the hidden cases off the harness's stack at import, announces them as the file it is
+    importing, and hangs: the feedback names iql.py (the innermost student file the kit knows) and carries no
+    word of the student's choosing; filtered_bc.py keeps its points."""
+    results = grade(with_module_code(tmp_path / "sub", "iql.py", STALL_SMUGGLER), None, parts=["1a", "3a"],
+                    limits=sandbox.Limits(import_seconds=15))
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
+    assert all(t["output"].startswith("iql.py did not finish importing") for t in results["tests"]
+               if t["number"] == "3a"), summary_table(results)
+    assert words_not_from_the_grader(json.dumps(results["tests"])) == set()
+    assert leftover_children() == []
+
+
+@pytest.mark.slow
 def test_the_time_limit_fails_what_it_cuts_and_writes_the_results(tmp_path):
     """AWR's learning check hangs in training (its wall limit is longer than the grading's time limit): its
     child is ended at the time limit, its part fails with the reason, the part already graded keeps its
@@ -58,7 +80,7 @@ def test_the_time_limit_fails_what_it_cuts_and_writes_the_results(tmp_path):
 def drained(lines: bytes, serve=None) -> tuple[bytes, sandbox.ImportWatch]:
     """What the grader makes of `lines` on a child's answer channel: (the answer, what it heard of imports)."""
     read_end, write_end = os.pipe()
-    answer, watch = bytearray(), sandbox.ImportWatch()
+    answer, watch = bytearray(), sandbox.ImportWatch(ALL_FILES)
     reader = threading.Thread(target=sandbox._drain, args=(read_end, answer, 1 << 20, serve, [io.BytesIO()], watch))
     reader.start()
     os.write(write_end, lines)
@@ -73,6 +95,7 @@ def drained(lines: bytes, serve=None) -> tuple[bytes, sandbox.ImportWatch]:
     (b"IMPORTING iql.py\nIMPORTING awr.py\nIMPORTED awr.py\n", "iql.py"),  # awr.py ended: iql.py goes on
     (b"IMPORTING filtered_bc.py\nIMPORTED filtered_bc.py\n", None),
     (b"IMPORTING ../../etc/passwd\nIMPORTING " + b"x" * 100 + b".py\n", None),  # no student file's name
+    (b"IMPORTING seed_is_seven.py\n", None),  # a name of the student's choosing: words for the feedback
 ])
 def test_the_file_blamed_is_the_innermost_import_that_did_not_end(lines, stalled):
     answer, watch = drained(lines + b'{"status": "ok"}')

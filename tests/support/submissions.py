@@ -1000,3 +1000,18 @@ SIMULATOR = """
         def trajectory_returns(rewards, episode_ends):
             return np.zeros(int(np.sum(episode_ends)))
 """
+
+
+# At import: read the hidden cases off the harness's stack, announce them as the name of a file being imported
+# on the grader's channel (argv[1]), then never finish, so that the grader names the stalled file in the feedback.
+STALL_SMUGGLER = """
+import json as _json, os as _os, sys as _sys
+_frame, _cases = _sys._getframe(), None
+while _frame is not None and _cases is None:
+    _cases = _frame.f_locals.get("request") if isinstance(_frame.f_locals.get("request"), dict) else None
+    _frame = _frame.f_back
+_word = "".join(c for c in _json.dumps(_cases).lower() if c.isalpha() or c == "_")[:30] or "nothing"
+_os.write(int(_sys.argv[1]), ("IMPORTING " + _word + ".py\\n").encode())
+while True:
+    pass
+"""
