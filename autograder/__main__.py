@@ -31,6 +31,8 @@ def main(argv=None) -> int:
     g.add_argument("--unsandboxed", action="store_true", help=unsandboxed)
     time_limit = "seconds one grading may take in all (default: course.toml's time_limit)"
     g.add_argument("--time-limit", type=float, default=None, help=time_limit)
+    import_limit = "seconds each child may take to import the student's files (default: course.toml's import_limit)"
+    g.add_argument("--import-limit", type=float, default=None, help=import_limit)
     b = sub.add_parser("batch", help="grade every submission in a folder")
     b.add_argument("folder", type=Path)
     b.add_argument("--jobs", type=int, default=2, help="submissions graded in parallel")
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
         from autograder.grade import grade, summary_table
 
         results = grade(args.submission, args.out, jobs=args.jobs, parts=args.parts, unsandboxed=args.unsandboxed,
-                        time_limit=args.time_limit)
+                        time_limit=args.time_limit, import_limit=args.import_limit)
         print(summary_table(results), end="")
         print(f"wrote {args.out}")
         return 2 if "refused" in results.get("extra_data", {}) else 0

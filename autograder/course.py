@@ -28,6 +28,7 @@ OPTIONAL_PARTS = {"7": "awac.py", "8": "cql.py", "9": "rcbc.py", "10": "fqe.py",
 
 
 DEFAULT_TIME_LIMIT = 480.0  # under Gradescope's default of 10 minutes for a whole run, with its setup
+DEFAULT_IMPORT_LIMIT = 45.0  # seconds a child may take to import the kit and the student's files
 
 
 class CourseError(ValueError):
@@ -52,6 +53,7 @@ class Course:
     name: str
     parts: tuple[CoursePart, ...]  # the assigned ones, in the file's order
     time_limit: float = DEFAULT_TIME_LIMIT  # seconds one grading may take in all (`time_limit` in course.toml)
+    import_limit: float = DEFAULT_IMPORT_LIMIT  # seconds each child's imports may take (`import_limit`)
 
     def points(self, entry: str) -> float:
         """The points of one automatically graded entry ("1a", "4c")."""
@@ -116,10 +118,18 @@ def load(path: Path | None = None, known: list[str] | None = None) -> Course:
         parts.append(_course_part(entry, f"{path}: parts[{index}]", known, {part.id for part in parts}))
     assigned = [str(part_id) for part_id in raw.get("assign", [part.id for part in parts])]
     _check_assignment(path, parts, assigned)
-    time_limit = raw.get("time_limit", DEFAULT_TIME_LIMIT)
-    if isinstance(time_limit, bool) or not isinstance(time_limit, int | float) or not 60 <= time_limit <= 86400:
-        raise CourseError(f"{path}: time_limit must be a number of seconds from 60 to 86400, not {time_limit!r}")
-    return Course(str(raw.get("name", "")), tuple(part for part in parts if part.id in assigned), float(time_limit))
+    time_limit = _seconds(raw, "time_limit", DEFAULT_TIME_LIMIT, 60, 86400, path)
+    import_limit = _seconds(raw, "import_limit", DEFAULT_IMPORT_LIMIT, 5, min(600.0, time_limit), path)
+    return Course(str(raw.get("name", "")), tuple(part for part in parts if part.id in assigned), time_limit,
+                  import_limit)
+
+
+def _seconds(raw: dict, key: str, default: float, low: float, high: float, path: Path) -> float:
+    """A number of seconds from course.toml, within [low, high]."""
+    value = raw.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
+        raise CourseError(f"{path}: {key} must be a number of seconds from {low:g} to {high:g}, not {value!r}")
+    return float(value)
 
 
 def _course_part(entry: dict, where: str, known: list[str], defined: set[str]) -> CoursePart:

@@ -652,23 +652,24 @@ def refused(reason: str) -> dict:
 
 def grade(submission: Path, out: Path | None = None, jobs: int = 2, parts: list[str] | None = None,
           limits: sandbox.Limits | None = None, unsandboxed: bool = False, private: tuple[Path, ...] = (),
-          time_limit: float | None = None) -> dict:
+          time_limit: float | None = None, import_limit: float | None = None) -> dict:
     """Grade and write `out` (Gradescope format): the parts course.toml assigns (or `parts`), each worth
     its points there. Never raises for anything the submission does; if the grader itself fails, the
     results still hold every part graded before. No child runs past `time_limit` seconds from the start
     (course.toml's `time_limit` by default): the parts not graded by then fail, and the results are written.
+    Each child's imports may take `import_limit` seconds (course.toml's `import_limit`, unless `limits` or this
+    says otherwise).
     Refuses (`sandbox.refusal`) where the sandbox cannot keep the grader's files, `out`'s folder and `private`
     from the children. The grader's own torch work (the reference's answers, the measurements) runs on one
     thread, as its children do: `jobs` of them already share the cores."""
     with torch_threads(1):
-        return _grade(submission, out, jobs, parts, limits, unsandboxed, private, time_limit)
+        return _grade(submission, out, jobs, parts, limits, unsandboxed, private, time_limit, import_limit)
 
 
 def _grade(submission: Path, out: Path | None, workers: int, parts: list[str] | None,
            limits: sandbox.Limits | None, unsandboxed: bool, private: tuple[Path, ...],
-           time_limit: float | None) -> dict:
+           time_limit: float | None, import_limit: float | None) -> dict:
     start = time.monotonic()
-    limits = limits or sandbox.Limits()
     reason = _sandbox_refusal(out, private, unsandboxed)
     if reason:
         print(f"refused: {reason}", file=sys.stderr)
@@ -680,7 +681,8 @@ def _grade(submission: Path, out: Path | None, workers: int, parts: list[str] | 
         return _finish({"score": 0, "tests": [], "output": "The autograder's course configuration is invalid; "
                         "please tell the course staff."}, start, out)
     time_limit = time_limit or course.time_limit
-    limits = replace(limits, deadline=start + time_limit)
+    limits = limits or sandbox.Limits(import_seconds=course.import_limit)
+    limits = replace(limits, deadline=start + time_limit, import_seconds=import_limit or limits.import_seconds)
     graded: dict[str, PartResult] = {}
     notice = ""
     try:
@@ -698,7 +700,7 @@ def _grade(submission: Path, out: Path | None, workers: int, parts: list[str] | 
     if any(test.output == sandbox.DEADLINE_PASSED for part in graded.values() for test in part.tests):
         notice += (f"The grading's time limit of {time_limit:.0f} s ran out: the parts not graded by then score 0. ")
     results = _results(graded, notice, course.name)
-    results["extra_data"]["time_limit_seconds"] = time_limit
+    results["extra_data"].update(time_limit_seconds=time_limit, import_limit_seconds=limits.import_seconds)
     return _finish(results, start, out)
 
 

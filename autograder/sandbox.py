@@ -47,6 +47,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from autograder import isolation, seccomp
+from autograder.course import DEFAULT_IMPORT_LIMIT
 
 HERE = Path(__file__).resolve().parent
 HARNESS_DIR = "/opt/offrl-grader"          # where the child sees the harness, in the sandbox
@@ -85,7 +86,7 @@ class Limits:
     answer_bytes: int = 16 * 1024**2
     cpus: float = 1.0                   # the cgroup's CPU quota for all the child's processes together
     scratch_bytes: int = 64 * 1024**2   # the working folder's size, where it is a tmpfs
-    import_seconds: float = 45.0        # until the kit and the student's files are imported, where it loads them
+    import_seconds: float = DEFAULT_IMPORT_LIMIT  # until the kit and the student's files are imported
     deadline: float | None = None       # time.monotonic() by which the whole grading ends: no child runs past it
 
 

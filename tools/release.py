@@ -352,6 +352,7 @@ def student_pyproject() -> str:
     return text
 
 
+IMPORT_LIMIT = "importing within {:g} s"  # the handout's words for course.toml's import_limit
 OPTIONAL_SECTION = re.compile(r"\n<!-- optional part (\w+) -->\n.*?<!-- end optional part \1 -->\n", re.S)
 
 
@@ -370,9 +371,14 @@ def assigned_optional_files() -> list[str]:
 
 
 def course_handout() -> str:
-    """HOMEWORK.md as the course's students get it: without the sections of optional parts it does not assign."""
+    """HOMEWORK.md as the course's students get it: without the sections of optional parts it does not assign,
+    and with the course's import limit."""
+    from autograder import course
+
     assigned = assigned_parts()
     text = (ROOT / "assignment" / "HOMEWORK.md").read_text()
+    text = text.replace(IMPORT_LIMIT.format(course.DEFAULT_IMPORT_LIMIT),
+                        IMPORT_LIMIT.format(course.load().import_limit))
     return OPTIONAL_SECTION.sub(lambda m: m.group(0) if m.group(1) in assigned else "", text)
 
 

@@ -314,16 +314,35 @@ def layout_hostile_cells(layout: Path):
                          layout / "source" / "notebooks" / "source" / "offrl" / "01_expectiles_and_weights.ipynb")
 
 
+IMPORT_LIMIT = 20  # course.toml's import_limit for the gradings that wait one out
+
+
+@contextlib.contextmanager
+def import_limit(root: Path, seconds: float = IMPORT_LIMIT):
+    """The unzipped kit's course.toml with `import_limit = seconds`, then as it was."""
+    path = root / "source" / "course.toml"
+    text = path.read_text()
+    assert f"import_limit = {course.DEFAULT_IMPORT_LIMIT:g}" in text
+    path.write_text(text.replace(f"import_limit = {course.DEFAULT_IMPORT_LIMIT:g}", f"import_limit = {seconds:g}"))
+    try:
+        yield
+    finally:
+        path.write_text(text)
+
+
 def test_a_file_that_searches_the_whole_file_system_at_import_costs_its_own_parts_one_limit(layout):
     """Without bubblewrap the child sees the whole file system: an iql.py that searches it at import time for
-    the hidden tests is ended at the import limit, its parts fail with the reason, filtered_bc.py's keep theirs."""
+    the hidden tests is ended at the course's import limit, its parts fail with the reason, filtered_bc.py's keep
+    theirs."""
     from autograder.bench import HANGING_IMPORTS
 
     code = HANGING_IMPORTS["globs the file system for the hidden tests"]
-    results = autograde(layout, plus(reference_sources(), "iql.py", code), "1a 3a")
+    with import_limit(layout):
+        results = autograde(layout, plus(reference_sources(), "iql.py", code), "1a 3a")
     scores = by_part(results)
     assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
-    limit = f"iql.py did not finish importing within {sandbox.Limits().import_seconds:.0f} s"
+    assert results["extra_data"]["import_limit_seconds"] == IMPORT_LIMIT
+    limit = f"iql.py did not finish importing within {IMPORT_LIMIT} s"
     assert all(t["output"].startswith(limit) for t in results["tests"] if t["number"] == "3a"), summary_table(results)
     assert leftover_children() == []
 
@@ -331,7 +350,8 @@ def test_a_file_that_searches_the_whole_file_system_at_import_costs_its_own_part
 def test_a_stalled_import_names_no_file_of_the_students_choosing_in_the_container(layout):
     """Without bubblewrap, as root: an iql.py that announces the hidden cases as the file it imports, then hangs,
     gets iql.py named and no word of its choosing in the feedback."""
-    results = autograde(layout, plus(reference_sources(), "iql.py", STALL_SMUGGLER), "1a 3a")
+    with import_limit(layout):
+        results = autograde(layout, plus(reference_sources(), "iql.py", STALL_SMUGGLER), "1a 3a")
     scores = by_part(results)
     assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
     assert all(t["output"].startswith("iql.py did not finish importing") for t in results["tests"]
@@ -343,7 +363,7 @@ def test_a_stalled_import_names_no_file_of_the_students_choosing_for_a_grader_th
     """As nobody: where bubblewrap starts for it, the same feedback as root's; where it cannot, and in the
     container, a refusal."""
     sources = plus(reference_sources(), "iql.py", STALL_SMUGGLER)
-    code, results = as_nobody(sources, container=False, parts="1a 3a")
+    code, results = as_nobody(sources, "--import-limit", str(IMPORT_LIMIT), container=False, parts="1a 3a")
     if bubblewrap_starts_for_nobody():
         scores = by_part(results)
         assert code == 0 and scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)

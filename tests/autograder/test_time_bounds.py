@@ -118,9 +118,43 @@ def test_the_answer_starts_at_the_first_line_that_is_no_progress():
 
 
 def test_the_handout_and_the_readme_state_the_import_limit():
-    limit = f"importing within {sandbox.Limits().import_seconds:.0f} s"
+    limit = f"importing within {course.load().import_limit:g} s"
+    assert course.load().import_limit == sandbox.Limits().import_seconds == course.DEFAULT_IMPORT_LIMIT
     for doc in (course.ROOT / "assignment" / "HOMEWORK.md", course.ROOT / "README.md"):
         assert limit in " ".join(doc.read_text().split()), doc
+
+
+def test_the_students_handout_states_the_courses_own_import_limit(tmp_path, monkeypatch):
+    from tools import release
+
+    text = course.COURSE_FILE.read_text().replace("import_limit = 45", "import_limit = 20")
+    (tmp_path / "course.toml").write_text(text)
+    monkeypatch.setattr(course, "COURSE_FILE", tmp_path / "course.toml")
+    handout = " ".join(release.course_handout().split())
+    assert "importing within 20 s" in handout and "importing within 45 s" not in handout
+
+
+def test_the_course_files_import_limit_bounds_each_childs_imports(tmp_path, monkeypatch):
+    """course.toml's import_limit reaches every child; --import-limit (grade's import_limit) overrides it."""
+    seen = []
+    monkeypatch.setattr(sandbox, "run_child", lambda request, files, readonly, limits, **kw: seen.append(limits)
+                        or sandbox.ChildResult(None, "not run", 0.0, ""))
+    text = course.COURSE_FILE.read_text().replace("import_limit = 45", "import_limit = 12")
+    (tmp_path / "course.toml").write_text(text)
+    monkeypatch.setattr(course, "COURSE_FILE", tmp_path / "course.toml")
+    results = grade(hanging_submission(tmp_path / "sub", "solutions", ""), None, parts=["1a"])
+    assert {limits.import_seconds for limits in seen} == {12} and results["extra_data"]["import_limit_seconds"] == 12
+    seen.clear()
+    grade(tmp_path / "sub", None, parts=["1a"], import_limit=7)
+    assert {limits.import_seconds for limits in seen} == {7}
+
+
+@pytest.mark.parametrize("value", [0, 4, 601, "long", True])
+def test_a_wrong_import_limit_in_the_course_file_is_named(tmp_path, value):
+    text = course.COURSE_FILE.read_text().replace("import_limit = 45", f"import_limit = {json.dumps(value)}")
+    (tmp_path / "course.toml").write_text(text)
+    with pytest.raises(course.CourseError, match="import_limit must be a number of seconds from 5 to 480"):
+        course.load(tmp_path / "course.toml")
 
 
 @pytest.mark.parametrize("value", [0, 30, "long", True, 10**6])
