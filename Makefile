@@ -8,7 +8,7 @@ SEEDS  ?= 0 1 2
 
 NOTEBOOKS_ENV := PATH=$(CURDIR)/$(VENV)/bin:$$PATH
 
-.PHONY: test-quick help notebooks notebooks-release setup demo demo-all test datasets reference-curves finetune-curves finetune-checkpoint dynamics-study bench bench-quick throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
+.PHONY: test-quick help notebooks notebooks-release setup demo demo-all test datasets hopper-datasets hopper-curves reference-curves finetune-curves finetune-checkpoint dynamics-study bench bench-quick throughput clean release release-check student-zip grade reference-submission batch gradescope protect calibrate candidates selection q-peak constraints lint
 
 ## Create .venv and install the CPU torch and the kit, every package pinned by constraints.txt.
 setup: $(STAMP)
@@ -68,6 +68,20 @@ datasets: setup
 	$(PY) datasets/make_pointmaze_stitch.py --out datasets
 	$(PY) datasets/make_pointmaze_routes.py --out datasets
 	$(PY) datasets/make_pointmaze_gap.py --out datasets
+
+## Hopper-v5's medium and medium-replay datasets, from the kit's online agent (AWAC from scratch).
+# Trains AWAC from scratch on Hopper-v5 in the online loop (results/hopper-agent/: snapshots, buffer), then
+# writes offrl/hopper-medium-v0 and offrl/hopper-medium-replay-v0 with their reference scores and summaries.
+hopper-datasets: setup
+	$(PY) datasets/make_hopper.py train --out results/hopper-agent
+	$(PY) datasets/make_hopper.py datasets --run results/hopper-agent --out datasets
+
+## BC, filtered BC, AWR, IQL and CQL on the Hopper datasets over SEEDS: their reference curves.
+# The five methods on both Hopper datasets (notebooks/reference_curves_hopper-*.json), the table beside
+# CORL's D4RL scores in the README (`make release` rewrites it).
+HOPPER_DATASETS ?= offrl/hopper-medium-v0 offrl/hopper-medium-replay-v0
+hopper-curves: setup
+	$(PY) -m offrl.demo --algos cql iql awr filtered_bc bc --datasets $(HOPPER_DATASETS) --out results/hopper-reference --seeds $(SEEDS) --eval-episodes 10 --save-reference
 
 ## Every method on both datasets over SEEDS: the reference curves the notebooks plot against.
 # Every method on both datasets over seeds 0 1 2 (exits 1 unless each dataset's claim holds on every seed);

@@ -137,9 +137,10 @@ def write_minari(episodes: list[dict], out: Path, dataset_id: str, refs: dict, h
         preset.write_bytes(kept)
 
 
-def compact_hdf5(path: Path) -> None:
+def compact_hdf5(path: Path, compression: str | None = None) -> None:
     """Rewrite Minari's HDF5 file with contiguous datasets and the newest file format: the same groups,
-    datasets and attributes that Minari reads, in a sixth of the space (thousands of tiny episodes)."""
+    datasets and attributes that Minari reads, in a sixth of the space (thousands of tiny episodes).
+    `compression` ("gzip"): each dataset compressed (h5py and Minari read them as they are)."""
     import h5py
 
     def copy_group(src, dst):
@@ -148,7 +149,7 @@ def compact_hdf5(path: Path) -> None:
             if isinstance(obj, h5py.Group):
                 copy_group(obj, dst.create_group(name))
             else:
-                dst.create_dataset(name, data=obj[()])
+                dst.create_dataset(name, data=obj[()], compression=compression if obj.size > 1 else None)
                 dst[name].attrs.update(obj.attrs)
 
     tmp = path.with_suffix(".compact.hdf5")

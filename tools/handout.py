@@ -476,6 +476,62 @@ def finetune_table() -> str:
     return "\n".join(rows)
 
 
+CORL_HOPPER = ROOT / "benchmarks" / "corl_d4rl_hopper.json"
+
+
+def hopper_datasets_table() -> str:
+    """The Hopper datasets' sizes, reference scores and generation (their summary.json, `make hopper-datasets`)."""
+    from offrl.data import HOPPER_DATASETS
+
+    summaries = [json.loads((dataset_path(d) / "summary.json").read_text()) for d in HOPPER_DATASETS]
+    training = summaries[0]["generator"]["training"]
+    rows = [f"Made by `make hopper-datasets`: AWAC trained from scratch for {training['env_steps']:,} environment "
+            f"steps ({training['wall_seconds'] / 60:.0f} min on one CPU thread), then the datasets "
+            f"({summaries[0]['generator']['datasets_seconds']:.0f} s). Reference scores: uniformly random actions "
+            f"{summaries[0]['ref_min_score']:.1f} (0) and the agent's best snapshot, at step "
+            f"{summaries[0]['generator']['best_step']:,}, {summaries[0]['ref_max_score']:.1f} (100), each over "
+            f"{summaries[0]['generator']['reference_episodes']} episodes.", "",
+            "| dataset | what it holds | episodes | transitions | mean return | size |", "|---|---|---|---|---|---|"]
+    step = summaries[0]["generator"]["medium_step"]
+    what = {HOPPER_DATASETS[0]: f"samples of the snapshot at step {step:,} (return "
+            f"{summaries[0]['generator']['medium_snapshot_return']:.0f})",
+            HOPPER_DATASETS[1]: f"the replay buffer up to step {step:,}"}
+    for dataset, summary in zip(HOPPER_DATASETS, summaries):
+        rows.append(f"| `{dataset}` | {what[dataset]} | {summary['episodes']:,} | {summary['transitions']:,} | "
+                    f"{summary['mean_return']:.0f} | {summary['megabytes']:.1f} MB |")
+    return "\n".join(rows)
+
+
+def hopper_results_table() -> str:
+    """The reference curves on the Hopper datasets (`make hopper-curves`) beside CORL's D4RL scores."""
+    from offrl.data import HOPPER_DATASETS
+
+    corl = json.loads(CORL_HOPPER.read_text())
+    refs = {d: json.loads(reference_curves_path(d).read_text()) for d in HOPPER_DATASETS
+            if reference_curves_path(d).is_file()}
+    if not refs:
+        return "No reference curves on the Hopper datasets yet: `make hopper-curves` writes them."
+    first = next(iter(refs.values()))
+    names = [Path(d).name.removesuffix("-v0") for d in refs]
+    rows = [f"Final normalized score after {first['steps']:,} steps, mean +- std over seeds "
+            f"{', '.join(map(str, first['seeds']))} (each seed in brackets), from `make hopper-curves`, beside CORL's "
+            "on D4RL's datasets of the same name: the same methods on other data (D4RL's come from SAC on Hopper-v3, "
+            "normalized by D4RL's random and expert policies, and CORL trains 1M steps), so the methods' order is "
+            "comparable, the numbers are not.", "",
+            "| method | " + " | ".join(f"{n} (the kit) | CORL {n}-v2" for n in names) + " |",
+            "|---" * (2 * len(names) + 1) + "|"]
+    for algo in first["curves"]:
+        cells = []
+        for dataset, name in zip(refs, names):
+            finals = [c["normalized_score"][-1] for c in refs[dataset]["curves"][algo]]
+            mean, std = mean_std(finals)
+            theirs = corl["scores"][name].get(algo)
+            cells += [f"{mean:.1f} +- {std:.1f} ({', '.join(f'{f:.0f}' for f in finals)})",
+                      f"{theirs[0]:.1f} +- {theirs[1]:.1f}" if theirs else "-"]
+        rows.append(f"| {method_label(algo, first['configs'][algo])} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": methods_table, "maze-preset": preset_text,
           "reference-results": reference_table, "learning-checks": learning_table, "demo-results": demo_table,
           "fqe-ranking-check": lambda: learning_table("10"),
@@ -485,7 +541,8 @@ BLOCKS = {"points": points_table, "run-times": run_times_table, "methods": metho
           "expected-cql": lambda: expected_table(("cql", "actor_critic")),
           "expected-rcbc": lambda: expected_table(("rcbc",)), "expected-bcq": lambda: expected_table(("bcq",)),
           "expected-mopo": lambda: expected_table(("mopo", "combo")), "finetune-results": finetune_table,
-          "dynamics-results": dynamics_table}
+          "dynamics-results": dynamics_table, "hopper-datasets": hopper_datasets_table,
+          "hopper-results": hopper_results_table}
 
 
 # ------------------------------------------------------------------------------------------ write / check

@@ -92,8 +92,10 @@ def dataset_claim(finals: list[dict], seeds, data_summary: dict) -> dict | None:
     """What the dataset shows, checked on every seed: stitching data (no episode from the start reaches the
     goal) that IQL beats BC, filtered BC and its best trajectory from the start; data with whole routes that
     filtered BC beats BC. None when the runs lack a method the claim needs."""
+    if "episodes_from_start_reaching_goal" not in data_summary:  # not a maze dataset: no claim
+        return None
     algos = {f["algo"] for f in finals}
-    stitching = data_summary.get("episodes_from_start_reaching_goal", 0) == 0
+    stitching = data_summary["episodes_from_start_reaching_goal"] == 0
     if stitching and {"iql", "bc", "filtered_bc"} <= algos:
         best = data_summary.get("best_trajectory_normalized_score")
         statement = "IQL beats BC, filtered BC and the dataset's best trajectory from the start"
@@ -120,7 +122,7 @@ def print_table(summary: dict) -> None:
               f"{m['return_mean']:>10.1f}{100 * m['success_rate_mean']:>8.0f}%{m['steps']:>8}"
               f"{m['steps_per_second_mean']:>9.0f}{m['wall_seconds_mean']:>8.0f}")
     d = summary["dataset"]
-    if d.get("best_return") is not None:
+    if d.get("best_trajectory_task_return") is not None:
         reaching = d.get("episodes_from_start_reaching_goal") or 0
         print(f"dataset: best trajectory return {d['best_return']:.0f} (anywhere), mean {d['mean_return']:.1f}; "
               f"from the start cell {reaching or 'none'} reach{'es' if reaching < 2 else ''} the goal "
@@ -135,12 +137,13 @@ def print_table(summary: dict) -> None:
 def print_overview(summaries: dict[str, dict]) -> None:
     """Every method's final normalized score (mean +- std over seeds) on every dataset, side by side."""
     names = [Path(d).name.removeprefix("pointmaze-medium-") for d in summaries]
-    print(f"\n{'method':<14}" + "".join(f"{n:>22}" for n in names))
+    width = max(22, *(len(n) + 2 for n in names))
+    print(f"\n{'method':<14}" + "".join(f"{n:>{width}}" for n in names))
     algos = list(dict.fromkeys(a for s in summaries.values() for a in s["methods"]))
     for algo in algos:
         cells = [f"{m['normalized_score_mean']:.1f} +- {m['normalized_score_std']:.1f}" if m else "-"
                  for m in (s["methods"].get(algo) for s in summaries.values())]
-        print(f"{algo:<14}" + "".join(f"{c:>22}" for c in cells))
+        print(f"{algo:<14}" + "".join(f"{c:>{width}}" for c in cells))
 
 
 def main(argv=None) -> int:
@@ -198,7 +201,8 @@ def main(argv=None) -> int:
         if len(args.datasets) > 1:
             print(f"\n== {dataset}")
         print_table(summary)
-        print(f"wrote {out}/summary.json" + ("" if args.no_plots else ", learning_curves.png, trajectories.png"))
+        figures = ", learning_curves.png" + (", trajectories.png" if is_maze(load_metadata(dataset)) else "")
+        print(f"wrote {out}/summary.json" + ("" if args.no_plots else figures))
         summaries[dataset] = summary
     if len(args.datasets) > 1:
         print_overview(summaries)
@@ -280,17 +284,28 @@ def target_sweep(out: Path, dataset: str, seeds, episodes: int) -> dict:
     return {"target_returns": list(TARGET_RETURNS), "runs": runs}
 
 
+def is_maze(metadata: dict) -> bool:
+    """The dataset's evaluation task is the kit's maze (its figures show trajectories through the maze)."""
+    spec = json.loads(metadata.get("eval_env_spec") or metadata.get("env_spec") or "{}")
+    return str(spec.get("entry_point", "")).startswith("offrl.maze:")
+
+
 def make_figures(args, dataset: str, out: Path, summary: dict) -> None:
     from offrl.maze import MAZES
     from offrl.plots import plot_learning_curves, plot_rollouts
 
     curves = {a: [read_curve(out / "runs" / a / f"seed{s}") for s in args.seeds] for a in args.algos}
+    metadata = load_metadata(dataset)
+    if not is_maze(metadata):
+        plot_learning_curves(curves, out / "learning_curves.png", title=f"{Path(dataset).name}: offline RL on the "
+                             "data of an online agent", maze=False)
+        return
     stitching = summary["dataset"].get("episodes_from_start_reaching_goal") == 0
     plot_learning_curves(curves, out / "learning_curves.png",
                          summary["dataset"].get("best_trajectory_normalized_score"),
                          title="IQL stitches segments that BC and filtered BC can only copy" if stitching else
                          f"{Path(dataset).name}: whole routes of mixed quality", stitching=stitching)
-    task = json.loads(load_metadata(dataset)["eval_env_spec"])["kwargs"]
+    task = json.loads(metadata["eval_env_spec"])["kwargs"]
     maze = MAZES[task.get("maze", "medium")]
     paths, success = {}, {}
     for a in args.algos:

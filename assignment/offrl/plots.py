@@ -67,34 +67,40 @@ def curve_style(name: str, index: int) -> dict:
 
 
 def plot_learning_curves(curves: dict[str, list[dict]], path: Path, best_trajectory: float | None = None,
-                         title: str = "", stitching: bool = True) -> None:
+                         title: str = "", stitching: bool = True, maze: bool = True) -> None:
     """curves: algo -> list over seeds of {"step": [...], "normalized_score": [...], "success_rate": [...]}.
 
     Left: normalized score, the mean over seeds and a band from the lowest to the highest seed (so the band
-    never shows a value no run had); right: success rate, the same way.
+    never shows a value no run had); right: success rate, the same way. Not `maze` (a locomotion task, which
+    has no goal): the right panel is the episode return, and 100 the best policy of the data's online agent.
     """
     fig, (ax, ax_success) = plt.subplots(1, 2, figsize=(12, 4.4), gridspec_kw={"width_ratios": [3, 2]})
     for i, (algo, runs) in enumerate(curves.items()):
         steps = np.asarray(runs[0]["step"])
         label = f"{LABELS.get(algo, algo)} ({len(runs)} seed{'s' if len(runs) > 1 else ''})"
         style = curve_style(algo, i)
-        for axis, key in ((ax, "normalized_score"), (ax_success, "success_rate")):
+        for axis, key in ((ax, "normalized_score"), (ax_success, "success_rate" if maze else "return")):
             values = np.asarray([r[key] for r in runs], dtype=float) * (100 if key == "success_rate" else 1)
             mean, low, high = values.mean(0), values.min(0), values.max(0)  # the band: the runs' own range
             axis.plot(steps, mean, label=label, **style)
             axis.fill_between(steps, low, high, color=style["color"], alpha=0.2)
-    ax.axhline(100, color="k", ls=":", lw=1, label="controller driving the whole route (= 100)")
+    best = "controller driving the whole route" if maze else "best policy of the data's online agent"
+    ax.axhline(100, color="k", ls=":", lw=1, label=f"{best} (= 100)")
     if best_trajectory is not None:
         ax.axhline(best_trajectory, color="tab:red", ls="--", lw=1.5,
                    label="best dataset trajectory from the start" + (" (none reaches the goal)" if stitching else ""))
     ax.set_xlabel("gradient steps")
-    ax.set_ylabel("normalized score (0 = random, 100 = controller)")
+    ax.set_ylabel(f"normalized score (0 = random, 100 = {'controller' if maze else 'best policy'})")
     ax.set_title(title or "Offline RL on the stitching maze: does the method beat the data?", fontsize=10)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     ax_success.set_xlabel("gradient steps")
-    ax_success.set_ylabel("episodes reaching the goal (%)")
-    ax_success.set_ylim(-5, 105)
-    ax_success.set_title("Success rate from the task's start", fontsize=10)
+    if maze:
+        ax_success.set_ylabel("episodes reaching the goal (%)")
+        ax_success.set_ylim(-5, 105)
+        ax_success.set_title("Success rate from the task's start", fontsize=10)
+    else:
+        ax_success.set_ylabel("episode return")
+        ax_success.set_title("Return of the deterministic policy", fontsize=10)
     for axis in (ax, ax_success):
         axis.grid(alpha=0.3)
     fig.tight_layout()

@@ -95,7 +95,7 @@ def test_the_readmes_training_commands_work_as_typed(tmp_path):
     10d stand-in in full, with the reference files in `path/to/folder`."""
     commands = [c for c in handout_commands((ROOT / "README.md").read_text()) if c.startswith(".venv/bin/python -m")]
     modules = [c.split()[2] for c in commands]
-    assert modules.count("offrl.train") == 5 and modules.count("offrl.finetune") == 2, modules
+    assert modules.count("offrl.train") == 6 and modules.count("offrl.finetune") == 2, modules
     assert set(modules) == {"offrl.train", "offrl.finetune", "offrl.selection", "offrl.dynamics"}
     python = ROOT / ".venv" / "bin" / "python"
     folder = tmp_path / "mine"
