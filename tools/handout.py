@@ -47,7 +47,8 @@ def kilo(steps: int) -> str:
 
 
 def number(x: float) -> str:
-    return f"{x:g}"
+    """A setting as the tables write it: 0.333 for 1/3, 100 for 100.0."""
+    return f"{x:.3g}" if abs(x) < 1 else f"{x:g}"
 
 
 def setting(name: str, value) -> str:
