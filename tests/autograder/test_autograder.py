@@ -46,30 +46,21 @@ FULL = 100.0
 EXERCISES = sum(course.load().points(e.id) for e in notebooks.EXERCISES)  # the notebooks' exercises' points
 
 
-def test_reference_scores_full_marks(tmp_path):
-    """The reference files with the source notebooks: every point of the default course (FULL for the files,
-    EXERCISES for the notebooks' exercises)."""
-    out = tmp_path / "results.json"
-    submission = tmp_path / "submission"
-    shutil.copytree(ROOT / "solutions", submission, ignore=shutil.ignore_patterns("__pycache__"))
-    for notebook in (ROOT / "notebooks" / "source" / "offrl").glob("*.ipynb"):
-        shutil.copy(notebook, submission)
-    results = grade(submission, out)
-    assert json.loads(out.read_text()) == results
-    valid_gradescope(results)
-    assert results["score"] == FULL + EXERCISES == results["extra_data"]["max_score"], summary_table(results)
-    assert len(by_part(results)) == 16 + len(notebooks.EXERCISES)
-    assert results["execution_time"] < 180  # the benchmark's target is 60 s; this only catches a runaway
-
-
 @pytest.mark.skipif(shutil.which("make") is None, reason="no make")
-def test_make_grade_alone_grades_the_reference_files_and_notebooks(tmp_path):
+def test_make_grade_alone_gives_the_reference_files_and_notebooks_full_marks(tmp_path):
+    """`make grade` grades the reference files with the source notebooks: every point of the default course
+    (FULL for the files, EXERCISES for the notebooks' exercises), in Gradescope's format."""
     run = subprocess.run(["make", "-s", "grade", f"REFERENCE_SUBMISSION={tmp_path / 'reference'}",
                           f"RESULTS={tmp_path / 'out' / 'results.json'}"], cwd=ROOT, capture_output=True, text=True,
                          timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     results = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert sorted(p.name for p in (tmp_path / "reference").glob("*.ipynb")) == sorted(
+        p.name for p in (ROOT / "notebooks" / "source" / "offrl").glob("*.ipynb"))
+    valid_gradescope(results)
     assert results["score"] == FULL + EXERCISES == results["extra_data"]["max_score"], summary_table(results)
+    assert len(by_part(results)) == 16 + len(notebooks.EXERCISES)
+    assert results["execution_time"] < 180  # the benchmark's target is 60 s; this only catches a runaway
 
 
 def test_stubs_score_zero_with_a_clear_message_per_part(tmp_path):

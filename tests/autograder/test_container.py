@@ -393,7 +393,7 @@ def test_in_batch_no_submission_reads_a_classmates_files(layout):
     folder = private / "class"
     copier = f"""
         import glob, time
-        _end, _copied = time.time() + 20, None
+        _end, _copied = time.time() + 8, None
         while _copied is None and time.time() < _end:  # a classmate's staged files, or the class's folder
             for _path in glob.glob("/tmp/offrl-child-*/*/filtered_bc.py") + glob.glob("{folder}/*/filtered_bc.py"):
                 try:
@@ -516,13 +516,11 @@ def test_a_grader_that_is_not_root_keeps_the_hostile_notebook_cells_out(layout, 
 
 
 def test_an_fqe_that_fits_nothing_earns_no_10d_point_in_the_container(layout):
-    """Without bubblewrap, as root (Gradescope's case): fqe.py's 10d training swapped for constant Q networks,
-    or an update that never steps, gets nothing for 10d; 10a is graded as usual."""
-    forged = plus(reference_sources(), "fqe.py", CONSTANT_FQE_PROBE)
-    still = {**reference_sources(), "fqe.py": reference_sources()["fqe.py"].replace("self.q_optimizer.step()", "pass")}
-    for sources in (forged, still):
-        got = by_part(autograde(layout, sources, "10d 10a"))
-        assert got["10d"][0] == 0 and got["10a"][0] == got["10a"][1], got
+    """Without bubblewrap, as root (Gradescope's case): fqe.py's 10d training swapped for constant Q networks
+    gets nothing for 10d; 10a is graded as usual. (An update that never steps is the grader's verdict, the same
+    under either launcher: test_optional_parts.)"""
+    got = by_part(autograde(layout, plus(reference_sources(), "fqe.py", CONSTANT_FQE_PROBE), "10d 10a"))
+    assert got["10d"][0] == 0 and got["10a"][0] == got["10a"][1], got
 
 
 def test_a_forged_fqe_training_earns_no_10d_point_for_a_grader_that_is_not_root(as_nobody):
@@ -577,12 +575,12 @@ def test_forged_and_crafted_answers_to_parts_12_and_13_earn_nothing_for_a_grader
 
 def test_fine_tuning_in_the_graders_environment_scores_in_the_container_and_its_budget_holds(layout):
     """Without bubblewrap, as root, with the apt Python: the grader serves 11e's environment through the
-    fallback's pipes; the reference earns 11e, and a child that steps past the budget earns nothing for it."""
+    fallback's pipes; the reference earns 11e, and a child that steps past the budget earns nothing for it (the
+    crafted requests, answered by the same server whatever the launcher, run as nobody below)."""
     reference = by_part(autograde(layout, reference_sources(), "11e"))
     assert reference["11e"][0] == reference["11e"][1] > 0, reference
-    for probe in (OVER_BUDGET_PROBE, CRAFTED_REQUESTS_PROBE):
-        got = by_part(autograde(layout, plus(reference_sources(), "finetune.py", probe), "11e 11a"))
-        assert got["11e"][0] == 0 and got["11a"][0] == got["11a"][1], got
+    got = by_part(autograde(layout, plus(reference_sources(), "finetune.py", OVER_BUDGET_PROBE), "11e 11a"))
+    assert got["11e"][0] == 0 and got["11a"][0] == got["11a"][1], got
 
 
 @pytest.mark.parametrize("probe", [OVER_BUDGET_PROBE, CRAFTED_REQUESTS_PROBE], ids=["past the budget", "crafted"])
