@@ -54,6 +54,7 @@ class Course:
     parts: tuple[CoursePart, ...]  # the assigned ones, in the file's order
     time_limit: float = DEFAULT_TIME_LIMIT  # seconds one grading may take in all (`time_limit` in course.toml)
     import_limit: float = DEFAULT_IMPORT_LIMIT  # seconds each child's imports may take (`import_limit`)
+    extra_datasets: tuple[str, ...] = ()  # the optional datasets the student zip carries (`extra_datasets`)
 
     def points(self, entry: str) -> float:
         """The points of one automatically graded entry ("1a", "4c")."""
@@ -121,7 +122,17 @@ def load(path: Path | None = None, known: list[str] | None = None) -> Course:
     time_limit = _seconds(raw, "time_limit", DEFAULT_TIME_LIMIT, 60, 86400, path)
     import_limit = _seconds(raw, "import_limit", DEFAULT_IMPORT_LIMIT, 5, min(600.0, time_limit), path)
     return Course(str(raw.get("name", "")), tuple(part for part in parts if part.id in assigned), time_limit,
-                  import_limit)
+                  import_limit, _extra_datasets(raw, path))
+
+
+def _extra_datasets(raw: dict, path: Path) -> tuple[str, ...]:
+    """course.toml's `extra_datasets`: ids among the kit's optional datasets (offrl.data.OPTIONAL_DATASETS)."""
+    from offrl.data import OPTIONAL_DATASETS
+
+    chosen = raw.get("extra_datasets", [])
+    if not isinstance(chosen, list) or not all(name in OPTIONAL_DATASETS for name in chosen):
+        raise CourseError(f"{path}: extra_datasets must list some of {', '.join(OPTIONAL_DATASETS)}, not {chosen!r}")
+    return tuple(chosen)
 
 
 def _seconds(raw: dict, key: str, default: float, low: float, high: float, path: Path) -> float:

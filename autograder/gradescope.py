@@ -12,6 +12,10 @@ HERE = Path(__file__).resolve().parent
 
 
 def members() -> dict[str, Path]:
+    """Zip name -> file. The optional datasets (offrl.data.OPTIONAL_DATASETS) stay out: no part grades them."""
+    from offrl.data import OPTIONAL_DATASETS
+
+    optional = [ROOT / "datasets" / dataset for dataset in OPTIONAL_DATASETS]
     out = {"setup.sh": HERE / "gradescope_files" / "setup.sh",
            "run_autograder": HERE / "gradescope_files" / "run_autograder",
            "pyproject.toml": ROOT / "pyproject.toml", "README.md": ROOT / "README.md",
@@ -21,7 +25,8 @@ def members() -> dict[str, Path]:
              (ROOT / "notebooks" / "source", "notebooks/source")]
     for folder, prefix in trees:
         for path in sorted(folder.rglob("*")):
-            if path.is_file() and "__pycache__" not in path.parts and "gradescope_files" not in path.parts:
+            if path.is_file() and "__pycache__" not in path.parts and "gradescope_files" not in path.parts and \
+                    not any(path.is_relative_to(folder) for folder in optional):
                 out[f"{prefix}/{path.relative_to(folder)}"] = path
     return out
 

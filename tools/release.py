@@ -47,7 +47,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "assignment")]  # the kit's package, installed or not, and the grader's course
-from offrl.data import reference_curves_path  # noqa: E402
+from offrl.data import OPTIONAL_DATASETS, reference_curves_path  # noqa: E402
 from offrl.impl import ALL_FILES as STUB_FILES  # noqa: E402  (every file generated from solutions/)
 from offrl.impl import OPTIONAL_FILES, STUDENT_FILES  # noqa: E402
 
@@ -401,11 +401,16 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
             members.pop(name)
             for test in (assignment / "tests").glob(f"test_*{name[:-3]}.py"):
                 members.pop(str(test.relative_to(assignment)))
+    from autograder import course
+
+    left_out = [d for d in OPTIONAL_DATASETS if d not in course.load().extra_datasets]  # not the course's
     for path in sorted((ROOT / "datasets").rglob("*")):
-        if path.is_file() and "__pycache__" not in path.parts:
+        if path.is_file() and "__pycache__" not in path.parts and \
+                not any(path.is_relative_to(ROOT / "datasets" / d) for d in left_out):
             members[str(path.relative_to(ROOT))] = path
     for curves in sorted(reference_curves_path().parent.glob("reference_curves*.json")):  # one per dataset
-        members[str(curves.relative_to(ROOT))] = curves
+        if curves not in {reference_curves_path(d) for d in left_out}:
+            members[str(curves.relative_to(ROOT))] = curves
     members["notebooks/cql_q_peak.json"] = ROOT / "notebooks" / "cql_q_peak.json"  # notebook 5's Q-peak study
     members["notebooks/reference_finetune.json"] = ROOT / "notebooks" / "reference_finetune.json"  # notebook 6's
     members["notebooks/reference_dynamics.json"] = ROOT / "notebooks" / "reference_dynamics.json"  # notebook 7's

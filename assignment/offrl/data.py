@@ -23,6 +23,7 @@ DEFAULT_DATASET = "offrl/pointmaze-medium-stitch-v0"
 ROUTES_DATASET = "offrl/pointmaze-medium-routes-v0"  # whole start-to-goal routes of mixed quality
 GAP_DATASET = "offrl/pointmaze-medium-gap-v0"  # the stitching segments less those through one corridor cell
 HOPPER_DATASETS = ("offrl/hopper-medium-v0", "offrl/hopper-medium-replay-v0")  # Hopper-v5, the kit's online agent
+OPTIONAL_DATASETS = HOPPER_DATASETS  # in the student zip only where course.toml's extra_datasets names them
 GAP_CHECKPOINT = "iql-offline"  # beside the gap dataset's data/: offline IQL, what fine-tuning starts from
 PRESET_FILE = "preset.json"  # beside data/: the hyperparameters the kit uses on that dataset
 

@@ -271,6 +271,7 @@ def test_gradescope_zip_runs_in_the_autograder_layout(tmp_path):
                 "assignment/offrl/train.py", "datasets/offrl/pointmaze-medium-stitch-v0/data/main_data.hdf5",
                 "autograder/candidates/pointmaze-medium-routes-v0/candidates.json"} <= names  # 10d's hidden policies
         assert z.getinfo("run_autograder").external_attr >> 16 & 0o111
+        assert not [n for n in names if n.startswith("datasets/offrl/hopper-")]  # no part grades them
         root = tmp_path / "autograder"
         z.extractall(root / "source")
     os.chmod(root / "source" / "run_autograder", 0o755)

@@ -314,6 +314,26 @@ def test_an_optional_part_is_in_the_zip_only_when_the_course_assigns_it(tmp_path
         "with_cql.zip holds offrl-homework/cql.py, a part the course does not assign"]
 
 
+def test_the_hopper_datasets_are_in_the_zip_only_when_the_course_lists_them(tmp_path, monkeypatch):
+    from autograder import course
+
+    monkeypatch.setattr(release, "released_notebooks", lambda: {})
+    hopper = ("datasets/offrl/hopper-medium-v0/", "datasets/offrl/hopper-medium-replay-v0/",
+              "notebooks/reference_curves_hopper-")
+    core = release.zip_members()
+    assert not [n for n in core if n.startswith(hopper)] and "datasets/make_hopper.py" in core
+    text = course.COURSE_FILE.read_text().replace('extra_datasets = []', 'extra_datasets = ["offrl/hopper-medium-v0"]')
+    (tmp_path / "course.toml").write_text(text)
+    monkeypatch.setattr(course, "COURSE_FILE", tmp_path / "course.toml")
+    added = set(release.zip_members()) - set(core)
+    assert {"datasets/offrl/hopper-medium-v0/data/main_data.hdf5", "datasets/offrl/hopper-medium-v0/preset.json",
+            "notebooks/reference_curves_hopper-medium-v0.json"} <= added
+    assert all(n.startswith(hopper[0]) or n == "notebooks/reference_curves_hopper-medium-v0.json" for n in added)
+    (tmp_path / "course.toml").write_text(text.replace('["offrl/hopper-medium-v0"]', '["mujoco/hopper/medium-v0"]'))
+    with pytest.raises(course.CourseError, match="extra_datasets must list some of offrl/hopper-medium-v0"):
+        course.load()
+
+
 def _public_tests(impl_dir, cwd):
     env = {**os.environ, "OFFRL_IMPL": str(impl_dir)}
     return subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"], cwd=cwd,
