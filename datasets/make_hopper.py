@@ -1,7 +1,7 @@
 """Generate the Hopper-v5 datasets `offrl/hopper-medium-v0` and `offrl/hopper-medium-replay-v0` in the Minari format,
 with the kit's own online agent (D4RL's recipe, Fu et al., 2020, with the kit's agent in place of SAC).
 
-1. `train`: AWAC (`solutions/awac.py`) learns Hopper-v5 from scratch in `offrl.finetune`'s online loop
+1. `train`: AWAC (`solutions/awac.py`, temperature 1) learns Hopper-v5 from scratch in `offrl.finetune`'s online loop
    (`online_phase`, the reference `finetune.py`), seeded: a sample of pi at every step, one update per step
    on batches of the replay buffer. Every `--snapshot-every` steps the deterministic policy is evaluated and
    saved. The run folder keeps the snapshots, the replay buffer (raw observations) and progress.json.
@@ -249,14 +249,15 @@ def datasets(args: argparse.Namespace) -> None:
     print(f"wrote {', '.join(IDS.values())} in {time.time() - started:.1f} s")
 
 
-def main(argv=None) -> int:
+def command_line() -> argparse.ArgumentParser:
+    """The generator's flags; their defaults made the shipped datasets."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(required=True)
     t = sub.add_parser("train", help="the online agent, from scratch")
     t.add_argument("--out", type=Path, default=Path("results/hopper-agent"))
     t.add_argument("--env-steps", type=int, default=150_000)
     t.add_argument("--warmup", type=int, default=5_000)
-    t.add_argument("--temperature", type=float, default=1 / 3)
+    t.add_argument("--temperature", type=float, default=1.0, help="AWAC's alpha")
     t.add_argument("--snapshot-every", type=int, default=10_000)
     t.add_argument("--eval-episodes", type=int, default=5)
     t.add_argument("--seed", type=int, default=0)
@@ -269,7 +270,11 @@ def main(argv=None) -> int:
     d.add_argument("--reference-episodes", type=int, default=20)
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=datasets)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = command_line().parse_args(argv)
     args.func(args)
     return 0
 

@@ -103,6 +103,22 @@ def test_the_demo_runs_on_the_hopper_datasets_without_the_mazes_claim_or_figures
         assert (out / "learning_curves.png").is_file() and not (out / "trajectories.png").exists()
 
 
+def test_the_shipped_datasets_are_what_the_generators_defaults_make():
+    """`make hopper-datasets` (the generator's defaults) is the run the shipped summaries record."""
+    hopper = dataset_script("make_hopper")
+    train, made = hopper.command_line().parse_args(["train"]), hopper.command_line().parse_args(["datasets"])
+    for dataset in hopper.IDS.values():
+        summary = json.loads((dataset_path(dataset) / "summary.json").read_text())
+        generator = summary["generator"]
+        assert generator["training"]["env_steps"] == train.env_steps
+        assert generator["training"]["temperature"] == train.temperature
+        assert (generator["medium_fraction"], generator["reference_episodes"], generator["seed"]) == \
+            (made.medium_fraction, made.reference_episodes, made.seed)
+        assert summary["megabytes"] < 30 and summary["transitions"] == len(load_transitions(dataset))
+    assert json.loads((dataset_path(hopper.IDS["medium"]) / "summary.json").read_text())["transitions"] >= \
+        made.medium_steps
+
+
 def test_the_shipped_medium_episodes_come_from_the_policy_beside_them():
     """The first episodes of `offrl/hopper-medium-v0` again, from its behavior policy and summary.json's seed."""
     hopper = dataset_script("make_hopper")
