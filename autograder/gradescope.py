@@ -15,7 +15,7 @@ def members() -> dict[str, Path]:
     """Zip name -> file. The optional datasets (offrl.data.OPTIONAL_DATASETS) stay out: no part grades them."""
     from offrl.data import OPTIONAL_DATASETS
 
-    optional = [ROOT / "datasets" / dataset for dataset in OPTIONAL_DATASETS]
+    left_out = [ROOT / "datasets" / dataset for dataset in OPTIONAL_DATASETS]
     out = {"setup.sh": HERE / "gradescope_files" / "setup.sh",
            "run_autograder": HERE / "gradescope_files" / "run_autograder",
            "pyproject.toml": ROOT / "pyproject.toml", "README.md": ROOT / "README.md",
@@ -26,7 +26,7 @@ def members() -> dict[str, Path]:
     for folder, prefix in trees:
         for path in sorted(folder.rglob("*")):
             if path.is_file() and "__pycache__" not in path.parts and "gradescope_files" not in path.parts and \
-                    not any(path.is_relative_to(folder) for folder in optional):
+                    not any(path.is_relative_to(skipped) for skipped in left_out):
                 out[f"{prefix}/{path.relative_to(folder)}"] = path
     return out
 

@@ -408,8 +408,9 @@ def zip_members(hints: str = DEFAULT_HINTS) -> dict[str, Path | str]:
         if path.is_file() and "__pycache__" not in path.parts and \
                 not any(path.is_relative_to(ROOT / "datasets" / d) for d in left_out):
             members[str(path.relative_to(ROOT))] = path
+    left_out_curves = {reference_curves_path(d) for d in left_out}
     for curves in sorted(reference_curves_path().parent.glob("reference_curves*.json")):  # one per dataset
-        if curves not in {reference_curves_path(d) for d in left_out}:
+        if curves not in left_out_curves:
             members[str(curves.relative_to(ROOT))] = curves
     members["notebooks/cql_q_peak.json"] = ROOT / "notebooks" / "cql_q_peak.json"  # notebook 5's Q-peak study
     members["notebooks/reference_finetune.json"] = ROOT / "notebooks" / "reference_finetune.json"  # notebook 6's

@@ -194,15 +194,13 @@ def main(argv=None) -> int:
                 curves = merged_with(curves, reference)
             reference.write_text(json.dumps(curves, indent=1) + "\n")
             print(f"wrote the reference curves {reference}")
-        if not args.no_plots:
-            make_figures(args, dataset, out, summary)
+        figures = [] if args.no_plots else make_figures(args, dataset, out, summary)
         summary["wall_seconds"] = round(time.time() - t0, 1)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         if len(args.datasets) > 1:
             print(f"\n== {dataset}")
         print_table(summary)
-        figures = ", learning_curves.png" + (", trajectories.png" if is_maze(load_metadata(dataset)) else "")
-        print(f"wrote {out}/summary.json" + ("" if args.no_plots else figures))
+        print(f"wrote {', '.join([f'{out}/summary.json', *figures])}")
         summaries[dataset] = summary
     if len(args.datasets) > 1:
         print_overview(summaries)
@@ -290,7 +288,8 @@ def is_maze(metadata: dict) -> bool:
     return str(spec.get("entry_point", "")).startswith("offrl.maze:")
 
 
-def make_figures(args, dataset: str, out: Path, summary: dict) -> None:
+def make_figures(args, dataset: str, out: Path, summary: dict) -> list[str]:
+    """The dataset's figures in `out`; returns their names."""
     from offrl.maze import MAZES
     from offrl.plots import plot_learning_curves, plot_rollouts
 
@@ -299,7 +298,7 @@ def make_figures(args, dataset: str, out: Path, summary: dict) -> None:
     if not is_maze(metadata):
         plot_learning_curves(curves, out / "learning_curves.png", title=f"{Path(dataset).name}: offline RL on the "
                              "data of an online agent", maze=False)
-        return
+        return ["learning_curves.png"]
     stitching = summary["dataset"].get("episodes_from_start_reaching_goal") == 0
     plot_learning_curves(curves, out / "learning_curves.png",
                          summary["dataset"].get("best_trajectory_normalized_score"),
@@ -314,6 +313,7 @@ def make_figures(args, dataset: str, out: Path, summary: dict) -> None:
         success[a] = float(rollouts["successes"].mean())
     plot_rollouts(paths, maze, task.get("start_cell", (6, 6)), task.get("goal_cell", (6, 1)),
                   out / "trajectories.png", success)
+    return ["learning_curves.png", "trajectories.png"]
 
 
 if __name__ == "__main__":

@@ -28,6 +28,12 @@ def made(tmp_path_factory):
     return root, hopper
 
 
+def kit_env(root, home) -> dict:
+    """The environment of a kit command that finds the tiny datasets by their ids."""
+    return {"PATH": "/usr/bin:/bin", "OFFRL_DATASETS": str(root / "datasets"), "HOME": str(home),
+            "OFFRL_CACHE": str(home / "cache"), "MPLBACKEND": "Agg"}
+
+
 def test_the_online_agent_is_deterministic_given_its_seed(made):
     root, _ = made
     first, again = np.load(root / "run" / "buffer.npz"), np.load(root / "again" / "buffer.npz")
@@ -75,8 +81,7 @@ def test_minari_reads_the_datasets_with_their_scores(made):
 
 def test_the_kit_trains_on_a_hopper_dataset_with_its_normalized_score(made, tmp_path):
     root, hopper = made
-    env = {"PATH": "/usr/bin:/bin", "OFFRL_DATASETS": str(root / "datasets"), "HOME": str(tmp_path),
-           "OFFRL_CACHE": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
+    env = kit_env(root, tmp_path)
     run = subprocess.run([sys.executable, "-m", "offrl.train", "--algo", "iql", "--dataset", hopper.IDS["medium"],
                           "--steps", "20", "--eval-every", "20", "--eval-episodes", "2", "--no-progress", "--out",
                           str(tmp_path / "run")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
@@ -89,8 +94,7 @@ def test_the_kit_trains_on_a_hopper_dataset_with_its_normalized_score(made, tmp_
 
 def test_the_demo_runs_on_the_hopper_datasets_without_the_mazes_claim_or_figures(made, tmp_path):
     root, hopper = made
-    env = {"PATH": "/usr/bin:/bin", "OFFRL_DATASETS": str(root / "datasets"), "HOME": str(tmp_path),
-           "OFFRL_CACHE": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
+    env = kit_env(root, tmp_path)
     run = subprocess.run([sys.executable, "-m", "offrl.demo", "--algos", "bc", "filtered_bc", "--datasets",
                           *hopper.IDS.values(), "--steps", "20", "--eval-every", "10", "--eval-episodes", "2",
                           "--jobs", "1", "--out", str(tmp_path / "demo")], cwd=ROOT, env=env, capture_output=True,
