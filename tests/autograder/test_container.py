@@ -37,6 +37,7 @@ from support.submissions import (
     CRAFTED_OPTIONAL_ANSWERS,
     CRAFTED_REQUESTS_PROBE,
     ESCAPES,
+    FALSE_LOADED,
     FILES,
     LITTER,
     OVER_BUDGET_PROBE,
@@ -344,6 +345,19 @@ def test_a_file_that_searches_the_whole_file_system_at_import_costs_its_own_part
     assert results["extra_data"]["import_limit_seconds"] == IMPORT_LIMIT
     limit = f"iql.py did not finish importing within {IMPORT_LIMIT} s"
     assert all(t["output"].startswith(limit) for t in results["tests"] if t["number"] == "3a"), summary_table(results)
+    assert leftover_children() == []
+
+
+def test_a_false_word_that_the_imports_are_done_earns_nothing_in_the_container(layout):
+    """Without bubblewrap, as root: an iql.py that writes LOADED on the channel and hangs escapes the import limit
+    only into its wall limit (the shared child's, then 3a's own child's); 3a earns nothing, 1a keeps its points,
+    no process of it is left."""
+    with import_limit(layout, 5):
+        results = autograde(layout, plus(reference_sources(), "iql.py", FALSE_LOADED), "1a 3a")
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
+    assert all(t["output"].startswith("timed out after") for t in results["tests"] if t["number"] == "3a"), \
+        summary_table(results)
     assert leftover_children() == []
 
 

@@ -19,7 +19,7 @@ from support.graded import (
     valid_gradescope,
     words_not_from_the_grader,
 )
-from support.submissions import STALL_SMUGGLER, with_module_code
+from support.submissions import FALSE_LOADED, STALL_SMUGGLER, with_module_code
 
 
 @pytest.mark.slow
@@ -41,6 +41,18 @@ def test_a_file_whose_import_never_ends_costs_its_own_parts_once(tmp_path, monke
     assert {t["output"] for t in results["tests"] if t["number"] in ("3a", "3f", "4c")} == {reason}
     assert len([files for files in started if "iql" in files]) <= 2  # the two workers' first children
     assert json.loads((tmp_path / "results.json").read_text()) == results
+    assert leftover_children() == []
+
+
+@pytest.mark.slow
+def test_a_false_word_that_the_imports_are_done_only_trades_the_import_limit_for_the_wall_limit(tmp_path):
+    """iql.py writes LOADED on the grader's channel, then hangs at import: the import limit no longer ends its
+    children, their wall limit does; its parts earn nothing, filtered_bc.py's keep theirs, nothing is left."""
+    results = grade(with_module_code(tmp_path / "sub", "iql.py", FALSE_LOADED), None, parts=["1a", "3a"],
+                    limits=sandbox.Limits(import_seconds=5, wall_seconds=15))
+    scores = by_part(results)
+    assert scores["1a"][0] == scores["1a"][1] and scores["3a"][0] == 0, summary_table(results)
+    assert {t["output"] for t in results["tests"] if t["number"] == "3a"} == {"timed out after 15 s (wall clock)"}
     assert leftover_children() == []
 
 
