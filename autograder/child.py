@@ -2,22 +2,17 @@
 
     python -I -B child.py RESULT_FD < request.json
 
-The request names the student files to load and the probes to run, each with its cases; or the notebooks'
-exercise cells to run alone, each with its probe and cases (`notebook_probes`, in a child without the kit);
-or, with no student file, asks what this process can reach that it must not (`access_report`, the sandbox's
-proof without bubblewrap). The answer goes
-to RESULT_FD as one JSON document of plain numbers and names, one list of case results per probe; whatever
-the student's code prints goes to stdout/stderr, which the grader ignores. Everything here runs beside the
-student's code, so the grader trusts none of it: it compares the numbers with the reference's and words
-every message itself.
+The request names the student files to load and the probes to run, each with its cases, or the notebooks'
+exercise cells to run alone (`notebook_probes`, in a child without the kit). The answer goes to RESULT_FD as one
+JSON document of plain numbers and names; what the student's code prints goes to stdout/stderr, which the
+grader ignores. Everything here runs beside the student's code, so the grader trusts none of it: it compares the
+numbers with the reference's and words every message itself.
 """
 
 import importlib.abc
 import importlib.machinery
 import json
 import os
-import site
-import socket
 import sys
 
 
@@ -26,12 +21,6 @@ def serve(channel_fd: int) -> None:
     request = json.loads(sys.stdin.readline())
     if not request.get("served"):
         sys.stdin.close()
-    if "access_probe" in request:  # the harness alone, before anything is imported
-        channel.write(json.dumps(access_report(request["access_probe"])))
-        channel.close()
-        os._exit(0)
-    for folder in request.get("site", []):  # a system Python standing in for the grader's (no bubblewrap)
-        site.addsitedir(folder)
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     if "exercises" in request:  # the notebooks' exercise cells: numpy and torch, no kit
         import notebook_probes
@@ -69,30 +58,6 @@ def serve(channel_fd: int) -> None:
     channel.flush()
     channel.close()
     os._exit(0)  # no atexit handlers or threads of the student's code run after the answer
-
-
-def access_report(probe: dict) -> dict:
-    """Which of the files this process can read, which folders it can list, whether a listener answers."""
-    def works(action, *args) -> bool:
-        try:
-            action(*args)
-            return True
-        except OSError:
-            return False
-
-    def read(path):
-        with open(path, "rb") as f:
-            f.read(1)
-
-    def connect(host, port):
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        with socket.socket(family, socket.SOCK_STREAM) as s:
-            s.settimeout(5)
-            s.connect((host, port))
-
-    return {"status": "access", "readable": [p for p in probe["files"] if works(read, p)],
-            "listable": [d for d in probe["folders"] if works(os.listdir, d)],
-            "connected": any(works(connect, host, port) for host, port in probe["listeners"])}
 
 
 class _AnnouncedImports(importlib.abc.MetaPathFinder):

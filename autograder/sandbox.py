@@ -1,26 +1,21 @@
 """Run student code in a child process that cannot hurt the grader, see its secrets, outlive it, or slow
 or touch another child.
 
-Every child gets resource limits (setrlimit: CPU seconds, address space, processes, file size, open files,
-no core dumps), a wall-clock timeout, a staging folder that only the grader writes (a copy of the student's
-files), a scrubbed environment, and as root a uid leased to it alone and cgroups of its own that bound its
-CPU, processes and memory together and kill them all (`isolation`). One of two launchers starts it; both
-share how a child is staged, started, collected and cleaned up (`run_child`):
-- `Bubblewrap`, where bwrap can create namespaces: new PID, network, IPC and UTS namespaces, a file system
-  of the system's read-only folders, the Python environment, the kit's package, the harness files and the
-  student's files; the hidden tests, the reference solutions and the results are not there at all. bwrap
-  loads the seccomp filter (`seccomp.py`: no keyrings, namespaces, mounts, ptrace). The writable folders
-  are tmpfs with a size limit.
-- `Container`, where it cannot (Docker's default seccomp profile forbids its namespaces, so Gradescope and
-  most containers come here; OFFRL_NO_BWRAP=1 forces it): the same limits and filter, which here also
-  denies every socket but AF_UNIX, in a session of its own, with copies of the kit's package and the harness
-  in its staging folder, which only its gid may enter. The grader's other files are protected by their
-  permissions alone, so it refuses to grade until a probe child proves them closed (`exposure`);
-  `protect_kit` (`python -m autograder protect`, which Gradescope's setup.sh runs) closes them. A grader that
-  is not root cannot hide its files from a child of its own uid: it refuses unless `--unsandboxed` is given,
-  which the results then say. The child's Python must be runnable by an unprivileged uid (`fallback_python`).
-`sandbox_level()` says what holds; the results say it too. The answer comes back through a pipe as at most
-`Limits.answer_bytes` of JSON text, parsed as data: nothing the child wrote is unpickled or imported.
+Every child gets rlimits (CPU seconds, address space, processes, file size, open files, no core dumps), a wall
+timeout, a staging folder only the grader writes, a scrubbed environment and, as root, a uid of its own and a
+cgroup for its CPU and memory (`isolation`). `run_child` stages, starts, collects and cleans up every child the
+same way; one of two launchers starts it:
+- `Bubblewrap`, where bwrap can create namespaces: new PID, network, IPC and UTS namespaces over the system's
+  read-only folders, the Python environment, the kit's package, the harness and the student's files; the
+  hidden tests, the solutions and the results are not there at all. bwrap loads the seccomp filter.
+- `Container`, where it cannot (Docker's default seccomp profile forbids its namespaces, so Gradescope comes
+  here; OFFRL_NO_BWRAP=1 forces it): the same limits, a session of its own, the filter (which here also denies
+  every socket but AF_UNIX), copies of the kit's package and the harness. The grader's other files are closed by
+  their permissions alone, so it refuses to grade until a probe as a child's uid finds them closed
+  (`exposure`); `protect_kit` (`python -m autograder protect`, in Gradescope's setup.sh) closes them. A grader
+  that is not root cannot hide its files from a child of its own uid: it refuses unless `--unsandboxed`.
+`sandbox_level()` says what holds, and the results say it too. The answer comes back through a pipe as at most
+`Limits.answer_bytes` of JSON, parsed as data: nothing the child wrote is unpickled or imported.
 """
 
 from __future__ import annotations
@@ -29,10 +24,8 @@ import contextlib
 import json
 import os
 import resource
-import secrets
 import shutil
 import signal
-import socket
 import stat
 import subprocess
 import sys
@@ -59,15 +52,15 @@ HARNESS_FILES = ("child.py", "probes.py", "notebook_probes.py")  # the only grad
 SIMULATOR_PACKAGES = ("mujoco", "gymnasium", "gymnasium_robotics")
 SUBMISSION_DIR = "/offrl-sandbox/submission"  # where the child sees the student's files, in the sandbox
 WORK_DIR = "/offrl-sandbox/work"              # the child's writable working folder, in the sandbox
-UNPRIVILEGED_PYTHON_MISSING = ("the grader's sandbox could not start its Python as an unprivileged user; "
-                               "please tell the course staff")
-CANARY_PREFIX = ".offrl-canary-"
+UNPRIVILEGED_PYTHON = ("bubblewrap cannot start here and the grader's Python cannot be run by an unprivileged "
+                       "user (it lies in a folder others cannot enter): grade with a Python others can run, such as "
+                       "the system's and a virtual environment made from it (Gradescope's setup.sh does)")
 PROTECT_HINT = ("as root, run `python -m autograder protect` in the kit (Gradescope's setup.sh does), keep the "
                 "results and the class's submissions in folders only root can read, or grade where bubblewrap can "
                 "start")
-NO_FILTER_REFUSAL = ("bubblewrap cannot start here and libseccomp is not installed, so nothing would keep a "
-                     "submission's code off the network: install libseccomp2 (apt), or grade where bubblewrap can "
-                     "start")
+NO_FILTER_REFUSAL = ("libseccomp is not installed, so the sandbox's seccomp filter cannot be built (without it a "
+                     "submission's code could reach the network or leave data in its uid's keyring for the next "
+                     "one): install libseccomp2 (apt)")
 DEADLINE_PASSED = "not graded: the time limit for grading the whole submission ran out"
 NOT_ROOT_REFUSAL = ("bubblewrap cannot start here and the grader is not root, so a submission's code would run with "
                     "the grader's own permissions (it could read the hidden checks and rewrite the results); grade "
@@ -117,7 +110,7 @@ def sandbox_level() -> str:
     parts = []
     if bwrap_works():
         parts.append("bubblewrap namespaces" + ("" if is_root() else " (user namespace)"))
-        parts.append("seccomp filter" if seccomp.supported() else "no seccomp filter (libseccomp is missing)")
+        parts.append("seccomp filter")
     else:
         parts += ["resource limits and own session (no bubblewrap)", "seccomp filter, no sockets but AF_UNIX"]
     if is_root():
@@ -180,12 +173,10 @@ def python_roots() -> list[Path]:
 
 
 def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: int | None, limits: Limits,
-                  seccomp_fd: int | None, hidden: tuple[Path, ...] = ()) -> list[str]:
+                  seccomp_fd: int, hidden: tuple[Path, ...] = ()) -> list[str]:
     """The child's sandbox: the system's folders and `readonly` bound read-only, `hidden` and the simulator's
     packages emptied and closed to the child's uid, the harness, the student's files, a scratch folder."""
-    cmd = ["bwrap", *_namespace_flags(), "--die-with-parent", "--new-session"]
-    if seccomp_fd is not None:
-        cmd += ["--seccomp", str(seccomp_fd)]
+    cmd = ["bwrap", *_namespace_flags(), "--die-with-parent", "--new-session", "--seccomp", str(seccomp_fd)]
     for system_dir in ("/usr", "/bin", "/lib", "/lib64", "/lib32", "/sbin"):
         if Path(system_dir).exists():
             cmd += ["--ro-bind", system_dir, system_dir]
@@ -212,40 +203,25 @@ def bwrap_command(inner: list[str], staging: Path, readonly: list[Path], uid: in
     return cmd + inner
 
 
-# ------------------------------------------------------------------- the child's Python, without bubblewrap
+# ------------------------------------------------------------------- without bubblewrap
 def _others_can(path: Path, need: int) -> bool:
     """Every folder above `path` is traversable by others, and `path` has the `need` bits for others."""
     try:
         path = path.resolve()
-        for parent in reversed(path.parents):
-            if not os.stat(parent).st_mode & stat.S_IXOTH:
-                return False
-        return os.stat(path).st_mode & need == need
+        return all(os.stat(parent).st_mode & stat.S_IXOTH for parent in path.parents) and \
+            os.stat(path).st_mode & need == need
     except OSError:
         return False
 
 
-def _runnable_by_others(executable: Path, prefix: Path) -> bool:
-    stdlib = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
-    return _others_can(executable, stat.S_IXOTH) and _others_can(stdlib, stat.S_IROTH | stat.S_IXOTH)
-
-
 @lru_cache(maxsize=1)
-def fallback_python() -> tuple[str, list[str]] | None:
-    """(an interpreter an unprivileged uid can run, site folders it must add) for a child without bubblewrap,
-    or None when there is none: the environment's packages must be readable by others (the kit's package
-    and the harness are copied into the child's staging folder), and the interpreter runnable by them; the
-    grader's own when it is, else a system Python of the same version given this environment's packages."""
-    site = sorted({sysconfig.get_paths()[k] for k in ("purelib", "platlib")})
-    if not all(_others_can(Path(path), stat.S_IROTH | stat.S_IXOTH) for path in site):
-        return None
-    if _runnable_by_others(Path(sys.executable), Path(sys.base_prefix)):
-        return sys.executable, site
-    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
-    for candidate in (f"/usr/bin/{version}", f"/usr/local/bin/{version}"):
-        if Path(candidate).is_file() and _runnable_by_others(Path(candidate), Path(candidate).parents[1]):
-            return candidate, site
-    return None
+def python_for_others() -> bool:
+    """The grader's Python and its packages can be run by a child's unprivileged uid (a Python of the system's
+    and a virtual environment made from it can; one installed in root's home cannot)."""
+    stdlib = Path(sys.base_prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+    site = {sysconfig.get_paths()[key] for key in ("purelib", "platlib")}
+    return _others_can(Path(sys.executable), stat.S_IXOTH) and all(
+        _others_can(Path(folder), stat.S_IROTH | stat.S_IXOTH) for folder in (stdlib, *site))
 
 
 def stage_harness(staging: Path, with_kit: bool = True) -> tuple[Path, Path]:
@@ -263,82 +239,49 @@ def stage_harness(staging: Path, with_kit: bool = True) -> tuple[Path, Path]:
 
 
 def refusal(folders: list[Path], unsandboxed: bool = False) -> str | None:
-    """Why the grader must not run student code here, or None: without bubblewrap, a grader that is not root
-    (unless `unsandboxed`), or as root, what `exposure` finds a child can reach of `folders` or the network."""
+    """Why the grader must not run student code here, or None: no seccomp filter; or without bubblewrap, a grader
+    that is not root (unless `unsandboxed`), a Python others cannot run, or what `exposure` finds of `folders`."""
+    if not seccomp.supported():
+        return NO_FILTER_REFUSAL
     if bwrap_works():
         return None
     if not is_root():
         return None if unsandboxed else NOT_ROOT_REFUSAL
-    if not seccomp.supported():
-        return NO_FILTER_REFUSAL
+    if not python_for_others():
+        return UNPRIVILEGED_PYTHON
     return exposure(tuple(sorted({Path(f).resolve() for f in folders if Path(f).is_dir()})))
+
+
+# the reach probe: for each folder given, whether the shell's uid can list it, and reach the files in it
+REACH_PROBE = ('for d; do ls -- "$d" >/dev/null 2>&1 && printf "list %s\\0" "$d"; '
+               '[ -e "$d/." ] && printf "reach %s\\0" "$d"; done; exit 0')
 
 
 @lru_cache(maxsize=8)
 def exposure(folders: tuple[Path, ...]) -> str | None:
-    """As root without bubblewrap: what a child's uid can reach that it must not, tried by a child that runs
-    the harness alone (no student code) under a leased uid, as every child runs: the canary file written into
-    each folder (or, where none can be written, a file already there), each folder's listing, and a TCP
-    listener on the loopback. None when it reaches nothing, else the refusal's words."""
-    token = secrets.token_hex(16)
-    written, targets = [], []
-    listeners = []
-    try:
-        for folder in folders:
-            canary = folder / f"{CANARY_PREFIX}{token}"
-            try:
-                canary.write_text(token)
-                os.chmod(canary, 0o644)  # as a file written with the usual umask would be
-                written.append(canary)
-                targets.append(str(canary))
-            except OSError:
-                existing = next((p for p in sorted(folder.iterdir()) if p.is_file() and not p.is_symlink()), None)
-                if existing is not None:
-                    targets.append(str(existing))
-        ports = []
-        for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
-            with contextlib.suppress(OSError):
-                listener = socket.socket(family, socket.SOCK_STREAM)
-                listeners.append(listener)
-                listener.bind((host, 0))
-                listener.listen(4)
-                listener.setblocking(False)
-                ports.append([host, listener.getsockname()[1]])
-        request = {"access_probe": {"files": targets, "folders": [str(f) for f in folders], "listeners": ports}}
-        child = run_child(request, {}, [], Limits(wall_seconds=60))
-        accepted = False
-        for listener in listeners:
-            with contextlib.suppress(OSError):
-                listener.accept()[0].close()
-                accepted = True
-        report = child.payload or {}
-        if child.error or report.get("status") != "access":
-            return f"the sandbox's probe child gave no report ({child.error or 'no answer'})"
-        reached = []
-        readable = [str(Path(path).parent) for path in report.get("readable", []) if path in targets]
-        listable = [path for path in report.get("listable", []) if path in map(str, folders)]
-        for verb, paths in (("read files in", readable), ("list", listable)):
-            if paths:
-                reached.append(f"{verb} {', '.join(paths)}")
-        if accepted or report.get("connected"):
-            reached.append("connect to a TCP listener on the loopback")
-        if not reached:
-            return None
-        return f"without bubblewrap, a child's uid could {'; '.join(reached)}: {PROTECT_HINT}"
-    finally:
-        for canary in written:
-            with contextlib.suppress(OSError):
-                canary.unlink()
-        for listener in listeners:
-            listener.close()
+    """As root without bubblewrap: which of `folders` a child's uid can list or reach files in, tried by a shell
+    that runs as every child does (a leased uid, no groups). None when it reaches none, else the refusal."""
+    with isolation.lease_uid() as lease:
+        try:
+            probe = subprocess.run(["/bin/sh", "-c", REACH_PROBE, "sh", *map(str, folders)], capture_output=True,
+                                   text=True, timeout=60, cwd="/", env={"PATH": "/usr/bin:/bin"}, user=lease.uid,
+                                   group=lease.uid, extra_groups=[])
+        except (OSError, subprocess.SubprocessError) as error:
+            return f"the sandbox's probe could not run as a child's uid ({type(error).__name__})"
+    said = set(probe.stdout.split("\0"))
+    reached = []
+    for verb, word in (("read files in", "reach"), ("list", "list")):
+        if paths := [str(folder) for folder in folders if f"{word} {folder}" in said]:
+            reached.append(f"{verb} {', '.join(paths)}")
+    if probe.returncode != 0:
+        return f"the sandbox's probe could not run as a child's uid (exit status {probe.returncode})"
+    return f"without bubblewrap, a child's uid could {'; '.join(reached)}: {PROTECT_HINT}" if reached else None
 
 
 def protect_kit(root: Path, python_prefix: Path | None = None) -> list[str]:
-    """As root: what `exposure` asks for, in the kit at `root`: every entry of its top level closed to others
-    (group and others lose every permission; files only root can read), except the Python environment the
-    children run with, which stays readable but for the simulator's packages and an installed copy of the kit's
-    (`closed_packages`); `root`
-    itself traversable but not listable. Returns what changed."""
+    """As root: what `exposure` asks for, in the kit at `root`: every entry of its top level closed to group and
+    others, but the Python environment the children run with, which stays readable except `closed_packages`;
+    `root` itself traversable but not listable. Returns what changed."""
     if not is_root():
         raise PermissionError("protecting the kit for a grader without bubblewrap needs root")
     prefix = Path(python_prefix or sys.prefix).resolve()
@@ -362,8 +305,6 @@ def protect_kit(root: Path, python_prefix: Path | None = None) -> list[str]:
             os.chmod(path, stat.S_IMODE(mode))
             changed.append(f"{path}: {stat.S_IMODE(info.st_mode):04o} -> {stat.S_IMODE(mode):04o}")
     return changed
-
-
 
 
 # ---------------------------------------------------------------------------------------------- running
@@ -423,20 +364,19 @@ class Launch:
 
 class Launcher:
     """How a child is started; `run_child` does the rest, the same for every launcher."""
-    drops_uid = False          # its preexec step becomes the child's uid itself
-    loads_filter = False       # its preexec step loads the seccomp filter itself
+    confines_itself = False    # its preexec step becomes the child's uid and loads the filter itself
     signal_in_status = False   # an exit status of 128 + N means that signal N ended the child
 
     def launch(self, staging: Path, request: dict, uid: int | None, limits: Limits, readonly: list[Path],
-               with_kit: bool, stack: contextlib.ExitStack) -> Launch | None:
+               with_kit: bool, stack: contextlib.ExitStack) -> Launch:
         raise NotImplementedError
 
     def preexec(self, limits: Limits, uid: int | None, cgroup: isolation.ChildCgroup) -> Callable[[], None]:
         """The step between fork and exec: a session, the cgroups (as root, before any uid is dropped), the
         rlimits, and what the launcher does itself. Everything is allocated here, before the fork."""
-        install_filter = seccomp.installer() if self.loads_filter and seccomp.supported() else None
+        install_filter = seccomp.installer() if self.confines_itself else None
         limit_list = rlimits(limits)
-        drop = uid if self.drops_uid else None
+        drop = uid if self.confines_itself else None
 
         def apply():
             os.setsid()
@@ -457,38 +397,30 @@ class Bubblewrap(Launcher):
     signal_in_status = True
 
     def launch(self, staging, request, uid, limits, readonly, with_kit, stack):
-        work = staging / "work"
-        work.mkdir(mode=0o755)
-        seccomp_fd = None
-        if seccomp.supported():
-            seccomp_fd = seccomp.write_program_fd()
-            stack.callback(os.close, seccomp_fd)
+        (staging / "work").mkdir(mode=0o755)
+        seccomp_fd = seccomp.write_program_fd()
+        stack.callback(os.close, seccomp_fd)
         package = infrastructure_parent() / "offrl"
         command = bwrap_command([sys.executable, "-I", "-B", f"{HARNESS_DIR}/child.py"], staging,
                                 [*python_roots(), *([package] if with_kit else []), *readonly], uid, limits,
                                 seccomp_fd, hidden=() if with_kit else (package, *installed_kit_folders()))
         request = {**request, "submission": SUBMISSION_DIR, "infrastructure": str(infrastructure_parent())}
-        return Launch(command, request, WORK_DIR, () if seccomp_fd is None else (seccomp_fd,))
+        return Launch(command, request, WORK_DIR, (seccomp_fd,))
 
 
 class Container(Launcher):
     """The child where bwrap cannot start: its own session, uid and filter, the kit and harness staged."""
-    drops_uid = True
-    loads_filter = True
+    confines_itself = True
 
     def launch(self, staging, request, uid, limits, readonly, with_kit, stack):
-        python = fallback_python() if uid is not None else (sys.executable, [])
-        if python is None:
-            return None
         work = staging / "work"
         work.mkdir(mode=0o700)
         if uid is not None:
             os.chown(work, uid, uid)
             stack.callback(remove_owned, uid)  # on the way out, once every process of the uid is killed
         kit, harness = stage_harness(staging, with_kit)
-        request = {**request, "submission": str(staging / "submission"), "infrastructure": str(kit),
-                   "site": python[1]}
-        return Launch([python[0], "-I", "-B", str(harness / "child.py")], request, str(work))
+        request = {**request, "submission": str(staging / "submission"), "infrastructure": str(kit)}
+        return Launch([sys.executable, "-I", "-B", str(harness / "child.py")], request, str(work))
 
 
 def launcher() -> Launcher:
@@ -514,12 +446,10 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
     with contextlib.ExitStack() as stack:
         lease = stack.enter_context(isolation.lease_uid()) if is_root() else None
         uid = lease.uid if lease else None
-        cgroup = stack.enter_context(isolation.ChildCgroup(limits.cpus, limits.processes, limits.memory_bytes, uid))
+        cgroup = stack.enter_context(isolation.ChildCgroup(limits.cpus, limits.memory_bytes))
         staging = _stage(submission_files, uid, stack)
         log_file = stack.enter_context(tempfile.TemporaryFile())
         launch = chosen.launch(staging, request, uid, limits, readonly, with_kit, stack)
-        if launch is None:
-            return ChildResult(None, UNPRIVILEGED_PYTHON_MISSING, 0.0, "no Python runnable by others")
         read_end, write_end = os.pipe()
         try:
             proc = subprocess.Popen([*launch.command, str(write_end)], stdin=subprocess.PIPE, stdout=log_file,
@@ -532,25 +462,25 @@ def run_child(request: dict, submission_files: dict[str, bytes], readonly: list[
                                time.monotonic() - start, "")
         finally:
             os.close(write_end)
-        answer = bytearray()
-        replies: list = []  # with `serve`: where the reader writes its replies (the child's standard input)
-        imports = ImportWatch(ALL_FILES)
-        reader = threading.Thread(target=_drain, args=(read_end, answer, limits.answer_bytes, serve, replies,
-                                                       imports), daemon=True)
-        reader.start()
-        _send_request(proc.stdin, (json.dumps({**launch.request, "served": serve is not None}) + "\n").encode(),
-                      serve, replies)
+        channel = AnswerChannel(read_end, limits.answer_bytes, ALL_FILES, serve, proc.stdin)
+        channel.thread.start()
+        with contextlib.suppress(OSError):  # closed after the request, unless the grader serves the child
+            proc.stdin.write((json.dumps({**launch.request, "served": serve is not None}) + "\n").encode())
+            proc.stdin.flush()
+            if serve is None:
+                proc.stdin.close()
         import_limit = min(limits.import_seconds, wall) if request.get("files") else None
-        timed_out = _wait(proc, imports, wall, import_limit)
-        _end_child(proc, cgroup, lease)
-        reader.join(timeout=5)
+        timed_out = _wait(proc, channel.settled, wall, import_limit)
+        _end_child(proc, lease)
+        channel.thread.join(timeout=5)
+        answer = channel.answer
         log_file.seek(0, os.SEEK_END)
         log_file.seek(max(0, log_file.tell() - 4000))
         tail = log_file.read().decode(errors="replace")
         took = time.monotonic() - start
         cut_by_deadline = wall < limits.wall_seconds
         if timed_out == "import" and not (cut_by_deadline and import_limit >= wall):
-            stalled = imports.stalled()
+            stalled = channel.stalled()
             return ChildResult(None, f"{stalled or 'the kit'} did not finish importing within {import_limit:.0f} s "
                                "(an endless loop or a long computation at import time?)", took, tail, stalled)
         if timed_out:
@@ -581,12 +511,11 @@ def _stage(submission_files: dict[str, bytes], uid: int | None, stack: contextli
     return staging
 
 
-def _end_child(proc: subprocess.Popen, cgroup: isolation.ChildCgroup, lease) -> None:
-    """Every process of the child gone: its cgroups, its process group (bubblewrap's PID namespace dies with
-    it), every process of its uid."""
+def _end_child(proc: subprocess.Popen, lease) -> None:
+    """Every process of the child gone: its process group (bubblewrap's PID namespace dies with it) and, as
+    root, every process of its uid."""
     with contextlib.suppress(OSError):
         proc.stdin.close()
-    cgroup.kill()
     _kill_group(proc)
     if lease is not None:
         isolation.kill_uid(lease.uid)
@@ -606,112 +535,93 @@ def _parse(answer: bytes, wall: float, tail: str) -> ChildResult:
     return ChildResult(payload, None, wall, tail)
 
 
-def _send_request(pipe, line: bytes, serve, replies: list) -> None:
-    """The request, on the child's standard input; closed after it, unless the grader serves the child (then
-    the reader writes its replies there, and the sandbox closes it at the end)."""
-    if serve is not None:
-        replies.append(pipe)  # before the request: the child's first request may come at once
-    with contextlib.suppress(OSError):
-        pipe.write(line)
-        pipe.flush()
-        if serve is None:
-            pipe.close()
-
-
 SERVED_PREFIX = b"ENV "
 SERVED_REQUEST_BYTES = 64 * 1024  # a longer request line is refused unread
+IMPORT_WORDS = (b"IMPORTING", b"IMPORTED", b"LOADED")
 
 
-class ImportWatch:
-    """What the child says on its answer channel, before its answer, about importing the student's files
-    (child.py: "IMPORTING iql.py", "IMPORTED iql.py", "LOADED"). The child is the student's, so these lines only
-    tell the grader which of the student files (`names`, the kit's own list) to blame for an import that does not
-    end: a false one costs that student alone, and no other name reaches the feedback."""
-    WORDS = (b"IMPORTING", b"IMPORTED", b"LOADED")
-    MAX_LINES = 1000  # a child's imports say far fewer: past these, the next line starts the answer
+class AnswerChannel:
+    """The child's answer channel, read by `thread`. Before its answer the child may write whole lines: how
+    importing the student's files goes (child.py: "IMPORTING iql.py", "IMPORTED iql.py", "LOADED"), and with
+    `serve`, requests "ENV <JSON object>" (at most SERVED_REQUEST_BYTES), each parsed here and answered on its
+    standard input with one line of JSON (`probes.ServedEnv`: the simulator stays in the grader, which counts
+    every step). The child is the student's, so an import line only tells which student file (`names`) to blame
+    for an import that does not end: a false one costs that student alone. Any other line starts the answer, of
+    which a little over `cap` bytes are kept."""
+    MAX_IMPORT_LINES = 1000  # a child's imports say far fewer: past these, the next line starts the answer
 
-    def __init__(self, names=()):
-        self.names = {name.encode() for name in names}
+    def __init__(self, fd: int, cap: int, names=(), serve: Callable[[dict], dict] | None = None, replies=None):
+        self.answer = bytearray()
         self.settled = threading.Event()  # every file imported, or the channel closed
         self.running: list[str] = []      # the files whose import began and did not end, innermost last
-        self.lines = 0
-
-    def note(self, line: bytes) -> bool:
-        """Take one line (True) if it is one of these."""
-        word, _, name = line.rstrip(b"\n").partition(b" ")
-        if word not in self.WORDS or self.lines >= self.MAX_LINES:
-            return False
-        self.lines += 1
-        if word == b"LOADED":
-            self.settled.set()
-        elif name in self.names:
-            file = name.decode()
-            if word == b"IMPORTING":
-                self.running.append(file)
-            elif file in self.running:  # the innermost import of that name ended
-                del self.running[len(self.running) - 1 - self.running[::-1].index(file)]
-        return True
+        self.import_lines = 0
+        self._fd, self._cap, self._serve, self._replies = fd, cap, serve, replies
+        self._names = {name.encode() for name in names}
+        self.thread = threading.Thread(target=self._read, daemon=True)
 
     def stalled(self) -> str | None:
         return self.running[-1] if self.running else None
 
+    def _read(self) -> None:
+        try:
+            with os.fdopen(self._fd, "rb") as f:
+                while (line := f.readline(SERVED_REQUEST_BYTES)).endswith(b"\n"):
+                    if self._serve is not None and line.startswith(SERVED_PREFIX):
+                        self.reply(line[len(SERVED_PREFIX):-1])
+                    elif not self._note(line):
+                        break
+                self.answer.extend(line[:self._cap + 1])
+                while chunk := f.read(65536):
+                    if len(self.answer) <= self._cap:
+                        self.answer.extend(chunk)
+        finally:
+            self.settled.set()
+            if self._serve is not None:
+                with contextlib.suppress(OSError):
+                    self._replies.close()
 
-def _wait(proc: subprocess.Popen, imports: ImportWatch, wall: float, import_seconds: float | None) -> str | None:
+    def _note(self, line: bytes) -> bool:
+        """Take one import line (True), or not (False: the answer starts)."""
+        word, _, name = line.rstrip(b"\n").partition(b" ")
+        if word not in IMPORT_WORDS or self.import_lines >= self.MAX_IMPORT_LINES:
+            return False
+        self.import_lines += 1
+        if word == b"LOADED":
+            self.settled.set()
+        elif name in self._names and word == b"IMPORTING":
+            self.running.append(name.decode())
+        elif name in self._names and name.decode() in self.running:  # the innermost import of that name ended
+            del self.running[len(self.running) - 1 - self.running[::-1].index(name.decode())]
+        return True
+
+    def reply(self, text: bytes) -> None:
+        """One request served: `serve`'s reply to the parsed JSON object, or an error the grader words."""
+        message = None
+        with contextlib.suppress(Exception):  # bad bytes, bad JSON, deep nesting
+            message = json.loads(text.decode()) if len(text) <= SERVED_REQUEST_BYTES else None
+        reply = {"error": "the request was not a JSON object"}
+        if isinstance(message, dict):
+            try:
+                reply = self._serve(message)
+            except Exception:  # noqa: BLE001 - the grader's own failure on a request: an error reply, not a hang
+                print(f"serving a child's request failed:\n{traceback.format_exc()}", file=sys.stderr)
+                reply = {"error": "the grader could not serve the request"}
+        with contextlib.suppress(OSError, ValueError):
+            self._replies.write((json.dumps(reply) + "\n").encode())
+            self._replies.flush()
+
+
+def _wait(proc: subprocess.Popen, settled: threading.Event, wall: float, import_seconds: float | None) -> str | None:
     """Wait for the child to end: "import" when its imports did not settle within `import_seconds`, "wall" when
     `wall` seconds passed, None when it ended."""
     start = time.monotonic()
-    if import_seconds is not None and not imports.settled.wait(import_seconds):
+    if import_seconds is not None and not settled.wait(import_seconds):
         return "import"
     try:
         proc.wait(timeout=max(0.0, wall - (time.monotonic() - start)))
     except subprocess.TimeoutExpired:
         return "wall"
     return None
-
-
-def _drain(fd: int, into: bytearray, cap: int, serve=None, replies: list | None = None,
-           imports: ImportWatch | None = None) -> None:
-    """The child's answer channel into `into` (up to a little over `cap`). The whole lines before the answer
-    that `imports` takes are its, and with `serve`, each that starts with SERVED_PREFIX (at most
-    SERVED_REQUEST_BYTES long) is a request, parsed as JSON here, whose reply goes back on `replies[0]`; anything
-    else starts the answer, after which no line is taken."""
-    imports = imports or ImportWatch()
-    try:
-        with os.fdopen(fd, "rb") as f:
-            while (line := f.readline(SERVED_REQUEST_BYTES)).endswith(b"\n"):
-                if serve is not None and line.startswith(SERVED_PREFIX):
-                    _reply(serve, line[len(SERVED_PREFIX):-1], replies)
-                elif not imports.note(line):
-                    break
-            into.extend(line[:cap + 1])
-            while chunk := f.read(65536):
-                if len(into) <= cap:
-                    into.extend(chunk)
-    finally:
-        imports.settled.set()
-        for pipe in replies or ():
-            with contextlib.suppress(OSError):
-                pipe.close()
-
-
-def _reply(serve, text: bytes, replies: list) -> None:
-    """One request served: `serve`'s reply to the parsed JSON object, or an error the grader words."""
-    message = None
-    if len(text) <= SERVED_REQUEST_BYTES:
-        try:
-            message = json.loads(text.decode())
-        except Exception:  # noqa: BLE001 - bad bytes, bad JSON, deep nesting
-            pass
-    reply = {"error": "the request was not a JSON object"}
-    if isinstance(message, dict):
-        try:
-            reply = serve(message)
-        except Exception:  # noqa: BLE001 - the grader's own failure on a request: an error reply, not a hang
-            print(f"serving a child's request failed:\n{traceback.format_exc()}", file=sys.stderr)
-            reply = {"error": "the grader could not serve the request"}
-    with contextlib.suppress(OSError, ValueError):
-        replies[0].write((json.dumps(reply) + "\n").encode())
-        replies[0].flush()
 
 
 def _kill_group(proc: subprocess.Popen) -> None:

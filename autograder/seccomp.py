@@ -1,21 +1,15 @@
-"""The sandboxed child's seccomp filter, built with libseccomp (through ctypes) and exported as the classic BPF
-program that `bwrap --seccomp FD` loads, or loaded by a child without bubblewrap in its preexec step.
+"""The sandboxed child's seccomp filter, built with libseccomp (through ctypes): exported as the BPF program that
+`bwrap --seccomp FD` loads, or loaded by a child without bubblewrap in its preexec step.
 
-The namespaces already take away the network, other processes, IPC and the host name. This filter takes away
-the system calls that would let student code reach past them or leave something behind, answering EPERM:
-- kernel keyrings (they belong to the uid and outlive the child, so one submission could leave data for the
-  next one run under the same uid);
-- new namespaces and mounts (unshare, setns, clone with a CLONE_NEW* flag, the old and new mount APIs,
-  pivot_root, chroot): the file system view must stay as the sandbox built it;
-- looking into other processes (ptrace, process_vm_readv/writev, kcmp), kernel attack surface a child never
-  needs (bpf, perf_event_open, userfaultfd, file handles, io_uring, whose operations no filter sees) and
-  whole-system operations (kexec, modules, reboot, swap, acct, quotas, iopl/ioperm);
-- personality() but the query (0xffffffff): no turning off address-space randomization;
-- sockets of any family but AF_UNIX: without bubblewrap there is no network namespace, and this keeps the
-  child off the network, loopback included.
-clone3 answers ENOSYS (its flags lie in memory a filter cannot read, and glibc then falls back to clone, whose
-flags it checks). A system call of another ABI (the 32-bit one, x32) kills the process. Everything else,
-fork and threads included, is allowed.
+The namespaces take away the network, other processes, IPC and the host name; this filter takes away the system
+calls that would reach past them or leave something behind, answering EPERM: kernel keyrings (they outlive the
+child, so one submission could leave data for the next under the same uid); new namespaces and mounts (unshare,
+setns, clone with a CLONE_NEW* flag, the mount APIs, pivot_root, chroot); other processes (ptrace,
+process_vm_*, kcmp); kernel surface a child never needs (bpf, perf_event_open, userfaultfd, file handles,
+io_uring) and whole-system calls (kexec, modules, reboot, swap, acct, quotas, iopl/ioperm); personality() but
+the query (no turning off address-space randomization); sockets of any family but AF_UNIX (without bubblewrap
+there is no network namespace). clone3 answers ENOSYS (its flags lie in memory a filter cannot read; glibc then
+falls back to clone). A system call of another ABI kills the process.
 """
 
 from __future__ import annotations

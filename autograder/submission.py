@@ -1,19 +1,11 @@
 """Read a student's submission (a folder or a zip) without trusting anything in it.
 
-`read_submission` returns the student files (GRADED_FILES: the core ones, the optional parts' and the
-notebooks) found at the submission's top level or one folder down, ignoring `.git/` and `__MACOSX/`. It
-guarantees that:
-
-- only regular files are read: symbolic links (to files or folders), hard links, devices, FIFOs and
-  sockets are never followed or opened; a student file that is one is rejected, and every file is
-  re-checked on its open descriptor, so nothing outside the submission can be read;
-- at most MAX_FILE_BYTES + 1 bytes (MAX_NOTEBOOK_BYTES + 1 for a notebook, whose figures it holds) are
-  read or decompressed per file, whatever sizes the file system
-  or the zip claim, and at most MAX_FOLDER_ENTRIES folder entries or MAX_ZIP_ENTRIES zip members are
-  looked at, so no submission can exhaust the grader's memory or time, or make it hang;
-- bad input raises SubmissionError and nothing else, with a one-line message (at most
-  MAX_MESSAGE characters) that names only the student files and the problem, never other
-  student-controlled text.
+`read_submission` returns the student files (GRADED_FILES) at the submission's top level or one folder down,
+ignoring `.git/` and `__MACOSX/`. Only regular files are read: links, devices, FIFOs and sockets are never
+followed or opened (a student file that is one is rejected, and each file is checked again on its descriptor).
+At most a file's cap + 1 bytes are read or decompressed, whatever the file system or the zip claim, and at most
+MAX_FOLDER_ENTRIES entries or MAX_ZIP_ENTRIES members are looked at. Bad input raises SubmissionError alone,
+whose one line (at most MAX_MESSAGE characters) names only the student files and the problem.
 """
 
 from __future__ import annotations

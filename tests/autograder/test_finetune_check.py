@@ -127,7 +127,7 @@ def test_requests_made_to_break_the_server_get_an_error_reply_not_a_dead_reader(
     replies = Replies()
     too_long = b'{"env": "reset", "x": "' + b"x" * 70_000 + b'"}'
     for serve, text in ((server, b"[" * 5000 + b"]" * 5000), (server, too_long), (broken, b'{"env": "reset"}')):
-        sandbox._reply(serve, text, [replies])
+        sandbox.AnswerChannel(-1, 0, serve=serve, replies=replies).reply(text)
     assert replies.lines == [{"error": "the request was not a JSON object"}] * 2 + [
         {"error": "the grader could not serve the request"}]
     assert server.resets == 1 and "SMUGGLED" not in json.dumps(replies.lines)

@@ -1,8 +1,11 @@
-"""autograder.isolation: host-unique child uids, and per-child cgroups that limit and kill."""
+"""autograder.isolation: host-unique child uids that bound and end a child's processes, and per-child
+cgroups for its CPU and memory."""
 
 import contextlib
 import os
+import resource
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -52,7 +55,7 @@ def cgroup(**limits) -> ChildCgroup:
 
 
 def needs(group: ChildCgroup, controller: str):
-    if controller not in group.controllers:
+    if controller not in group.level.rpartition(" ")[2].split("+"):
         group.close()
         pytest.skip(f"no {controller} controller here ({group.level})")
 
@@ -135,69 +138,75 @@ def test_release_kills_processes_that_left_their_session():
 
 
 def test_process_scan_survives_vanishing_and_garbled_processes(monkeypatch):
-    fake = {1: None, 2: {b"Uid": b"garbled"}, 3: {b"State": b"S"}, 4: {b"Uid": b"61999 61999 61999 61999",
-                                                                   b"State": b"Z (zombie)", b"Threads": b"1"}}
+    fake = {1: {}, 2: {"Uid": "garbled"}, 3: {"State": "S"}, 4: {"Uid": "61999 61999 61999 61999",
+                                                              "State": "Z (zombie)", "Threads": "1"}}
     monkeypatch.setattr(isolation, "_pids", lambda: list(fake))
     monkeypatch.setattr(isolation, "_status", fake.get)
     assert processes_of(61999) == [] and kill_uid(61999, timeout=0.1)
 
 
 def test_lock_dir_is_private(tmp_path, monkeypatch):
-    monkeypatch.setattr(isolation, "LOCK_DIRS", ((tmp_path, ("made", "uids")),))
-    assert isolation.lock_dir.__wrapped__() == tmp_path / "made" / "uids"
-    assert (tmp_path / "made" / "uids").stat().st_mode & 0o777 == 0o700
+    monkeypatch.setattr(isolation, "LOCK_DIRS", (tmp_path / "missing" / "uids", tmp_path / "uids"))
+    assert isolation.lock_dir.__wrapped__() == tmp_path / "uids"  # the first that can be made
+    assert (tmp_path / "uids").stat().st_mode & 0o777 == 0o700
     for bad in (lambda d: d.chmod(0o777), lambda d: os.chown(d, 12345, 12345)):
         (tmp_path / "bad").mkdir()
         bad(tmp_path / "bad")
-        monkeypatch.setattr(isolation, "LOCK_DIRS", ((tmp_path, ("bad",)),))
+        monkeypatch.setattr(isolation, "LOCK_DIRS", (tmp_path / "bad",))
         with pytest.raises(RuntimeError, match="refusing"):
             isolation.lock_dir.__wrapped__()
         (tmp_path / "bad").rmdir()
 
 
+def test_nproc_stops_a_fork_swarm_of_the_uid_and_kill_uid_ends_every_process():
+    """RLIMIT_NPROC counts the uid's processes, and the uid is the child's alone: together they stop at the
+    limit, however they fork; kill_uid then ends them all, also in new sessions and forking as fast as they can."""
+    swarm = "i=0; while [ $i -lt 100 ]; do (setsid sleep 60 &) 2>/dev/null; i=$((i+1)); done; sleep 60"
+    with lease_uid() as lease:
+        proc = subprocess.Popen(as_uid(lease.uid, "sh", "-c", swarm), start_new_session=True,
+                                preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NPROC, (16, 16)))
+        try:
+            assert wait_for(lambda: len(processes_of(lease.uid)) >= 12)
+            time.sleep(0.5)
+            assert len(processes_of(lease.uid)) <= 16
+            loop = subprocess.run(as_uid(lease.uid, "sh", "-c", "(setsid sh -c 'while :; do sleep 60 & done' &)"))
+            inside = processes_of(lease.uid)
+            assert kill_uid(lease.uid)
+            assert processes_of(lease.uid) == [] and not any(alive(pid) for pid in inside) and loop.returncode == 0
+            assert proc.wait(timeout=5) == -9
+        finally:
+            proc.kill()
+            proc.wait()
+
+
 # ---------------------------------------------------------------- cgroups
+def members(group: ChildCgroup) -> list[int]:
+    return sorted({int(word) for folder in group.folders for word in (folder / "cgroup.procs").read_text().split()})
+
 
 def cpu_seconds(group: ChildCgroup) -> float:
     """CPU time used so far by the processes in the group, as /proc/PID/stat counts it (utime + stime)."""
     ticks = 0
-    for pid in group.pids():
+    for pid in members(group):
         with contextlib.suppress(OSError):
             ticks += sum(int(f) for f in Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[11:13])
     return ticks / os.sysconf("SC_CLK_TCK")
 
 
 def test_cpu_quota_holds_for_all_processes_together():
-    group = cgroup(cpus=1.0, pids=64)
+    group = cgroup(cpus=1.0)
     needs(group, "cpu")
-    busy = subprocess.Popen([sys.executable, "-c", BUSY], preexec_fn=group.join_self)
+    busy = subprocess.Popen([sys.executable, "-c", BUSY], preexec_fn=group.join_self, start_new_session=True)
     try:
-        assert wait_for(lambda: len(group.pids()) >= 8)
+        assert wait_for(lambda: len(members(group)) >= 8)
         time.sleep(0.3)
         used, start = cpu_seconds(group), time.monotonic()
         time.sleep(2.0)
         rate = (cpu_seconds(group) - used) / (time.monotonic() - start)
         assert 0.25 < rate <= 1.1, f"8 busy processes used {rate:.2f} CPUs under a 1-CPU quota"
     finally:
-        assert group.kill()
+        os.killpg(busy.pid, signal.SIGKILL)
         busy.wait(timeout=5)
-        group.close()
-
-
-def test_fork_swarm_stops_at_pids_max():
-    group = cgroup(pids=16)
-    needs(group, "pids")
-    swarm = ("import os, time\nn = 0\ntry:\n    while n < 500:\n        if os.fork() == 0:\n"
-             "            time.sleep(60)\n            os._exit(0)\n        n += 1\n"
-             "except OSError as e:\n    print(n, e.errno, flush=True)\ntime.sleep(60)")
-    proc = subprocess.Popen([sys.executable, "-c", swarm], preexec_fn=group.join_self, stdout=subprocess.PIPE,
-                            text=True)
-    try:
-        forked, code = (int(word) for word in proc.stdout.readline().split())
-        assert forked <= 15 and code == 11  # EAGAIN
-        assert len(group.pids()) <= 16
-    finally:
-        assert group.kill()
-        proc.wait(timeout=5)
         group.close()
 
 
@@ -214,116 +223,73 @@ def test_memory_hog_is_killed_by_the_cgroup():
         group.close()
 
 
-@pytest.mark.parametrize("method", ["best", "signals"])
-def test_kill_ends_every_process_also_setsid_and_double_forked(method):
-    lease = lease_uid()
-    group = cgroup(cpus=1.0, pids=64, uid=lease.uid)
-    if method == "signals":  # the way used where cgroup.kill (kernel 5.14+, cgroup2) is missing
-        group._v2 = None
-
-    def child():
-        group.join_self()
-        os.setgroups([])
-        os.setgid(lease.uid)
-        os.setuid(lease.uid)
-
-    script = ("(setsid sleep 60 &); (setsid sh -c 'sleep 60 & sleep 60 & wait' &);"
-              "(setsid sh -c 'while :; do sleep 60 & done' &); sleep 60")  # the last forks as fast as it can
-    proc = subprocess.Popen(["sh", "-c", script], preexec_fn=child, start_new_session=True)
-    try:
-        assert wait_for(lambda: len(group.pids()) >= 12)
-        inside = group.pids()
-        assert group.kill()
-        assert group.pids() == [] and not any(alive(pid) for pid in inside)
-        assert processes_of(lease.uid) == []
-        assert proc.wait(timeout=5) == -9
-    finally:
-        group.close()
-        lease.release()
-
-
 def test_groups_are_removed_and_join_fails_closed():
-    group = cgroup(cpus=0.5, pids=8, memory_bytes=64 * 1024**2)
-    files = list(group._procs)
-    assert files and all(Path(f).exists() for f in files)
-    os.rmdir(Path(files[0]).parent)  # a group gone: a child that cannot join fails rather than run unconfined
+    group = cgroup(cpus=0.5, memory_bytes=64 * 1024**2)
+    folders = list(group.folders)
+    assert folders and all(folder.is_dir() for folder in folders)
+    os.rmdir(folders[0])  # a group gone: a child that cannot join fails rather than run unconfined
     with pytest.raises(subprocess.SubprocessError):
         subprocess.run([sys.executable, "-c", "pass"], preexec_fn=group.join_self)
     group.close()
-    assert not any(Path(f).parent.exists() for f in files)
-    assert group._procs == [] and group.kill()
+    assert not any(folder.exists() for folder in folders) and group.folders == []
 
 
 def test_without_root_it_is_a_noop():
     uid = isolation.CHILD_UID_BASE + 400
     code = ("from autograder.isolation import ChildCgroup, cgroup_support\n"
-            "g = ChildCgroup(memory_bytes=1 << 30); g.join_self(); g.kill(); g.close()\n"
-            "print(g.level, '|', cgroup_support(), '|', g._procs)")
+            "g = ChildCgroup(memory_bytes=1 << 30); g.join_self(); g.close()\n"
+            "print(g.level, '|', cgroup_support(), '|', g.folders)")
     out = subprocess.run(as_uid(uid, sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(ROOT)!r})\n"
                                 + code), capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "no cgroups (not root) | no cgroups (not root) | []"
 
 
-def fake_v2(tmp_path, own_rel, controllers, subtree, root_subtree="", real_root=False):
-    """A cgroup2 tree in files: the mount at tmp_path/cg, the grader's group at own_rel."""
-    mount = tmp_path / "cg"
-    own = mount / own_rel if own_rel else mount
-    own.mkdir(parents=True)
-    (own / "cgroup.controllers").write_text(controllers)
-    (own / "cgroup.subtree_control").write_text(subtree)
-    if not real_root:
-        (own / "cgroup.type").write_text("domain")
-    if own != mount:
-        (own.parent / "cgroup.subtree_control").write_text(root_subtree)
-    return isolation._Mount(mount, "/", frozenset()), own
+def fake_tree(tmp_path, subtree: dict[str, str]) -> None:
+    """Folders standing in for cgroup hierarchies: relative path -> its cgroup.subtree_control."""
+    for relative, controllers in subtree.items():
+        (tmp_path / relative).mkdir(parents=True, exist_ok=True)
+        (tmp_path / relative / "cgroup.subtree_control").write_text(controllers)
 
 
-def test_v2_placement_respects_no_internal_processes(tmp_path):
-    wanted = {"cpu", "memory", "pids"}
-    mount, own = fake_v2(tmp_path / "a", "", "cpu memory pids io", "cpu memory pids", real_root=True)
-    assert isolation._v2_bases(mount, own, wanted) == [(own, wanted)]  # the root enables them
-    mount, own = fake_v2(tmp_path / "b", "grader.scope", "cpu memory pids", "", "cpu memory pids")
-    assert isolation._v2_bases(mount, own, wanted) == [(own.parent, wanted), (own, set())]  # a sibling
-    mount, own = fake_v2(tmp_path / "c", "", "cpu memory", "")  # a container's namespace root, holding processes
-    assert isolation._v2_bases(mount, own, wanted) == [(own, set())]  # kill only
-    mount, own = fake_v2(tmp_path / "d", "", "hugetlb", "", real_root=True)  # this kind of machine's unified mount
-    assert isolation._v2_bases(mount, own, wanted) == [(own, set())]
-
-
-@pytest.mark.parametrize("v1, v2, files, level", [
-    (set(), {"cpu", "memory", "pids"}, ["cgroup.kill"], "cgroup v2 cpu+memory+pids, kill via cgroup2"),
-    (set(), {"cpu", "pids"}, [], "cgroup v2 cpu+pids, kill via signals"),
-    ({"cpu", "memory", "pids"}, set(), ["cgroup.kill"], "cgroup v1 cpu+memory+pids, kill via cgroup2"),
-    ({"cpu"}, {"memory"}, [], "cgroup v1 cpu, cgroup v2 memory, kill via signals"),
-    (set(), set(), ["cgroup.kill"], "cgroups without limits, kill via cgroup2"),
+@pytest.mark.parametrize("groups, level, files", [
+    ({"": ("v2", "v2/slice/grader.scope")}, "cgroup v2 cpu+memory",  # a sibling below the delegating parent
+     {"v2/slice/G/cpu.max": "50000 100000", "v2/slice/G/memory.max": "268435456", "v2/slice/G/memory.swap.max": "0"}),
+    ({"": ("v2", "v2/own"), "cpu": ("cpu", "cpu/own"), "memory": ("mem", "mem/own")}, "cgroup v1 cpu+memory",
+     {"cpu/own/G/cpu.cfs_quota_us": "50000", "mem/own/G/memory.limit_in_bytes": "268435456"}),  # v2 not delegated
+    ({"cpu": ("both", "both/own"), "memory": ("both", "both/own")}, "cgroup v1 cpu+memory",  # one hierarchy
+     {"both/own/G/cpu.cfs_period_us": "100000", "both/own/G/memory.memsw.limit_in_bytes": "268435456"}),
+    ({"": ("v2", "v2")}, "no cgroups (not writable)", {}),  # this kind of machine's unified mount: no controllers
 ])
-def test_level_says_which_limits_hold(tmp_path, v1, v2, files, level):
-    group = ChildCgroup.__new__(ChildCgroup)
-    group._v1 = {c: tmp_path for c in v1}
-    group._v2 = tmp_path / "v2"
-    group._v2.mkdir()
-    for name in files:
-        (group._v2 / name).write_text("")
-    group.controllers = frozenset(v1 | v2)
-    assert group._describe() == level
+def test_groups_go_where_the_hierarchies_allow(tmp_path, monkeypatch, groups, level, files):
+    fake_tree(tmp_path, {"v2": "", "v2/slice": "cpu memory pids", "v2/slice/grader.scope": "", "v2/own": "memory",
+                         "cpu/own": "", "mem/own": "", "both/own": ""})
+    monkeypatch.setattr(isolation, "own_groups",
+                        lambda: {name: (tmp_path / point, tmp_path / own) for name, (point, own) in groups.items()})
+    group = ChildCgroup(cpus=0.5, memory_bytes=256 * 1024**2)
+    assert group.level == level
+    for relative, text in files.items():
+        assert (tmp_path / relative.replace("/G/", f"/{group.name}/")).read_text() == text
+    for file in [file for folder in group.folders for file in folder.iterdir()]:
+        file.unlink()  # cgroupfs removes a group with its files; these are plain folders
+    group.close()
+    assert not list(tmp_path.rglob(f"{isolation.GROUP_PREFIX}*"))
 
 
 def test_level_names_what_holds():
     level = isolation.cgroup_support()
-    with ChildCgroup(cpus=1.0, pids=64, memory_bytes=1024**3) as group:
+    with ChildCgroup(cpus=1.0, memory_bytes=1024**3) as group:
         MADE.append(group.name)
         assert group.level == level
     if Path("/sys/fs/cgroup/memory").is_dir() and os.access("/sys/fs/cgroup/memory", os.W_OK):
-        assert level.startswith("cgroup v1 cpu+memory+pids")
+        assert level == "cgroup v1 cpu+memory"
 
 
 def test_no_group_is_left_behind():
     """Last: every group these tests made is gone, in every hierarchy."""
-    mounts = isolation._mounts()
     left = []
-    for mount in [*mounts.v1, *([mounts.v2] if mounts.v2 else [])]:
-        for folder, subdirs, _ in os.walk(mount.path):
+    for point in {point for point, _ in isolation.own_groups().values()}:
+        for folder, subdirs, _ in os.walk(point):
             left += [os.path.join(folder, d) for d in subdirs if d in MADE]
     assert MADE and left == []
 

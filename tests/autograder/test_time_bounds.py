@@ -4,7 +4,6 @@ parts that need it after one child's import limit, and course.toml's time_limit 
 import io
 import json
 import os
-import threading
 
 import pytest
 
@@ -89,16 +88,15 @@ def test_the_time_limit_fails_what_it_cuts_and_writes_the_results(tmp_path):
 
 
 # ------------------------------------------------------------------ what the child says while it imports
-def drained(lines: bytes, serve=None) -> tuple[bytes, sandbox.ImportWatch]:
-    """What the grader makes of `lines` on a child's answer channel: (the answer, what it heard of imports)."""
+def drained(lines: bytes, serve=None) -> tuple[bytes, sandbox.AnswerChannel]:
+    """What the grader makes of `lines` on a child's answer channel: (the answer, the channel)."""
     read_end, write_end = os.pipe()
-    answer, watch = bytearray(), sandbox.ImportWatch(ALL_FILES)
-    reader = threading.Thread(target=sandbox._drain, args=(read_end, answer, 1 << 20, serve, [io.BytesIO()], watch))
-    reader.start()
+    channel = sandbox.AnswerChannel(read_end, 1 << 20, ALL_FILES, serve, io.BytesIO())
+    channel.thread.start()
     os.write(write_end, lines)
     os.close(write_end)
-    reader.join(timeout=10)
-    return bytes(answer), watch
+    channel.thread.join(timeout=10)
+    return bytes(channel.answer), channel
 
 
 @pytest.mark.parametrize("lines, stalled", [
@@ -117,7 +115,7 @@ def test_the_file_blamed_is_the_innermost_import_that_did_not_end(lines, stalled
 def test_a_flood_of_progress_lines_holds_no_more_than_a_thousand():
     flood = b"IMPORTING iql.py\n" * 5000
     answer, watch = drained(flood + b'{"a": 1}')
-    assert len(watch.running) == sandbox.ImportWatch.MAX_LINES and answer.startswith(b"IMPORTING iql.py\n")
+    assert len(watch.running) == sandbox.AnswerChannel.MAX_IMPORT_LINES and answer.startswith(b"IMPORTING iql.py\n")
     assert answer.endswith(b'{"a": 1}') and answer.count(b"\n") == 4000
 
 
