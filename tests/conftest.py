@@ -49,8 +49,9 @@ def grader_tmp(tmp_path, monkeypatch):
 # the longest files first (a fresh install, the Gradescope install in a container, the nbgrader course, the
 # stitching run, the grader's attacks):
 # pytest-xdist hands out files in collection order, so none of them starts last and runs alone
-LONGEST_FIRST = ("test_install.py", "test_container.py", "test_notebooks.py", "test_notebooks_released.py",
-                 "test_learning.py", "test_handout.py", "test_autograder.py", "test_grader_trust.py")
+LONGEST_FIRST = ("test_install.py", "test_container.py", "test_container_bounds.py", "test_notebooks.py",
+                 "test_notebooks_released.py", "test_learning.py", "test_handout.py", "test_autograder.py",
+                 "test_grader_trust.py")
 
 
 def _missing(marker: str) -> str | None:

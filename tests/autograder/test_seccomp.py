@@ -1,4 +1,5 @@
-"""The seccomp filter: its BPF checked by a small interpreter, and its effect on a Python child inside bwrap."""
+"""The seccomp filter: its BPF checked by a small interpreter, and its effect on a Python child inside bwrap; the
+grader's refusals where the filter, or the fallback's Python, is missing."""
 
 from __future__ import annotations
 
@@ -6,9 +7,11 @@ import json
 import os
 import platform
 import shutil
+import stat
 import struct
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -122,6 +125,25 @@ def test_without_bubblewrap_or_libseccomp_the_grader_refuses(monkeypatch):
     monkeypatch.setattr(sandbox, "is_root", lambda: True)
     monkeypatch.setattr(seccomp, "_library", lambda: None)
     assert sandbox.refusal([]) == sandbox.NO_FILTER_REFUSAL
+
+
+def test_without_bubblewrap_a_python_others_cannot_run_is_refused_in_words(monkeypatch):
+    """A child runs the grader's own Python under its unprivileged uid: one in a folder others cannot enter (as in
+    root's home) is refused before anything runs."""
+    folder = Path(tempfile.mkdtemp())  # in /tmp, which everyone may enter
+    try:
+        (folder / "python").write_text("")
+        (folder / "python").chmod(0o755)
+        folder.chmod(0o700)
+        assert not sandbox._others_can(folder / "python", stat.S_IXOTH)
+        folder.chmod(0o755)
+        assert sandbox._others_can(folder / "python", stat.S_IXOTH)
+    finally:
+        shutil.rmtree(folder)
+    monkeypatch.setattr(sandbox, "bwrap_works", lambda: False)
+    monkeypatch.setattr(sandbox, "is_root", lambda: True)
+    monkeypatch.setattr(sandbox, "python_for_others", lambda: False)
+    assert sandbox.refusal([]) == sandbox.UNPRIVILEGED_PYTHON and "setup.sh" in sandbox.UNPRIVILEGED_PYTHON
 
 
 @needs_library
