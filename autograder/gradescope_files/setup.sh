@@ -6,7 +6,7 @@
 # source/.venv: torch from PyTorch's CPU wheel index (PyPI's default Linux wheel is a multi-GB CUDA build),
 # every package pinned by constraints.txt, the versions the thresholds were measured with.
 # Docker's default seccomp profile stops bubblewrap, so Gradescope grades in the sandbox's fallback, which
-# grades only once a probe child proves that it cannot read the kit's files: `autograder protect` closes them.
+# grades only once a probe run as a child's uid finds the kit's files closed: `autograder protect` closes them.
 set -euo pipefail
 export DEBIAN_FRONTEND=noninteractive
 ROOT="${AUTOGRADER_ROOT:-/autograder}"
