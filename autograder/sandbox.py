@@ -52,9 +52,9 @@ HARNESS_FILES = ("child.py", "probes.py", "notebook_probes.py")  # the only grad
 SIMULATOR_PACKAGES = ("mujoco", "gymnasium", "gymnasium_robotics")
 SUBMISSION_DIR = "/offrl-sandbox/submission"  # where the child sees the student's files, in the sandbox
 WORK_DIR = "/offrl-sandbox/work"              # the child's writable working folder, in the sandbox
-UNPRIVILEGED_PYTHON = ("bubblewrap cannot start here and the grader's Python cannot be run by an unprivileged "
-                       "user (it lies in a folder others cannot enter): grade with a Python others can run, such as "
-                       "the system's and a virtual environment made from it (Gradescope's setup.sh does)")
+UNPRIVILEGED_PYTHON = ("bubblewrap cannot start here and an unprivileged user cannot run the grader's Python or read "
+                       "its packages (they lie in a folder others cannot enter): grade with a Python others can run, "
+                       "such as the system's and a virtual environment made from it (Gradescope's setup.sh does)")
 PROTECT_HINT = ("as root, run `python -m autograder protect` in the kit (Gradescope's setup.sh does), keep the "
                 "results and the class's submissions in folders only root can read, or grade where bubblewrap can "
                 "start")
