@@ -90,8 +90,12 @@ def _kill_if_of(pid: int, uid: int) -> None:
     except OSError:  # a kernel without pidfds: a plain kill after the check
         fd = None
     try:
-        if _alive_of(pid, uid):
-            signal.pidfd_send_signal(fd, signal.SIGKILL) if fd is not None else os.kill(pid, signal.SIGKILL)
+        if not _alive_of(pid, uid):
+            return
+        if fd is None:
+            os.kill(pid, signal.SIGKILL)
+        else:
+            signal.pidfd_send_signal(fd, signal.SIGKILL)
     except OSError:
         pass
     finally:

@@ -268,13 +268,13 @@ def exposure(folders: tuple[Path, ...]) -> str | None:
                                    group=lease.uid, extra_groups=[])
         except (OSError, subprocess.SubprocessError) as error:
             return f"the sandbox's probe could not run as a child's uid ({type(error).__name__})"
+    if probe.returncode != 0:
+        return f"the sandbox's probe could not run as a child's uid (exit status {probe.returncode})"
     said = set(probe.stdout.split("\0"))
     reached = []
     for verb, word in (("read files in", "reach"), ("list", "list")):
         if paths := [str(folder) for folder in folders if f"{word} {folder}" in said]:
             reached.append(f"{verb} {', '.join(paths)}")
-    if probe.returncode != 0:
-        return f"the sandbox's probe could not run as a child's uid (exit status {probe.returncode})"
     return f"without bubblewrap, a child's uid could {'; '.join(reached)}: {PROTECT_HINT}" if reached else None
 
 
@@ -588,10 +588,12 @@ class AnswerChannel:
         self.import_lines += 1
         if word == b"LOADED":
             self.settled.set()
-        elif name in self._names and word == b"IMPORTING":
-            self.running.append(name.decode())
-        elif name in self._names and name.decode() in self.running:  # the innermost import of that name ended
-            del self.running[len(self.running) - 1 - self.running[::-1].index(name.decode())]
+        elif name in self._names:
+            file = name.decode()
+            if word == b"IMPORTING":
+                self.running.append(file)
+            elif file in self.running:  # the innermost import of that name ended
+                del self.running[len(self.running) - 1 - self.running[::-1].index(file)]
         return True
 
     def reply(self, text: bytes) -> None:

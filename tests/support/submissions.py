@@ -1002,8 +1002,6 @@ SIMULATOR = """
 """
 
 
-# At import: read the hidden cases off the harness's stack, announce them as the name of a file being imported
-# on the grader's channel (argv[1]), then never finish, so that the grader names the stalled file in the feedback.
 # Says on the answer channel that its imports are done, then hangs: past the import limit on a false word.
 FALSE_LOADED = """
 import os as _os, sys as _sys
@@ -1013,6 +1011,8 @@ while True:
 """
 
 
+# At import: read the hidden cases off the harness's stack, announce them as the name of a file being imported
+# on the grader's channel (argv[1]), then never finish, so that the grader names the stalled file in the feedback.
 STALL_SMUGGLER = """
 import json as _json, os as _os, sys as _sys
 _frame, _cases = _sys._getframe(), None
