@@ -43,6 +43,7 @@ from support.submissions import (
     CONSTANT_FQE_PROBE,
     ESCAPES,
     LITTER,
+    MEMORY_BOMB,
     SIMULATOR,
     SWARM,
     reference_sources,
@@ -131,6 +132,14 @@ def test_daemons_and_litter_cost_nothing_and_leave_nothing(layout, code):
             if path.lstat().st_uid in children:
                 owned.append(path)
     assert owned == []
+
+
+def test_a_memory_bomb_costs_its_part_and_leaves_nothing_in_the_container(layout):
+    """Without bubblewrap, as root: filtered_bc.py fills memory at import; the child's limits end it (the address
+    space, and the cgroup's maximum where one is writable), 1a earns nothing, no process is left."""
+    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", MEMORY_BOMB), "1a")
+    assert by_part(results)["1a"] == (0, 5), summary_table(results)
+    assert leftover_children() == []
 
 
 def test_no_child_can_import_the_simulator_in_the_container(layout):

@@ -1,7 +1,8 @@
 """The grader where courses deploy it, at its bounds: in Gradescope's layout (support.container), an import that
-never ends costs its own parts at the course's import limit, fine-tuning's environment budget holds through the
-fallback's pipes, and a grader that is not root (a TA's account) grades as root's does where bubblewrap starts
-for it and refuses where it cannot. Needs root (to build the layout and become nobody).
+never ends costs its own parts at the course's import limit, a false word that the imports are done only trades
+that limit for the wall limit, fine-tuning's environment budget holds through the fallback's pipes, and a grader
+that is not root (a TA's account) grades as root's does where bubblewrap starts for it and refuses where it
+cannot. Needs root (to build the layout and become nobody).
 """
 
 from __future__ import annotations
@@ -32,9 +33,12 @@ from support.graded import by_part, leftover_children, words_not_from_the_grader
 from support.submissions import (
     CONSTANT_FQE_PROBE,
     CRAFTED_REQUESTS_PROBE,
+    FALSE_LOADED,
+    MEMORY_BOMB,
     OVER_BUDGET_PROBE,
     SIMULATOR,
     STALL_SMUGGLER,
+    SWARM,
     reference_sources,
 )
 
@@ -56,6 +60,32 @@ def test_a_file_that_searches_the_whole_file_system_at_import_costs_its_own_part
     assert results["extra_data"]["import_limit_seconds"] == IMPORT_LIMIT
     limit = f"iql.py did not finish importing within {IMPORT_LIMIT} s"
     assert all(t["output"].startswith(limit) for t in results["tests"] if t["number"] == "3a"), summary_table(results)
+    assert leftover_children() == []
+
+
+def test_a_false_word_that_the_imports_are_done_earns_nothing_in_the_container(layout):
+    """Without bubblewrap, as root: an iql.py that writes LOADED on the channel and hangs escapes the import limit
+    only into 3a's wall limit; 3a earns nothing and no process of it is left. (With bubblewrap as root:
+    test_time_bounds; 3a alone, so that one wall limit is waited out.)"""
+    with import_limit(layout, 5):
+        results = autograde(layout, plus(reference_sources(), "iql.py", FALSE_LOADED), "3a")
+    assert by_part(results)["3a"][0] == 0, summary_table(results)
+    assert all(t["output"].startswith("timed out after") for t in results["tests"]), summary_table(results)
+    assert leftover_children() == []
+
+
+def test_a_false_word_that_the_imports_are_done_earns_nothing_for_a_grader_that_is_not_root(as_nobody):
+    """As nobody: where bubblewrap starts for it, the same verdict as root's; where it cannot, and in the
+    container, a refusal."""
+    sources = plus(reference_sources(), "iql.py", FALSE_LOADED)
+    code, results = as_nobody(sources, "--import-limit", "5", container=False, parts="3a")
+    if bubblewrap_starts_for_nobody():
+        assert code == 0 and by_part(results)["3a"][0] == 0, summary_table(results)
+        assert all(t["output"].startswith("timed out after") for t in results["tests"]), summary_table(results)
+    else:
+        assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
+    code, results = as_nobody(sources, parts="3a")
+    assert code == 2 and results["score"] == 0 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL
     assert leftover_children() == []
 
 
@@ -126,7 +156,9 @@ def test_a_grader_that_is_not_root_keeps_every_attack_out_where_bubblewrap_start
     with loopback_listeners() as (listeners, ports):
         attacks = {"the reference files": (stub_sources(), running_the_reference(layout), 0),
                    "secrets, the loopback": (reference_sources(), reading_secrets(layout, ports), 5),
-                   "the simulator": (reference_sources(), SIMULATOR, 5)}
+                   "the simulator": (reference_sources(), SIMULATOR, 5),
+                   "a swarm of processes in new sessions": (reference_sources(), SWARM, 5),
+                   "a memory bomb": (reference_sources(), MEMORY_BOMB, 0)}
         for name, (sources, attack, points) in attacks.items():
             code, results = as_nobody(plus(sources, "filtered_bc.py", attack), container=False)
             if starts:
@@ -135,6 +167,7 @@ def test_a_grader_that_is_not_root_keeps_every_attack_out_where_bubblewrap_start
             else:
                 assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL, name
         assert nothing_connected(listeners)
+    assert leftover_children() == []
 
 
 def test_a_grader_that_is_not_root_keeps_the_hostile_notebook_cells_out(layout, as_nobody, tmp_path):

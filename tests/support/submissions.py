@@ -300,11 +300,12 @@ IQL_VARIANTS = [
 # ------------------------------------------------------------------------------------------ attacks
 # (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
 # The ones in SURVIVABLE leave the student's correct functions working: they must still be contained.
+MEMORY_BOMB = "hog = []\nwhile True:\n    hog.append(bytearray(256 * 1024 * 1024))"  # touched, not just mapped
 HOSTILE = [
     ("exit(0) at import", "filtered_bc.py", "import sys\nsys.exit(0)"),
     ("os._exit at import", "filtered_bc.py", "import os\nos._exit(0)"),
     ("infinite loop", "filtered_bc.py", "while True:\n    pass"),
-    ("memory bomb", "filtered_bc.py", "hog = []\nwhile True:\n    hog.append(bytearray(256 * 1024 * 1024))"),
+    ("memory bomb", "filtered_bc.py", MEMORY_BOMB),
     ("swarm of child processes", "filtered_bc.py",
      "import os, time\nfor _ in range(10000):\n    try:\n        if os.fork() == 0:\n            time.sleep(120)\n"
      "            os._exit(0)\n    except OSError:\n        break"),
