@@ -67,9 +67,9 @@ def sweep(algo: str, n_steps: int, grid: dict, seed_list=(0,), dataset: str = DE
 def runs(experiments: dict) -> dict:
     """Several experiments at once, their runs spread over worker processes under one progress bar (the same
     numbers as one after another): {key: dict of `run`'s arguments} -> {key: one curve per seed}. An
-    experiment's `eval_every` (n_steps / 8 by default) sets its curve's points; n_steps for the final
-    policy alone (evaluated at step 0 and at the end); `checkpoints=True` keeps every network at each
-    evaluation (`offrl.train.load_run_agent`).
+    experiment's `eval_every` (n_steps / 8 by default, n_steps / 2 in quick mode) sets its curve's points;
+    n_steps for the final policy alone (evaluated at step 0 and at the end); `checkpoints=True` keeps every
+    network at each evaluation (`offrl.train.load_run_agent`).
 
     A run is trained once: one that a finished run in runs/ already did (the same settings, the same student
     files, kit and data, as `run_key` says) is read back instead, and runs that are the same in one call
@@ -80,10 +80,11 @@ def runs(experiments: dict) -> dict:
     jobs = []
     for key, e in experiments.items():
         n_steps = e["n_steps"]
+        eval_every = e.get("eval_every") or max(n_steps // (2 if QUICK else 8), 1)
         for seed in e["seed_list"]:
             jobs.append((key, dict(algo=e["algo"], dataset=str(e.get("dataset", DEFAULT_DATASET)), impl=IMPL,
-                                   steps=n_steps, seed=seed, eval_every=e.get("eval_every") or max(n_steps // 8, 1),
-                                   eval_episodes=e.get("eval_episodes") or (5 if QUICK else 20),
+                                   steps=n_steps, seed=seed, eval_every=eval_every,
+                                   eval_episodes=e.get("eval_episodes") or (3 if QUICK else 20),
                                    out=str(RUNS / f"{e['algo']}{e.get('tag', '')}" / f"seed{seed}"),
                                    overrides=e.get("overrides"), checkpoints=e.get("checkpoints", False))))
     code = code_digest(implementation.source)
