@@ -184,17 +184,19 @@ q-peak: setup
 notebooks-release: setup
 	cd notebooks && $(NOTEBOOKS_ENV) nbgrader generate_assignment offrl --force
 
-## Run every source notebook with the reference files into NOTEBOOKS_OUT (OFFRL_QUICK=1: short).
-# Run every source notebook top to bottom with the reference files (full mode; OFFRL_QUICK=1 for CI's
-# quick mode) into results/notebooks/ (or NOTEBOOKS_OUT), figures included. After execution, each cell's
-# stream outputs are merged and a progress bar keeps only its last state (nbconvert's coalescer, as Jupyter
-# shows them).
+## Run the source notebooks (NOTEBOOKS: some by name) with the reference files into NOTEBOOKS_OUT.
+# Run the source notebooks top to bottom with the reference files (full mode; OFFRL_QUICK=1 for CI's quick
+# mode) into results/notebooks/ (or NOTEBOOKS_OUT), figures included: every one, or those NOTEBOOKS names
+# (`make notebooks NOTEBOOKS="02_stitching.ipynb 03_knobs.ipynb"`). After execution, each cell's stream outputs
+# are merged and a progress bar keeps only its last state (nbconvert's coalescer, as Jupyter shows them).
 NOTEBOOKS_OUT ?= results/notebooks
+NOTEBOOKS ?= $(sort $(notdir $(wildcard notebooks/source/offrl/*.ipynb)))
 notebooks: setup
-	rm -rf $(NOTEBOOKS_OUT) && mkdir -p $(NOTEBOOKS_OUT) && cp notebooks/source/offrl/*.ipynb $(NOTEBOOKS_OUT)/
+	rm -rf $(NOTEBOOKS_OUT) && mkdir -p $(NOTEBOOKS_OUT) && \
+		cp $(addprefix notebooks/source/offrl/,$(NOTEBOOKS)) $(NOTEBOOKS_OUT)/
 	cd $(NOTEBOOKS_OUT) && $(NOTEBOOKS_ENV) OFFRL_IMPL=$(CURDIR)/solutions jupyter nbconvert --execute --to notebook \
 		--inplace --ExecutePreprocessor.timeout=3600 \
-		--NotebookExporter.preprocessors='["nbconvert.preprocessors.CoalesceStreamsPreprocessor"]' *.ipynb
+		--NotebookExporter.preprocessors='["nbconvert.preprocessors.CoalesceStreamsPreprocessor"]' $(NOTEBOOKS)
 
 ## Every method's steps/s on one thread: benchmarks/throughput.json, the handout's run-times table.
 # Every method's steps/s at the kit's size on one thread, idle: the handout's run-times table (`make release`).

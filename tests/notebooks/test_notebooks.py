@@ -1,8 +1,8 @@
-"""The nbgrader notebooks: each runs top to bottom (quick mode, `make notebooks`) and saves its figures;
-nbgrader releases them and records the written answers without running any student code, so no notebook
-reaches the course's files, the gradebook or the instructor's environment. The exercise functions are graded
-by the autograder: tests/autograder/test_notebook_grading.py. The released notebooks:
-tests/notebooks/test_notebooks_released.py."""
+"""The nbgrader notebooks: those with cells for the optional parts run top to bottom (quick mode, `make
+notebooks`) and save their figures (every notebook runs from the student zip, whose files hold no optional part:
+tests/notebooks/test_notebooks_released.py); nbgrader releases them and records the written answers without
+running any student code, so no notebook reaches the course's files, the gradebook or the instructor's
+environment. The exercise functions are graded by the autograder: tests/autograder/test_notebook_grading.py."""
 
 import json
 import os
@@ -18,8 +18,15 @@ import nbformat
 import pytest
 
 from autograder.course import written_answer_points
+from offrl.impl import ALL_FILES, STUDENT_FILES
 from support import ROOT
 from support.courses import NOTEBOOKS, nbgrader, released
+
+# the notebooks with cells that use an optional part's file (fqe.py, finetune.py, bcq.py, mopo.py): the released
+# run, from a student zip without those files, skips those cells, and runs the other notebooks as they are here
+SOURCE = ROOT / "notebooks" / "source" / "offrl"
+WITH_OPTIONAL_PARTS = ("05_tuning_without_rollouts.ipynb", "06_finetuning_online.ipynb",
+                       "07_models_and_constraints.ipynb")
 
 pytestmark = pytest.mark.slow
 
@@ -42,16 +49,29 @@ def scores(course: Path, student: str) -> dict:
 
 @pytest.fixture(scope="module")
 def executed(tmp_path_factory):
-    """The source notebooks run top to bottom in quick mode on the reference files, as `make notebooks` does."""
+    """The source notebooks with optional parts' cells run top to bottom in quick mode on the reference files,
+    by `make notebooks`."""
     out = tmp_path_factory.mktemp("executed")
-    run = subprocess.run(["make", "-s", "notebooks", f"NOTEBOOKS_OUT={out}"], cwd=ROOT, capture_output=True, text=True,
-                         env={**os.environ, "OFFRL_QUICK": "1"}, timeout=1800)
+    make = ["make", "-s", "notebooks", f"NOTEBOOKS_OUT={out}", f"NOTEBOOKS={' '.join(WITH_OPTIONAL_PARTS)}"]
+    run = subprocess.run(make, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "OFFRL_QUICK": "1"},
+                         timeout=1800)
     assert run.returncode == 0, (run.stdout + run.stderr)[-3000:]
     return out
 
 
-def test_each_source_notebook_runs_top_to_bottom_and_saves_its_figures(executed):
+def test_only_the_notebooks_with_optional_parts_cells_use_an_optional_parts_file():
+    """What the split between this run and the released one rests on: no other notebook's code names one."""
+    optional = [name for name in ALL_FILES if name not in STUDENT_FILES]
+    assert {"fqe.py", "finetune.py", "bcq.py", "mopo.py"} <= set(optional)
     for name in NOTEBOOKS:
+        code = "".join("".join(cell["source"]) for cell in json.loads((SOURCE / name).read_text())["cells"]
+                       if cell["cell_type"] == "code")
+        used = [file for file in optional if file in code or f"has_{file[:-3]}" in code]
+        assert bool(used) == (name in WITH_OPTIONAL_PARTS), (name, used)
+
+
+def test_the_source_notebooks_with_optional_parts_cells_run_top_to_bottom_and_save_their_figures(executed):
+    for name in WITH_OPTIONAL_PARTS:
         notebook = json.loads((executed / name).read_text())
         errors = [o for c in notebook["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])
                   if o.get("output_type") == "error"]
@@ -64,12 +84,9 @@ def test_each_source_notebook_runs_top_to_bottom_and_saves_its_figures(executed)
             if "nb.save(" in "".join(cell["source"]):  # each figure shown in the notebook, not only saved
                 assert any("image/png" in o.get("data", {}) for o in outputs), f"{name}: no figure shown"
     figures = {p.name for p in (executed / "figures").glob("*.png")}
-    assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
-            "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
-            "04_routes.png", "04_overestimation.png", "04_target_sweep.png", "05_criteria_scatter.png",
-            "05_criteria_bars.png", "05_fqe_error.png", "05_q_peak.png", "06_gap.png", "06_finetuning.png",
-            "06_dip.png", "06_q_at_start.png", "06_mixing.png", "07_uncertainty_map.png", "07_walls.png",
-            "07_rollouts.png", "07_drift.png", "07_vae_samples.png", "07_phi_sweep.png"} <= figures
+    assert {"05_criteria_scatter.png", "05_criteria_bars.png", "05_fqe_error.png", "05_q_peak.png", "06_gap.png",
+            "06_finetuning.png", "06_dip.png", "06_q_at_start.png", "06_mixing.png", "07_uncertainty_map.png",
+            "07_walls.png", "07_rollouts.png", "07_drift.png", "07_vae_samples.png", "07_phi_sweep.png"} <= figures
 
 
 # --------------------------------------------------------------------------------- nbgrader's side

@@ -1,7 +1,8 @@
 """The released notebooks (nbgrader's student version): no solution and no hidden test in them, their
 exercises, submitted unchanged, get no point from the autograder, and, filled in, each runs top to bottom
-from the unzipped student zip with its figures inline. A file of its own, so that pytest-xdist runs it beside
-tests/notebooks/test_notebooks.py."""
+from the unzipped student zip with its figures inline: the only run of notebooks 1 to 4, whose cells use the
+student files alone (those with optional parts' cells run from the source too: tests/notebooks/test_notebooks.py).
+A file of its own, so that pytest-xdist runs it beside tests/notebooks/test_notebooks.py."""
 
 import json
 import os
@@ -101,4 +102,7 @@ def test_every_released_notebook_runs_from_the_student_zip_with_its_figures_inli
             if cell["cell_type"] == "code" and "nb.save(" in text:
                 outputs = cell.get("outputs", [])
                 assert any("image/png" in o.get("data", {}) for o in outputs), f"{name}: no figure shown: {text[:120]}"
-    assert (unzipped / "notebooks" / "offrl" / "figures" / "05_q_peak.png").is_file()
+    figures = {path.name for path in (unzipped / "notebooks" / "offrl" / "figures").glob("*.png")}
+    assert {"01_expectiles_2d.png", "02_learning_curves.png", "02_rollouts.png", "03_expectile_sweep.png",
+            "03_action_variability.png", "03_advantage_noise.png", "04_datasets.png", "04_methods.png",
+            "04_routes.png", "04_overestimation.png", "04_target_sweep.png", "05_q_peak.png"} <= figures
