@@ -22,9 +22,9 @@ from offrl.impl import ALL_FILES, STUDENT_FILES
 from support import ROOT
 from support.courses import NOTEBOOKS, nbgrader, released
 
+SOURCE = ROOT / "notebooks" / "source" / "offrl"
 # the notebooks with cells that use an optional part's file (fqe.py, finetune.py, bcq.py, mopo.py): the released
 # run, from a student zip without those files, skips those cells, and runs the other notebooks as they are here
-SOURCE = ROOT / "notebooks" / "source" / "offrl"
 WITH_OPTIONAL_PARTS = ("05_tuning_without_rollouts.ipynb", "06_finetuning_online.ipynb",
                        "07_models_and_constraints.ipynb")
 
