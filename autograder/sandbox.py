@@ -637,27 +637,16 @@ _SIGNAL_REASONS = {"SIGXCPU": "CPU time limit", "SIGKILL": "killed (memory or CP
                    "SIGXFSZ": "file size limit (too much output)", "SIGSEGV": "crashed (segmentation fault)"}
 
 
-def _signal_name(number: int) -> str | None:
-    try:
-        return signal.Signals(number).name
-    except ValueError:
-        return None
-
-
 def _exit_reason(code: int | None, status_carries_signal: bool = False) -> str:
     """The feedback's words for a child that gave no answer; `status_carries_signal`: the code is
     bubblewrap's, which reports a child that a signal ended as 128 + the signal (or the child's own exit)."""
     if code is None:
         return "it did not finish"
-    if code < 0:
-        sig = _signal_name(-code)
-        if sig is None:
-            return "the process ended by a signal"
-        return f"the process ended by {sig}: {_SIGNAL_REASONS.get(sig, 'a signal')}"
     if code == 0:
         return "the process exited before answering (exit(0) or os._exit in the submission?)"
-    sig = _signal_name(code - 128) if status_carries_signal and code > 128 else None
-    if sig is not None:
-        return (f"the process exited with status {code} before answering, as one ended by {sig} does: "
-                f"{_SIGNAL_REASONS.get(sig, 'a signal')}")
-    return f"the process exited with status {code} before answering"
+    number = -code if code < 0 else code - 128 if status_carries_signal else 0
+    name = next((sig.name for sig in signal.Signals if sig == number), None)
+    why = f"{name}: {_SIGNAL_REASONS.get(name, 'a signal')}" if name else "a signal"
+    if code < 0:
+        return f"the process ended by {why}"
+    return f"the process exited with status {code} before answering" + (f", as one ended by {why}" if name else "")

@@ -297,7 +297,7 @@ def test_no_group_is_left_behind():
 def test_an_exit_status_that_bubblewrap_gives_a_signal_names_the_signal():
     assert sandbox._exit_reason(-11) == "the process ended by SIGSEGV: crashed (segmentation fault)"
     assert sandbox._exit_reason(137, True) == ("the process exited with status 137 before answering, as one ended "
-                                               "by SIGKILL does: killed (memory or CPU limit)")
+                                               "by SIGKILL: killed (memory or CPU limit)")
     assert sandbox._exit_reason(137) == "the process exited with status 137 before answering"  # the child's own
     assert sandbox._exit_reason(3, True) == "the process exited with status 3 before answering"
     assert sandbox._exit_reason(200, True) == "the process exited with status 200 before answering"  # no signal 72
