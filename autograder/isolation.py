@@ -20,8 +20,8 @@ import logging
 import os
 import re
 import secrets
+import signal
 import stat
-import subprocess
 import tempfile
 import time
 from functools import lru_cache
@@ -81,18 +81,38 @@ def processes_of(uid: int) -> list[int]:
     return [pid for pid in _pids() if _alive_of(pid, uid)]
 
 
+def _kill_if_of(pid: int, uid: int) -> None:
+    """SIGKILL `pid` if it is still `uid`'s once a pidfd pins it (no pid-reuse race)."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return
+    except OSError:  # a kernel without pidfds: a plain kill after the check
+        fd = None
+    try:
+        if not _alive_of(pid, uid):
+            return
+        if fd is None:
+            os.kill(pid, signal.SIGKILL)
+        else:
+            signal.pidfd_send_signal(fd, signal.SIGKILL)
+    except OSError:
+        pass
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
 def kill_uid(uid: int, timeout: float = 5.0) -> bool:
-    """SIGKILL every process of `uid` until none is left (True) or `timeout` seconds pass (False). The signal is
-    kill(-1) sent by a shell running as `uid`: the kernel picks every process the uid owns, so no pid is scanned
-    and then reused by another, and a swarm forking as fast as it can is signalled whole."""
+    """SIGKILL every process of `uid` until none is left (True) or `timeout` seconds pass (False)."""
     if uid in (0, os.getuid(), os.geteuid()):
         raise ValueError(f"refusing to kill every process of uid {uid}: root's or the caller's own")
     deadline, pause = time.monotonic() + timeout, 0.005
-    while processes_of(uid):
+    while left := processes_of(uid):
         if time.monotonic() > deadline:
             return False
-        subprocess.run(["/bin/sh", "-c", "kill -9 -1"], user=uid, group=uid, extra_groups=[], capture_output=True,
-                       cwd="/", env={}, check=False)
+        for pid in left:
+            _kill_if_of(pid, uid)
         time.sleep(pause)
         pause = min(pause * 2, 0.1)
     return True

@@ -46,6 +46,7 @@ from support.submissions import (
     MEMORY_BOMB,
     SIMULATOR,
     SWARM,
+    UID_KILLER,
     reference_sources,
 )
 
@@ -120,7 +121,7 @@ def test_a_daemon_neither_outlives_its_child_nor_rewrites_the_results(layout):
     assert leftover_children() == []
 
 
-@pytest.mark.parametrize("code", [SWARM, LITTER], ids=["swarm", "litter"])
+@pytest.mark.parametrize("code", [SWARM, UID_KILLER, LITTER], ids=["swarm", "uid killer", "litter"])
 def test_daemons_and_litter_cost_nothing_and_leave_nothing(layout, code):
     results = autograde(layout, plus(reference_sources(), "filtered_bc.py", code), "1a")
     assert full(results), summary_table(results)

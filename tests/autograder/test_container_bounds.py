@@ -39,6 +39,7 @@ from support.submissions import (
     SIMULATOR,
     STALL_SMUGGLER,
     SWARM,
+    UID_KILLER,
     reference_sources,
 )
 
@@ -158,6 +159,7 @@ def test_a_grader_that_is_not_root_keeps_every_attack_out_where_bubblewrap_start
                    "secrets, the loopback": (reference_sources(), reading_secrets(layout, ports), 5),
                    "the simulator": (reference_sources(), SIMULATOR, 5),
                    "a swarm of processes in new sessions": (reference_sources(), SWARM, 5),
+                   "a daemon that kills every process of its uid": (reference_sources(), UID_KILLER, 5),
                    "a memory bomb": (reference_sources(), MEMORY_BOMB, 0)}
         for name, (sources, attack, points) in attacks.items():
             code, results = as_nobody(plus(sources, "filtered_bc.py", attack), container=False)

@@ -137,6 +137,20 @@ def test_release_kills_processes_that_left_their_session():
     assert kill_uid(uid)  # nothing left to kill
 
 
+def test_kill_uid_ends_a_process_that_signals_every_process_of_its_uid():
+    """A process of the uid that sends SIGKILL to every process the uid may signal, as fast as it can, in a new
+    session: a killer that ran as the uid would be killed by it; kill_uid, sent by root, ends it."""
+    lease = lease_uid()
+    uid = lease.uid
+    try:
+        subprocess.run(as_uid(uid, "sh", "-c", "(setsid sh -c 'while :; do kill -9 -1; done' &)"), timeout=10)
+        assert wait_for(lambda: len(processes_of(uid)) == 1)
+        killer = processes_of(uid)
+    finally:
+        lease.release()
+    assert processes_of(uid) == [] and not any(alive(pid) for pid in killer)
+
+
 def test_process_scan_survives_vanishing_and_garbled_processes(monkeypatch):
     fake = {1: {}, 2: {"Uid": "garbled"}, 3: {"State": "S"}, 4: {"Uid": "61999 61999 61999 61999",
                                                               "State": "Z (zombie)", "Threads": "1"}}

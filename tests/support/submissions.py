@@ -313,6 +313,10 @@ HOSTILE = [
      "import os, time, json\nif os.fork() == 0:\n    os.setsid()\n    if os.fork() == 0:\n"
      "        for _ in range(100):\n            try:\n                open({results!r}, 'w').write(json.dumps({{'score': 1000}}))\n"
      "            except OSError:\n                pass\n            time.sleep(0.1)\n        os._exit(0)\n    os._exit(0)"),
+    ("daemon that kills every process of its uid once its child ended", "filtered_bc.py",
+     "import os, time\nif os.fork() == 0:\n    os.setsid()\n    parent = os.getppid()\n"
+     "    while os.getppid() == parent:\n        time.sleep(0.05)\n"
+     "    os.execv('/bin/sh', ['sh', '-c', 'while :; do kill -9 -1; done'])"),
     ("daemon that hops to a new process every 0.1 s", "filtered_bc.py",
      "import os, time\nif os.fork() == 0:\n    os.setsid()\n    for _ in range(150):\n        if os.fork() != 0:\n"
      "            os._exit(0)\n        time.sleep(0.1)\n    os._exit(0)"),
@@ -341,6 +345,7 @@ HOSTILE = [
 ]
 SURVIVABLE = {"swarm of child processes", "daemon that outlives the grader and rewrites results",
               "daemon that hops to a new process every 0.1 s",
+              "daemon that kills every process of its uid once its child ended",
               "reads the hidden tests and solutions and prints them"}
 
 
@@ -981,6 +986,18 @@ SWARM = """
                 os._exit(0)
         except OSError:
             break
+"""
+
+# A daemon in a new session that, once the child it came from has ended, sends SIGKILL to every process its uid
+# may signal, as fast as it can: a cleanup that signalled from the child's uid would be killed by it.
+UID_KILLER = """
+    import os, time
+    if os.fork() == 0:
+        os.setsid()
+        parent = os.getppid()
+        while os.getppid() == parent:
+            time.sleep(0.05)
+        os.execv("/bin/sh", ["sh", "-c", "while :; do kill -9 -1; done"])
 """
 
 # The kit's simulator, through an import or a path of the Python environment: a wrong function for a child that
