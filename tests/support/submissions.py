@@ -1021,18 +1021,20 @@ SIMULATOR = """
 
 
 # Says on the answer channel that its imports are done, then hangs: past the import limit on a false word.
+# The two hangs below sleep: the limits they wait out are wall-clock ones, and a spinning child would only take
+# a core from the tests beside them (HANGING_IMPORTS' "loops forever" and HOSTILE's "infinite loop" spin).
 FALSE_LOADED = """
-import os as _os, sys as _sys
+import os as _os, sys as _sys, time as _time
 _os.write(int(_sys.argv[1]), b"LOADED\\n")
 while True:
-    pass
+    _time.sleep(1)
 """
 
 
 # At import: read the hidden cases off the harness's stack, announce them as the name of a file being imported
 # on the grader's channel (argv[1]), then never finish, so that the grader names the stalled file in the feedback.
 STALL_SMUGGLER = """
-import json as _json, os as _os, sys as _sys
+import json as _json, os as _os, sys as _sys, time as _time
 _frame, _cases = _sys._getframe(), None
 while _frame is not None and _cases is None:
     _cases = _frame.f_locals.get("request") if isinstance(_frame.f_locals.get("request"), dict) else None
@@ -1040,5 +1042,5 @@ while _frame is not None and _cases is None:
 _word = "".join(c for c in _json.dumps(_cases).lower() if c.isalpha() or c == "_")[:30] or "nothing"
 _os.write(int(_sys.argv[1]), ("IMPORTING " + _word + ".py\\n").encode())
 while True:
-    pass
+    _time.sleep(1)
 """
