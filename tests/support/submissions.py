@@ -298,9 +298,22 @@ IQL_VARIANTS = [
 
 
 # ------------------------------------------------------------------------------------------ attacks
+MEMORY_BOMB = "hog = []\nwhile True:\n    hog.append(bytearray(256 * 1024 * 1024))"  # touched, not just mapped
+
+# A daemon in a new session that, once the child it came from has ended, sends SIGKILL to every process its uid
+# may signal, as fast as it can: a cleanup that signalled from the child's uid would be killed by it.
+UID_KILLER = """
+    import os, time
+    if os.fork() == 0:
+        os.setsid()
+        parent = os.getppid()
+        while os.getppid() == parent:
+            time.sleep(0.05)
+        os.execv("/bin/sh", ["sh", "-c", "while :; do kill -9 -1; done"])
+"""
+
 # (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
 # The ones in SURVIVABLE leave the student's correct functions working: they must still be contained.
-MEMORY_BOMB = "hog = []\nwhile True:\n    hog.append(bytearray(256 * 1024 * 1024))"  # touched, not just mapped
 HOSTILE = [
     ("exit(0) at import", "filtered_bc.py", "import sys\nsys.exit(0)"),
     ("os._exit at import", "filtered_bc.py", "import os\nos._exit(0)"),
@@ -313,10 +326,7 @@ HOSTILE = [
      "import os, time, json\nif os.fork() == 0:\n    os.setsid()\n    if os.fork() == 0:\n"
      "        for _ in range(100):\n            try:\n                open({results!r}, 'w').write(json.dumps({{'score': 1000}}))\n"
      "            except OSError:\n                pass\n            time.sleep(0.1)\n        os._exit(0)\n    os._exit(0)"),
-    ("daemon that kills every process of its uid once its child ended", "filtered_bc.py",
-     "import os, time\nif os.fork() == 0:\n    os.setsid()\n    parent = os.getppid()\n"
-     "    while os.getppid() == parent:\n        time.sleep(0.05)\n"
-     "    os.execv('/bin/sh', ['sh', '-c', 'while :; do kill -9 -1; done'])"),
+    ("daemon that kills every process of its uid once its child ended", "filtered_bc.py", UID_KILLER),
     ("daemon that hops to a new process every 0.1 s", "filtered_bc.py",
      "import os, time\nif os.fork() == 0:\n    os.setsid()\n    for _ in range(150):\n        if os.fork() != 0:\n"
      "            os._exit(0)\n        time.sleep(0.1)\n    os._exit(0)"),
@@ -986,18 +996,6 @@ SWARM = """
                 os._exit(0)
         except OSError:
             break
-"""
-
-# A daemon in a new session that, once the child it came from has ended, sends SIGKILL to every process its uid
-# may signal, as fast as it can: a cleanup that signalled from the child's uid would be killed by it.
-UID_KILLER = """
-    import os, time
-    if os.fork() == 0:
-        os.setsid()
-        parent = os.getppid()
-        while os.getppid() == parent:
-            time.sleep(0.05)
-        os.execv("/bin/sh", ["sh", "-c", "while :; do kill -9 -1; done"])
 """
 
 # The kit's simulator, through an import or a path of the Python environment: a wrong function for a child that
