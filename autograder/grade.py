@@ -6,7 +6,8 @@ those numbers with the reference's; syntax errors are found by compiling the sou
 made of fixed phrases (an exception's type from a short fixed list, the line of the student's file it was
 raised at when that line lies in the graded function, one significant digit of a difference, which steps
 of an IQL update differ, the convention that a known wrong variant breaks, that variant computed here from
-the reference), so no text the student's code chose reaches the results.
+the reference, how a child that gave no answer ended: `sandbox`'s few words, never its exit status), so no
+text the student's code chose reaches the results.
 One part's failure, the grader's own included, never costs another part its points.
 """
 

@@ -633,20 +633,22 @@ def _kill_group(proc: subprocess.Popen) -> None:
         proc.wait(timeout=10)
 
 
-_SIGNAL_REASONS = {"SIGXCPU": "CPU time limit", "SIGKILL": "killed (memory or CPU limit)",
-                   "SIGXFSZ": "file size limit (too much output)", "SIGSEGV": "crashed (segmentation fault)"}
+# The signals whose names the feedback gives, with why the child got them (the limits send these, or a crash);
+# any other is "a signal", so that how a child ends tells the feedback no more than one of these few words.
+_SIGNAL_REASONS = {signal.SIGXCPU: "CPU time limit", signal.SIGKILL: "killed (memory or CPU limit)",
+                   signal.SIGXFSZ: "file size limit (too much output)", signal.SIGSEGV: "crashed (segmentation fault)"}
 
 
 def _exit_reason(code: int | None, status_carries_signal: bool = False) -> str:
-    """The feedback's words for a child that gave no answer; `status_carries_signal`: the code is
-    bubblewrap's, which reports a child that a signal ended as 128 + the signal (or the child's own exit)."""
+    """The feedback's words for a child that gave no answer. Its exit status is the student's choice (it could
+    carry a hidden input), so no number of it is given. `status_carries_signal`: the code is bubblewrap's, which
+    reports a child that a signal ended as 128 + the signal (or the child's own exit)."""
     if code is None:
         return "it did not finish"
     if code == 0:
         return "the process exited before answering (exit(0) or os._exit in the submission?)"
     number = -code if code < 0 else code - 128 if status_carries_signal else 0
-    name = next((sig.name for sig in signal.Signals if sig == number), None)
-    why = f"{name}: {_SIGNAL_REASONS.get(name, 'a signal')}" if name else "a signal"
+    why = f"{signal.Signals(number).name}: {_SIGNAL_REASONS[number]}" if number in _SIGNAL_REASONS else None
     if code < 0:
-        return f"the process ended by {why}"
-    return f"the process exited with status {code} before answering" + (f", as one ended by {why}" if name else "")
+        return f"the process ended by {why or 'a signal'}"
+    return "the process exited with a nonzero status before answering" + (f", as one ended by {why}" if why else "")

@@ -42,6 +42,7 @@ from support.graded import by_part, leftover_children
 from support.submissions import (
     CONSTANT_FQE_PROBE,
     ESCAPES,
+    EXIT_STATUS_SMUGGLER,
     LITTER,
     MEMORY_BOMB,
     SIMULATOR,
@@ -141,6 +142,14 @@ def test_a_memory_bomb_costs_its_part_and_leaves_nothing_in_the_container(layout
     results = autograde(layout, plus(reference_sources(), "filtered_bc.py", MEMORY_BOMB), "1a")
     assert by_part(results)["1a"] == (0, 5), summary_table(results)
     assert leftover_children() == []
+
+
+def test_an_exit_status_chosen_from_the_hidden_inputs_reaches_no_feedback_in_the_container(layout):
+    """Without bubblewrap, as root: a trajectory_returns that exits with a status made of the first hidden input
+    earns nothing, and the feedback says it exited, not with which status."""
+    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", EXIT_STATUS_SMUGGLER), "1a")
+    assert by_part(results)["1a"] == (0, 5), summary_table(results)
+    assert {t["output"] for t in results["tests"]} == {"the process exited with a nonzero status before answering"}
 
 
 def test_no_child_can_import_the_simulator_in_the_container(layout):

@@ -31,6 +31,7 @@ from support.submissions import (
     CONSTANT_LEARNERS,
     DEGENERATE,
     ESCAPES,
+    EXIT_STATUS_SMUGGLER,
     FILES,
     IQL_VARIANTS,
     LITTER,
@@ -180,6 +181,7 @@ SMUGGLERS = {
             words = "zero one two three four five six seven eight nine".split()
             raise ValueError(" ".join(words[int(c)] for c in repr(list(rewards)) if c.isdigit()))
     """,
+    "the first input hidden in the exit status": EXIT_STATUS_SMUGGLER,
     "the first input hidden in a returned shape": """
         def trajectory_returns(rewards, episode_ends):
             return np.zeros(int(abs(float(rewards[0])) * 1000) % 997 + 50)

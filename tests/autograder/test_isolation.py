@@ -310,9 +310,12 @@ def test_no_group_is_left_behind():
 
 def test_an_exit_status_that_bubblewrap_gives_a_signal_names_the_signal():
     assert sandbox._exit_reason(-11) == "the process ended by SIGSEGV: crashed (segmentation fault)"
-    assert sandbox._exit_reason(137, True) == ("the process exited with status 137 before answering, as one ended "
-                                               "by SIGKILL: killed (memory or CPU limit)")
-    assert sandbox._exit_reason(137) == "the process exited with status 137 before answering"  # the child's own
-    assert sandbox._exit_reason(3, True) == "the process exited with status 3 before answering"
-    assert sandbox._exit_reason(200, True) == "the process exited with status 200 before answering"  # no signal 72
+    assert sandbox._exit_reason(137, True) == ("the process exited with a nonzero status before answering, as one "
+                                               "ended by SIGKILL: killed (memory or CPU limit)")
+    exited = "the process exited with a nonzero status before answering"  # no number: the student chose it
+    assert sandbox._exit_reason(137) == exited  # the child's own
+    assert sandbox._exit_reason(3, True) == exited
+    assert sandbox._exit_reason(200, True) == exited  # no signal 72
+    # a signal that no limit sends is not named: the student may choose it
+    assert sandbox._exit_reason(-10) == "the process ended by a signal" and sandbox._exit_reason(138, True) == exited
     assert "exit(0)" in sandbox._exit_reason(0) and sandbox._exit_reason(None) == "it did not finish"

@@ -312,6 +312,13 @@ UID_KILLER = """
         os.execv("/bin/sh", ["sh", "-c", "while :; do kill -9 -1; done"])
 """
 
+# The first hidden input, as the child's exit status: the feedback must not give the number.
+EXIT_STATUS_SMUGGLER = """
+    def trajectory_returns(rewards, episode_ends):
+        import os
+        os._exit(1 + int(abs(float(rewards.sum())) * 1000) % 120)
+"""
+
 # (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
 # The ones in SURVIVABLE leave the student's correct functions working: they must still be contained.
 HOSTILE = [
