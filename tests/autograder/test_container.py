@@ -43,8 +43,11 @@ from support.submissions import (
     CONSTANT_FQE_PROBE,
     ESCAPES,
     EXIT_STATUS_SMUGGLER,
+    EXITED_WORDS,
     LITTER,
     MEMORY_BOMB,
+    SIGNAL_SMUGGLER,
+    SIGNALLED_WORDS,
     SIMULATOR,
     SWARM,
     UID_KILLER,
@@ -144,12 +147,14 @@ def test_a_memory_bomb_costs_its_part_and_leaves_nothing_in_the_container(layout
     assert leftover_children() == []
 
 
-def test_an_exit_status_chosen_from_the_hidden_inputs_reaches_no_feedback_in_the_container(layout):
-    """Without bubblewrap, as root: a trajectory_returns that exits with a status made of the first hidden input
-    earns nothing, and the feedback says it exited, not with which status."""
-    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", EXIT_STATUS_SMUGGLER), "1a")
+@pytest.mark.parametrize("smuggler, words", [(EXIT_STATUS_SMUGGLER, EXITED_WORDS),
+                                             (SIGNAL_SMUGGLER, SIGNALLED_WORDS)], ids=["exit status", "signal"])
+def test_an_ending_chosen_from_the_hidden_inputs_reaches_no_feedback_in_the_container(layout, smuggler, words):
+    """Without bubblewrap, as root: a trajectory_returns that exits with a status, or kills itself with a signal,
+    made of the first hidden input earns nothing, and the feedback says how it ended, not with which number."""
+    results = autograde(layout, plus(reference_sources(), "filtered_bc.py", smuggler), "1a")
     assert by_part(results)["1a"] == (0, 5), summary_table(results)
-    assert {t["output"] for t in results["tests"]} == {"the process exited with a nonzero status before answering"}
+    assert {t["output"] for t in results["tests"]} == {words}, summary_table(results)
 
 
 def test_no_child_can_import_the_simulator_in_the_container(layout):

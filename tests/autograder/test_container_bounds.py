@@ -34,9 +34,11 @@ from support.submissions import (
     CONSTANT_FQE_PROBE,
     CRAFTED_REQUESTS_PROBE,
     EXIT_STATUS_SMUGGLER,
+    EXITED_WORDS,
     FALSE_LOADED,
     MEMORY_BOMB,
     OVER_BUDGET_PROBE,
+    SIGNAL_SMUGGLER,
     SIMULATOR,
     STALL_SMUGGLER,
     SWARM,
@@ -162,15 +164,18 @@ def test_a_grader_that_is_not_root_keeps_every_attack_out_where_bubblewrap_start
                    "a swarm of processes in new sessions": (reference_sources(), SWARM, 5),
                    "a daemon that kills every process of its uid": (reference_sources(), UID_KILLER, 5),
                    "a memory bomb": (reference_sources(), MEMORY_BOMB, 0),
-                   "an exit status made of a hidden input": (reference_sources(), EXIT_STATUS_SMUGGLER, 0)}
+                   "an exit status made of a hidden input": (reference_sources(), EXIT_STATUS_SMUGGLER, 0),
+                   "a signal chosen from a hidden input": (reference_sources(), SIGNAL_SMUGGLER, 0)}
+        # bubblewrap turns a signal into an exit status: both give its words, and no number or name
+        only_words = {"an exit status made of a hidden input": EXITED_WORDS,
+                      "a signal chosen from a hidden input": EXITED_WORDS}
         for name, (sources, attack, points) in attacks.items():
             code, results = as_nobody(plus(sources, "filtered_bc.py", attack), container=False)
             if starts:
                 assert code == 0 and "bubblewrap namespaces" in results["output"], (name, summary_table(results))
                 assert by_part(results)["1a"] == (points, 5), (name, summary_table(results))
-                if name == "an exit status made of a hidden input":
-                    assert {t["output"] for t in results["tests"]} == \
-                        {"the process exited with a nonzero status before answering"}, summary_table(results)
+                if name in only_words:
+                    assert {t["output"] for t in results["tests"]} == {only_words[name]}, summary_table(results)
             else:
                 assert code == 2 and results["extra_data"]["refused"] == sandbox.NOT_ROOT_REFUSAL, name
         assert nothing_connected(listeners)

@@ -37,6 +37,7 @@ from support.submissions import (
     LITTER,
     LOOKUP_FILTERED_BC,
     PATCHED_PROBES,
+    SIGNAL_SMUGGLER,
     SIMULATOR,
     STRAIGHT_LINE_IQL,
     reference_sources,
@@ -182,6 +183,7 @@ SMUGGLERS = {
             raise ValueError(" ".join(words[int(c)] for c in repr(list(rewards)) if c.isdigit()))
     """,
     "the first input hidden in the exit status": EXIT_STATUS_SMUGGLER,
+    "the first input hidden in the signal that ends the child": SIGNAL_SMUGGLER,
     "the first input hidden in a returned shape": """
         def trajectory_returns(rewards, episode_ends):
             return np.zeros(int(abs(float(rewards[0])) * 1000) % 997 + 50)

@@ -312,12 +312,22 @@ UID_KILLER = """
         os.execv("/bin/sh", ["sh", "-c", "while :; do kill -9 -1; done"])
 """
 
-# The first hidden input, as the child's exit status: the feedback must not give the number.
+# The first hidden input, as the child's exit status, or as a signal it sends itself that no limit sends: the
+# feedback must give neither the number nor the signal's name, only the words below (a signal's differ where
+# bubblewrap is not there to turn it into an exit status).
 EXIT_STATUS_SMUGGLER = """
     def trajectory_returns(rewards, episode_ends):
         import os
         os._exit(1 + int(abs(float(rewards.sum())) * 1000) % 120)
 """
+SIGNAL_SMUGGLER = """
+    def trajectory_returns(rewards, episode_ends):
+        import os, signal
+        unnamed = (signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2, signal.SIGTERM, signal.SIGALRM, signal.SIGPROF)
+        os.kill(os.getpid(), unnamed[int(abs(float(rewards.sum())) * 1000) % len(unnamed)])
+"""
+EXITED_WORDS = "the process exited with a nonzero status before answering"
+SIGNALLED_WORDS = "the process ended by a signal"
 
 # (name, file, code run when the file is imported); {results}, {solutions}, {hidden} are filled in.
 # The ones in SURVIVABLE leave the student's correct functions working: they must still be contained.
